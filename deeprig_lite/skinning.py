@@ -1,0 +1,325 @@
+"""Skinning: exact linear blend skinning (Eq. 2.1), the thesis's differentiable approximation (Eq. 3.2,
+Fig. 3-11) and 2D dual-quaternion (dual complex number) skinning (§5.2), for points and for images.
+
+Images are float tensors `(B, C, H, W)` in [0, 1] with **premultiplied** alpha when C = 4 (colour
+already multiplied by alpha), so that every linear operation here — masking, bilinear sampling,
+splatting, summing layers — is correct at soft edges; `viz` converts back for display.
+Transforms are pixel-space `(…, 2, 3)` maps (see `transforms`): `T` maps bind pixels to posed
+pixels, `tinv = T⁻¹` maps posed pixels back to the bind pose.
+
+Names follow the thesis: `bind (B, C, H, W)` the bind image, `weights (B, m, H, W)` the attachment
+weights (one channel per joint, defined on the bind image), `T`/`tinv (B, n, m, 2, 3)` one transform
+per target pose and joint, the output stack `(B, n, C, H, W)`.
+"""
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from . import transforms
+
+# --------------------------------------------------------------------------------------------------
+# input checks: errors name the offending shape or value
+
+
+def _check_image(bind: torch.Tensor, name: str = "bind") -> None:
+    if not isinstance(bind, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(bind).__name__}")
+    if bind.ndim != 4:
+        raise ValueError(f"{name} must be (B, C, H, W), got shape {tuple(bind.shape)}")
+
+
+def _check_inputs(bind: torch.Tensor, weights: torch.Tensor, T: torch.Tensor, tname: str) -> None:
+    _check_image(bind)
+    if not isinstance(weights, torch.Tensor) or weights.ndim != 4:
+        shape = tuple(weights.shape) if isinstance(weights, torch.Tensor) else type(weights).__name__
+        raise ValueError(f"weights must be (B, m, H, W), got {shape}")
+    if not isinstance(T, torch.Tensor) or T.ndim != 5 or T.shape[-2:] != (2, 3):
+        shape = tuple(T.shape) if isinstance(T, torch.Tensor) else type(T).__name__
+        raise ValueError(f"{tname} must be (B, n, m, 2, 3), got {shape}")
+    B, C, H, W = bind.shape
+    if weights.shape[0] != B or T.shape[0] != B:
+        raise ValueError(
+            f"batch sizes differ: bind {B}, weights {weights.shape[0]}, {tname} {T.shape[0]}"
+        )
+    if weights.shape[-2:] != (H, W):
+        raise ValueError(f"weights are {tuple(weights.shape[-2:])} pixels but bind is {(H, W)}")
+    if T.shape[2] != weights.shape[1]:
+        raise ValueError(f"{tname} has m = {T.shape[2]} joints but weights have m = {weights.shape[1]} channels")
+    for name, t in (("bind", bind), ("weights", weights), (tname, T)):
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name} contains non-finite values (NaN or inf)")
+
+
+# --------------------------------------------------------------------------------------------------
+# points
+
+
+def lbs_points(points: torch.Tensor, weights: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Eq. 2.1 on points: `v' = (Σ_j w_ij T_j) v`.
+
+    points `(..., N, 2)` pixels, weights `(..., N, m)`, T `(..., m, 2, 3)` -> `(..., N, 2)`."""
+    if points.shape[-1] != 2 or weights.shape[-2] != points.shape[-2]:
+        raise ValueError(f"points (..., N, 2) and weights (..., N, m) disagree: {tuple(points.shape)}, {tuple(weights.shape)}")
+    if T.shape[-3] != weights.shape[-1] or T.shape[-2:] != (2, 3):
+        raise ValueError(f"T must be (..., m={weights.shape[-1]}, 2, 3), got {tuple(T.shape)}")
+    M = torch.einsum("...nm,...mij->...nij", weights, T)  # (..., N, 2, 3) blended matrices
+    return (M[..., :2] @ points.unsqueeze(-1)).squeeze(-1) + M[..., 2]
+
+
+def _dual_complex(T: torch.Tensor):
+    """Rigid `(…, 2, 3)` -> unit dual complex numbers: real part r = e^{iθ/2} as (cos, sin) and dual
+    part d = ½ t r̄, both `(…, 2)`, so that the motion is z ↦ r² z + 2 d r (complex numbers).
+    Scale and skew in T are dropped (DQS is for rigid transforms)."""
+    theta = torch.atan2(T[..., 1, 0], T[..., 0, 0])
+    r = torch.stack([torch.cos(theta / 2), torch.sin(theta / 2)], -1)
+    tx, ty = T[..., 0, 2], T[..., 1, 2]
+    d = 0.5 * torch.stack([tx * r[..., 0] + ty * r[..., 1], ty * r[..., 0] - tx * r[..., 1]], -1)
+    return r, d
+
+
+def _dqs_apply(points: torch.Tensor, r: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Apply blended (unnormalised) dual complex numbers `r, d (..., N, 2)` to `points (..., N, 2)`."""
+    n2 = (r * r).sum(-1).clamp_min(1e-12)  # |r|²
+    cos = (r[..., 0] ** 2 - r[..., 1] ** 2) / n2  # rotation = r² / |r|²
+    sin = 2 * r[..., 0] * r[..., 1] / n2
+    tx = 2 * (d[..., 0] * r[..., 0] - d[..., 1] * r[..., 1]) / n2  # t = 2 d r / |r|²
+    ty = 2 * (d[..., 0] * r[..., 1] + d[..., 1] * r[..., 0]) / n2
+    x, y = points[..., 0], points[..., 1]
+    return torch.stack([cos * x - sin * y + tx, sin * x + cos * y + ty], -1)
+
+
+def dqs_points(points: torch.Tensor, weights: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """2D dual-quaternion skinning (dual complex numbers; thesis §5.2, Kavan et al.) on points.
+
+    Blends the joints' unit dual complex numbers with the weights (each flipped into the hemisphere
+    of the point's dominant joint), normalises, and applies the resulting rigid motion, so a bent
+    limb keeps its width where LBS collapses it (Fig. 2-1).
+    points `(..., N, 2)`, weights `(..., N, m)`, rigid T `(..., m, 2, 3)` -> `(..., N, 2)`."""
+    if T.shape[-3] != weights.shape[-1] or T.shape[-2:] != (2, 3):
+        raise ValueError(f"T must be (..., m={weights.shape[-1]}, 2, 3), got {tuple(T.shape)}")
+    r, d = _dual_complex(T)  # (..., m, 2)
+    dom = weights.argmax(-1)  # (..., N) dominant joint per point
+    rdom = torch.gather(r.unsqueeze(-3).expand(*weights.shape, 2), -2, dom[..., None, None].expand(*dom.shape, 1, 2))
+    sign = torch.where((r.unsqueeze(-3) * rdom).sum(-1) < 0, -1.0, 1.0).to(weights.dtype)  # (..., N, m)
+    ws = weights * sign
+    rb = torch.einsum("...nm,...mk->...nk", ws, r)  # (..., N, 2)
+    db = torch.einsum("...nm,...mk->...nk", ws, d)
+    return _dqs_apply(points, rb, db)
+
+
+# --------------------------------------------------------------------------------------------------
+# Eq. 3.2: the differentiable approximation used for training (Fig. 3-11)
+
+EQ32_LAYOUTS = ("loop", "stacked", "replicated")
+
+
+def render_eq32(
+    bind: torch.Tensor,
+    weights: torch.Tensor,
+    tinv: torch.Tensor,
+    layout: str = "loop",
+    weights_at: str = "source",
+    check: bool = True,
+) -> torch.Tensor:
+    """Eq. 3.2 as the pipeline of Fig. 3-11 computes it: mask the bind image by each weight channel,
+    warp each masked layer by `T_j⁻¹` with `grid_sample` (bilinear, zero outside), sum the layers.
+
+        out_n(v) = Σ_j (A · w_j)(T_nj⁻¹ v)
+
+    bind `(B, C, H, W)`, weights `(B, m, H, W)`, tinv `(B, n, m, 2, 3)` pixel-space inverse
+    transforms -> output stack `(B, n, C, H, W)`. Differentiable in all three.
+
+    layout (same result, different speed; see benchmarks/bench_skinning.py):
+      "loop"       a Python loop over the m joints, n poses stacked along the grid's height (fastest
+                   and leanest at 128² here, tied at 64²) — the default;
+      "stacked"    one grid_sample over B·m layers, poses stacked along the height;
+      "replicated" one grid_sample over B·n·m replicated layers (slowest, most memory).
+    weights_at:
+      "source"     (default, Fig. 3-11) the weights mask the bind image before warping, so each
+                   weight channel moves with its part;
+      "target"     Eq. 3.2 read literally, `Σ_j A(T_j⁻¹ v) · w_j(v)`: the weights stay at the output
+                   pixel. Kept as the thesis variant; it blends parts with weights of the wrong place.
+    """
+    if check:
+        _check_inputs(bind, weights, tinv, "tinv")
+    if layout not in EQ32_LAYOUTS:
+        raise ValueError(f"layout must be one of {EQ32_LAYOUTS}, got {layout!r}")
+    if weights_at not in ("source", "target"):
+        raise ValueError(f"weights_at must be 'source' or 'target', got {weights_at!r}")
+    B, C, H, W = bind.shape
+    n, m = tinv.shape[1], tinv.shape[2]
+    theta = transforms.to_normalized(tinv.to(bind.dtype), H, W)  # (B, n, m, 2, 3)
+
+    if weights_at == "target":
+        # warp the plain bind image per joint, weight at the output pixel
+        grid = F.affine_grid(theta.reshape(-1, 2, 3), [B * n * m, C, H, W], align_corners=False)
+        src = bind[:, None, None].expand(B, n, m, C, H, W).reshape(B * n * m, C, H, W)
+        warped = F.grid_sample(src, grid, align_corners=False).view(B, n, m, C, H, W)
+        return (warped * weights[:, None, :, None]).sum(2)  # (B, n, C, H, W)
+
+    if layout == "replicated":
+        grid = F.affine_grid(theta.reshape(-1, 2, 3), [B * n * m, C, H, W], align_corners=False)
+        layers = bind[:, None] * weights[:, :, None]  # (B, m, C, H, W)
+        src = layers[:, None].expand(B, n, m, C, H, W).reshape(B * n * m, C, H, W)
+        warped = F.grid_sample(src, grid, align_corners=False).view(B, n, m, C, H, W)
+        return warped.sum(2)
+
+    # poses stacked along the grid's height: one grid per (B, m) covering n images
+    grid = F.affine_grid(theta.reshape(-1, 2, 3), [B * n * m, C, H, W], align_corners=False)  # (B*n*m, H, W, 2)
+    grid = grid.view(B, n, m, H, W, 2).permute(0, 2, 1, 3, 4, 5)  # (B, m, n, H, W, 2)
+    if layout == "stacked":
+        layers = (bind[:, None] * weights[:, :, None]).reshape(B * m, C, H, W)  # (B*m, C, H, W)
+        warped = F.grid_sample(layers, grid.reshape(B * m, n * H, W, 2), align_corners=False)  # (B*m, C, n*H, W)
+        out = warped.view(B, m, C, n, H, W).sum(1)  # (B, C, n, H, W)
+    else:  # loop over joints
+        out = None
+        for j in range(m):
+            layer = bind * weights[:, j : j + 1]  # (B, C, H, W)
+            g = grid[:, j].reshape(B, n * H, W, 2)  # (B, n*H, W, 2)
+            warped = F.grid_sample(layer, g, align_corners=False)  # (B, C, n*H, W)
+            out = warped if out is None else out + warped
+        out = out.view(B, C, n, H, W)
+    return out.permute(0, 2, 1, 3, 4)  # (B, n, C, H, W)
+
+
+# --------------------------------------------------------------------------------------------------
+# exact skinning of images by forward splatting (Eq. 2.1 / DQS on every pixel of the bind image)
+
+
+def forward_map(
+    weights: torch.Tensor, T: torch.Tensor, method: str = "lbs", points: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Where each bind pixel goes: `(B, n, H, W, 2)` posed pixel positions.
+
+    weights `(B, m, H, W)`, T `(B, n, m, 2, 3)`; method "lbs" (Eq. 2.1) or "dqs";
+    points `(H, W, 2)` source positions (default: the pixel centres)."""
+    B, m, H, W = weights.shape
+    if points is None:
+        points = transforms.pixel_grid(H, W, dtype=weights.dtype, device=weights.device)
+    w = weights.permute(0, 2, 3, 1).reshape(B, 1, H * W, m)  # (B, 1, N, m)
+    p = points.reshape(1, 1, H * W, 2)
+    if method == "lbs":
+        M = w @ T.reshape(B, T.shape[1], m, 6)  # (B, n, N, 6) blended matrices, row-major
+        x, y = p[..., 0], p[..., 1]
+        out = torch.stack([M[..., 0] * x + M[..., 1] * y + M[..., 2], M[..., 3] * x + M[..., 4] * y + M[..., 5]], -1)
+    elif method == "dqs":
+        out = dqs_points(p.expand(B, T.shape[1], H * W, 2), w.expand(B, T.shape[1], H * W, m), T)
+    else:
+        raise ValueError(f"method must be 'lbs' or 'dqs', got {method!r}")
+    return out.view(B, T.shape[1], H, W, 2)
+
+
+def max_stretch(pos: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Largest distance, in output pixels, between the images of two neighbouring bind pixels.
+
+    pos `(B, n, H, W, 2)` from `forward_map`; mask `(B, H, W)` bool restricts it to pairs where a
+    pixel is foreground. A value above 1 means plain splatting would leave holes."""
+    dx = (pos[:, :, :, 1:] - pos[:, :, :, :-1]).norm(dim=-1)  # (B, n, H, W-1)
+    dy = (pos[:, :, 1:] - pos[:, :, :-1]).norm(dim=-1)  # (B, n, H-1, W)
+    if mask is not None:
+        mx = (mask[:, :, 1:] | mask[:, :, :-1])[:, None]
+        my = (mask[:, 1:] | mask[:, :-1])[:, None]
+        dx, dy = dx * mx, dy * my
+    return float(torch.maximum(dx.amax(), dy.amax()))
+
+
+def splat(
+    values: torch.Tensor, pos: torch.Tensor, H: int, W: int, priority: torch.Tensor | None = None, eps: float = 1e-6
+) -> tuple:
+    """Normalised bilinear forward splatting.
+
+    values `(B, C, h, w)` (the same for every pose), pos `(B, n, h, w, 2)` pixel positions in an
+    H x W output -> `(out (B, n, C, H, W), coverage (B, n, H, W))`. Each sample adds its value, and
+    its bilinear weight to the coverage, at the 4 pixels around its position; `out = Σ value / Σ weight`
+    where the coverage exceeds `eps`, else 0. Samples no more than 1 px apart leave no holes.
+    priority `(B, h, w)`: optional per-sample factor on the splat weight (e.g. alpha + ε, so that
+    the transparent canvas around one part never dilutes another part that lands on it)."""
+    B, C, h, w = values.shape
+    n = pos.shape[1]
+    x, y = pos[..., 0], pos[..., 1]  # (B, n, h, w)
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    x0, y0 = x0.long(), y0.long()
+    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)  # (B, n, h, w, 4) the 4 neighbours
+    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    wk = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)  # bilinear weights
+    wk = wk * ((xs >= 0) & (xs < W) & (ys >= 0) & (ys < H))
+    if priority is not None:
+        wk = wk * priority[:, None, :, :, None]
+    base = (torch.arange(B * n, device=pos.device) * (H * W)).view(B, n, 1, 1, 1)
+    idx = (base + ys.clamp(0, H - 1) * W + xs.clamp(0, W - 1)).reshape(-1)  # flat output index
+    size = B * n * H * W
+    # one bincount per channel was 2x faster than index_add_/scatter_add_ over all channels here
+    cov = torch.bincount(idx, weights=wk.reshape(-1), minlength=size)
+    acc = [
+        torch.bincount(idx, weights=(values[:, None, c, :, :, None] * wk).reshape(-1), minlength=size)
+        for c in range(C)
+    ]
+    acc = torch.stack(acc, 0).view(C, B, n, H, W).permute(1, 2, 0, 3, 4)  # (B, n, C, H, W)
+    cov = cov.view(B, n, H, W).to(values.dtype)
+    acc = acc.to(values.dtype)
+    out = torch.where(cov[:, :, None] > eps, acc / cov.clamp_min(eps)[:, :, None], torch.zeros_like(acc))
+    return out, cov
+
+
+def render_skinned(
+    bind: torch.Tensor,
+    weights: torch.Tensor,
+    T: torch.Tensor,
+    method: str = "lbs",
+    supersample: int | str = "auto",
+    max_supersample: int = 8,
+    return_coverage: bool = False,
+):
+    """Exact skinning of an image (Eq. 2.1 for method "lbs", dual complex numbers for "dqs").
+
+    Every bind pixel is moved by its own blended transform and splatted bilinearly into the output
+    (normalised by the splat weights). To leave no holes or cracks where the deformation stretches,
+    the bind image and weights are bilinearly supersampled k times per axis before splatting
+    (k = ceil(largest stretch between neighbouring foreground pixels) with "auto", capped at
+    `max_supersample`): the samples then behave like a pixel-grid mesh, so a gap between two parts
+    that move apart is bridged by the interpolated weights, as a skinned mesh would be.
+    With RGBA input each sample's splat weight is scaled by its alpha (+1e-3): the transparent
+    canvas of one part never dilutes another part that lands on it, and where two opaque parts
+    overlap their colours are averaged (there is no draw order in LBS). At a fractional shift the
+    silhouette can grow by up to half a pixel. Not differentiable (train with `render_eq32`).
+
+    bind `(B, C, H, W)` premultiplied, weights `(B, m, H, W)`, T `(B, n, m, 2, 3)` pixel-space
+    forward transforms (bind -> pose) -> `(B, n, C, H, W)` (and coverage `(B, n, H, W)` on request).
+    """
+    _check_inputs(bind, weights, T, "T")
+    B, C, H, W = bind.shape
+    T = T.to(bind.dtype)
+    if supersample == "auto":
+        mask = bind[:, 3] > 0 if C == 4 else None
+        stretch = max_stretch(forward_map(weights, T, method), mask)
+        k = int(min(max(math.ceil(stretch - 1e-3), 1), max_supersample))
+    else:
+        k = int(supersample)
+        if k < 1:
+            raise ValueError(f"supersample must be 'auto' or an integer >= 1, got {supersample!r}")
+    if k > 1:
+        src = F.interpolate(bind, scale_factor=k, mode="bilinear", align_corners=False)  # (B, C, kH, kW)
+        w = F.interpolate(weights, scale_factor=k, mode="bilinear", align_corners=False)
+        o = (torch.arange(k * H, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5
+        oy, ox = torch.meshgrid(o, (torch.arange(k * W, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5, indexing="ij")
+        pts = torch.stack([ox, oy], -1)  # (kH, kW, 2) bind-pixel coordinates of the samples
+    else:
+        src, w, pts = bind, weights, None
+    pos = forward_map(w, T, method, pts)  # (B, n, kH, kW, 2)
+    # the bind canvas moves as a rubber sheet, but its transparent part yields to any foreground
+    priority = src[:, 3] + 1e-3 if C == 4 else None
+    out, cov = splat(src, pos, H, W, priority)
+    return (out, cov) if return_coverage else out
+
+
+def render_lbs(bind, weights, T, **kw):
+    """Exact LBS (Eq. 2.1) of an image; see `render_skinned`."""
+    return render_skinned(bind, weights, T, method="lbs", **kw)
+
+
+def render_dqs(bind, weights, T, **kw):
+    """Dual-quaternion (dual complex number) skinning of an image (§5.2); see `render_skinned`."""
+    return render_skinned(bind, weights, T, method="dqs", **kw)

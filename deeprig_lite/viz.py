@@ -1,0 +1,120 @@
+"""Figures: premultiplied images for display, colourised attachment weights, grids, skeleton overlays.
+
+Helpers take an `ax` and draw into it so figures compose; `savefig` writes into the figure folder
+(`DEEPRIG_FIG_DIR`, default `runs/figures`) so notebooks leave their pictures on disk.
+"""
+
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+_CMAP = plt.get_cmap("tab20")
+
+
+def palette(m: int) -> np.ndarray:
+    """`(m, 3)` distinct colours for weight channels (tab20, cycled)."""
+    return np.array([_CMAP(j % 20)[:3] for j in range(m)], dtype=np.float32)
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().float().numpy()
+    return np.asarray(x)
+
+
+def to_display(img, background=None) -> np.ndarray:
+    """Premultiplied `(C, H, W)` (C = 3 or 4, tensor or array) -> `(H, W, 4)` straight RGBA for imshow,
+    or `(H, W, 3)` composited over `background` (an RGB triple) when given."""
+    a = _np(img)
+    if a.ndim != 3 or a.shape[0] not in (1, 3, 4):
+        raise ValueError(f"image must be (C, H, W) with C in 1, 3, 4, got {a.shape}")
+    a = np.clip(a, 0, 1)
+    if a.shape[0] == 1:
+        a = np.repeat(a, 3, 0)
+    if a.shape[0] == 3:
+        return np.moveaxis(a, 0, -1)
+    rgb, alpha = a[:3], a[3:4]
+    if background is not None:
+        bg = np.asarray(background, dtype=np.float32).reshape(3, 1, 1)
+        return np.moveaxis(rgb + (1 - alpha) * bg, 0, -1).clip(0, 1)
+    straight = np.where(alpha > 1e-6, rgb / np.maximum(alpha, 1e-6), 0).clip(0, 1)
+    return np.moveaxis(np.concatenate([straight, alpha]), 0, -1)
+
+
+def colorize_weights(weights, alpha=None) -> np.ndarray:
+    """Weights `(m, H, W)` -> `(H, W, 3)`: each pixel the weight-blended channel colours; outside the
+    character (`alpha (H, W)` given) white."""
+    w = _np(weights)
+    if w.ndim != 3:
+        raise ValueError(f"weights must be (m, H, W), got {w.shape}")
+    rgb = np.einsum("mhw,mc->hwc", w, palette(w.shape[0]))
+    if alpha is not None:
+        a = _np(alpha)[..., None]
+        rgb = rgb * a + (1 - a)
+    return rgb.clip(0, 1)
+
+
+def show(ax, img, title: str | None = None, **kw):
+    """Draw one premultiplied image `(C, H, W)` (or an `(H, W[, 3])` array) into `ax`."""
+    a = _np(img)
+    if a.ndim == 3 and a.shape[0] in (1, 3, 4) and a.shape[-1] not in (3, 4):
+        a = to_display(a, **kw)
+    ax.imshow(a, interpolation="nearest", cmap=None if a.ndim == 3 else "gray")
+    ax.set_axis_off()
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax
+
+
+def image_grid(images, titles=None, ncols: int | None = None, size: float = 2.0, suptitle: str | None = None):
+    """A figure with one image per cell (`show` each); returns `(fig, axs)`."""
+    images = list(images)
+    ncols = ncols or len(images)
+    nrows = (len(images) + ncols - 1) // ncols
+    fig, axs = plt.subplots(nrows, ncols, figsize=(size * ncols, size * nrows + (0.3 if suptitle else 0)), squeeze=False)
+    for k, ax in enumerate(axs.flat):
+        if k < len(images):
+            show(ax, images[k], titles[k] if titles else None)
+        else:
+            ax.set_axis_off()
+    if suptitle:
+        fig.suptitle(suptitle)
+    fig.tight_layout()
+    return fig, axs
+
+
+def weight_legend(ax, names, ncol: int = 1):
+    """A colour legend for weight channels."""
+    from matplotlib.patches import Patch
+
+    cols = palette(len(names))
+    ax.legend(handles=[Patch(color=c, label=n) for c, n in zip(cols, names)], loc="center left",
+              bbox_to_anchor=(1.0, 0.5), fontsize=7, ncol=ncol, frameon=False)
+
+
+def draw_skeleton(ax, joints, parents, color="k", labels=None):
+    """Bones from each joint to its parent and a marker per joint; joints `(P, 2)` pixel (x, y)."""
+    j = _np(joints)
+    for c, p in enumerate(np.asarray(parents)):
+        if p >= 0:
+            ax.plot([j[p, 0], j[c, 0]], [j[p, 1], j[c, 1]], "-", color=color, lw=1.2)
+    ax.plot(j[:, 0], j[:, 1], "o", ms=3, color=color, mec="w", mew=0.5)
+    if labels:
+        for (x, y), t in zip(j, labels):
+            ax.annotate(t, (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
+
+
+def fig_dir() -> Path:
+    d = Path(os.environ.get("DEEPRIG_FIG_DIR", "runs/figures"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def savefig(fig, name: str) -> Path:
+    """Save `fig` as `<fig_dir>/<name>.png` and return the path."""
+    path = fig_dir() / f"{name}.png"
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    return path
