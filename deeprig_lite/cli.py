@@ -1,6 +1,7 @@
 """The `deeprig-lite` command line (also `python -m deeprig_lite`).
 
 Subcommands so far:
+  make-dataset a  write a Dataset A file (procedural characters with ground truth)
   notebook NAME   execute one of the teaching notebooks at full size and keep its figures
 """
 
@@ -63,9 +64,47 @@ def _cmd_notebook(args) -> int:
     return 0
 
 
+def _cmd_make_dataset(args) -> int:
+    from . import characters
+
+    if args.kind == "a":
+        cfg = characters.CharacterConfig(size=args.size, n=args.n, alpha=args.alpha, coupling=args.coupling,
+                                         shift=args.shift, background=args.background)
+        bg_image = None
+        if args.background == "image":
+            if not args.background_image:
+                raise UserError("--background image needs --background-image FILE")
+            import imageio.v3 as iio
+
+            bg_image = iio.imread(args.background_image)
+        try:
+            characters.make_dataset_a(args.out, args.samples, cfg, seed=args.seed, force=args.force, quiet=args.quiet,
+                                      background_image=bg_image)
+        except (ValueError, FileNotFoundError) as e:
+            raise UserError(str(e)) from e
+        return 0
+    raise UserError(f"unknown dataset kind {args.kind!r}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="deeprig-lite", description="Unsupervised 2D attachment weights (Deep Rigging).")
     sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("make-dataset", help="write a dataset file (.npz)")
+    kinds = p.add_subparsers(dest="kind", required=True)
+    a = kinds.add_parser("a", help="Dataset A: procedural 15-bone characters with ground truth (Algorithm 1)")
+    a.add_argument("--out", required=True, help="output .npz file")
+    a.add_argument("--samples", type=int, default=500, help="number of samples (default 500, as the thesis)")
+    a.add_argument("--size", type=int, default=64, help="image side S in pixels (default 64)")
+    a.add_argument("--n", type=int, default=4, help="target poses per sample (default 4)")
+    a.add_argument("--alpha", type=float, default=35.0, help="pose range in degrees (default 35)")
+    a.add_argument("--coupling", type=float, default=0.0, help="0 = independent joints, 1 = distal joints rigid with parents")
+    a.add_argument("--shift", type=float, default=0.05, help="root translation range as a fraction of S (default 0.05)")
+    a.add_argument("--background", default="none", choices=["none", "solid", "noise", "image"])
+    a.add_argument("--background-image", help="image file for --background image")
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
+    a.add_argument("--quiet", action="store_true", help="no progress bar")
+    a.set_defaults(func=_cmd_make_dataset)
     p = sub.add_parser("notebook", help="execute a teaching notebook and keep its figures")
     p.add_argument("name", help="notebook number or name, e.g. 01")
     p.add_argument("--out", help="folder for the executed notebook and figures (default runs/notebooks/NAME)")

@@ -300,7 +300,13 @@ def render_skinned(
         k = int(supersample)
         if k < 1:
             raise ValueError(f"supersample must be 'auto' or an integer >= 1, got {supersample!r}")
+    # weights that do not sum to one (e.g. zero on the background) would pull pixels towards the
+    # origin: normalise them, and drop the pixels that no joint owns
+    wsum = weights.sum(1, keepdim=True)
+    owned = (wsum > 1e-3).to(bind.dtype)
+    weights = weights / wsum.clamp_min(1e-6)
     if k > 1:
+        owned = F.interpolate(owned, scale_factor=k, mode="bilinear", align_corners=False)
         src = F.interpolate(bind, scale_factor=k, mode="bilinear", align_corners=False)  # (B, C, kH, kW)
         w = F.interpolate(weights, scale_factor=k, mode="bilinear", align_corners=False)
         o = (torch.arange(k * H, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5
@@ -310,7 +316,7 @@ def render_skinned(
         src, w, pts = bind, weights, None
     pos = forward_map(w, T, method, pts)  # (B, n, kH, kW, 2)
     # the bind canvas moves as a rubber sheet, but its transparent part yields to any foreground
-    priority = src[:, 3] + 1e-3 if C == 4 else None
+    priority = (src[:, 3] + 1e-3 if C == 4 else torch.ones_like(src[:, 0])) * (owned[:, 0] > 0.999)
     out, cov = splat(src, pos, H, W, priority)
     return (out, cov) if return_coverage else out
 

@@ -1,0 +1,371 @@
+"""Dataset A (thesis §3.2, Algorithm 1, Fig. 3-3/3-4): procedural 15-bone cartoon characters with ground truth.
+
+Every sample is a new character — random part sizes, a random colour and one of five textures per
+part — drawn in its neutral bind pose (identity local rotations, a T-pose whose parts overlap
+little) and in n target poses made by forward kinematics from random local rotations. It carries
+its ground truth: part-label maps, the per-part rigid transforms bind -> target, the joint pivots.
+
+Rendering is batched in torch: every part is an implicit shape (capsule or rounded box, a signed
+distance in its own bind-pose frame) evaluated at inverse-transformed pixel coordinates, so the
+texture moves rigidly with the part and edges are anti-aliased over one pixel. Each part is only
+evaluated inside a square window around it (all windows together ~10x fewer pixels than
+15 full images), and
+the parts are composited back to front ("over") in a fixed drawing order.
+
+Pose distributions (per target, per joint local rotation, α = `alpha`):
+- pelvis (root) U[-α/3, α/3], chest U[-α/2, α/2], head, forearms, hands, shins, feet U[-α, α];
+- **upper arms (shoulders): triangular on [-2α, 2α]** — a wider range, most mass near the bind pose;
+- **thighs: uniform on [-α/2, α] with the positive side outward** — legs spread more than they cross;
+- the distal joints (forearms, hands, shins, feet) are multiplied by (1 - `coupling`): coupling 1
+  makes them rigid with their parents (thigh and shin move as one piece), 0 leaves them independent;
+- the root also translates by U[-shift, shift]·S in x and y.
+"""
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from . import skeleton, transforms
+
+PART_NAMES = [
+    "pelvis", "chest", "head",
+    "l_upper_arm", "l_forearm", "l_hand",
+    "r_upper_arm", "r_forearm", "r_hand",
+    "l_thigh", "l_shin", "l_foot",
+    "r_thigh", "r_shin", "r_foot",
+]  # "l" is the image's left
+PARENTS = np.array([-1, 0, 1, 1, 3, 4, 1, 6, 7, 0, 9, 10, 0, 12, 13])
+P = len(PART_NAMES)
+DISTAL = [4, 5, 7, 8, 10, 11, 13, 14]  # forearms, hands, shins, feet: scaled by (1 - coupling)
+DRAW_ORDER = [9, 10, 11, 12, 13, 14, 0, 1, 3, 4, 5, 6, 7, 8, 2]  # back to front: legs, pelvis, chest, arms, head
+BOX_PARTS = (0, 1)  # pelvis and chest are rounded boxes, the rest capsules
+TEXTURES = ("solid", "stripes", "checker", "dots", "noise")
+BACKGROUNDS = ("none", "solid", "noise", "image")
+
+
+@dataclass
+class CharacterConfig:
+    """Dataset A generator parameters (defaults: the thesis's setting with n = 4)."""
+
+    size: int = 64  # image side S in pixels (32-256 supported, >= 16)
+    n: int = 4  # target poses per sample
+    alpha: float = 35.0  # pose range α in degrees
+    coupling: float = 0.0  # 0 = distal joints independent, 1 = rigid with their parents
+    shift: float = 0.05  # root translation range, fraction of S
+    background: str = "none"  # none / solid / noise / image
+
+    def validate(self):
+        if self.size < 16:
+            raise ValueError(f"size S must be >= 16 pixels, got {self.size}")
+        if self.n < 1:
+            raise ValueError(f"n (target poses per sample) must be >= 1, got {self.n}")
+        if not 0.0 <= self.coupling <= 1.0:
+            raise ValueError(f"coupling must be in [0, 1], got {self.coupling}")
+        if not 0.0 <= self.alpha <= 180.0:
+            raise ValueError(f"alpha must be in [0, 180] degrees, got {self.alpha}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
+        return self
+
+    def to_dict(self):
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------------------------------
+# geometry of the bind pose
+
+
+def _u(g, N, lo, hi):
+    return lo + (hi - lo) * torch.rand(N, generator=g)
+
+
+def bind_geometry(N: int, S: int, g: torch.Generator) -> dict:
+    """Random part sizes for N characters, laid out in the bind T-pose.
+
+    Returns pixel-space tensors: `joints (N, P, 2)` pivots, `a, b (N, P, 2)` each part's axis
+    segment, `radius (N, P)` its half width; all parts symmetric left/right."""
+    s = _u(g, N, 0.85, 1.08) * S  # overall scale in pixels
+    L = lambda base: base * _u(g, N, 0.8, 1.2) * s  # random length
+    R = lambda base: base * _u(g, N, 0.75, 1.3) * s  # random half width
+    cx = torch.full((N,), (S - 1) / 2)
+    hip_y = (S - 1) * 0.57 + 0 * s
+    pelvis_w, pelvis_h = R(0.095), R(0.05)
+    chest_len, chest_w = L(0.20), R(0.085)
+    head_r = R(0.075)
+    ua_len, ua_r, fa_len, fa_r, hand_r = L(0.11), R(0.035), L(0.10), R(0.03), R(0.04)
+    th_len, th_r, sh_len, sh_r, ft_len, ft_r = L(0.14), R(0.045), L(0.13), R(0.038), L(0.05), R(0.027)
+    waist = torch.stack([cx, hip_y - pelvis_h], -1)
+    neck = waist - torch.stack([0 * cx, chest_len], -1)
+    zeros = torch.zeros(N, 2)
+    joints, a, b, radius = [zeros] * P, [zeros] * P, [zeros] * P, [torch.zeros(N)] * P
+    pc = torch.stack([cx, hip_y], -1)
+    half_pelvis = torch.stack([pelvis_w, 0 * cx], -1)
+    joints[0], a[0], b[0], radius[0] = pc, pc - half_pelvis, pc + half_pelvis, pelvis_h
+    joints[1], a[1], b[1], radius[1] = waist, waist, neck, chest_w
+    head_c = neck - torch.stack([0 * cx, head_r * 0.9], -1)
+    joints[2], a[2], b[2], radius[2] = neck, head_c, head_c, head_r
+    for side, (ua, fa, hd, th, sh, ft) in ((-1, (3, 4, 5, 9, 10, 11)), (1, (6, 7, 8, 12, 13, 14))):
+        ex = torch.stack([side * torch.ones(N), torch.zeros(N)], -1)  # outward
+        ey = torch.tensor([0.0, 1.0]).expand(N, 2)  # down
+        shoulder = neck + ex * (chest_w + ua_r * 0.6)[:, None] + ey * (ua_r * 1.2)[:, None]
+        elbow = shoulder + ex * ua_len[:, None]
+        wrist = elbow + ex * fa_len[:, None]
+        joints[ua], a[ua], b[ua], radius[ua] = shoulder, shoulder, elbow, ua_r
+        joints[fa], a[fa], b[fa], radius[fa] = elbow, elbow, wrist, fa_r
+        hand_c = wrist + ex * hand_r[:, None] * 0.8
+        joints[hd], a[hd], b[hd], radius[hd] = wrist, hand_c, hand_c, hand_r
+        hip = pc + ex * (0.9 * pelvis_w - 0.3 * th_r)[:, None]
+        knee = hip + ey * th_len[:, None]
+        ankle = knee + ey * sh_len[:, None]
+        joints[th], a[th], b[th], radius[th] = hip, hip, knee, th_r
+        joints[sh], a[sh], b[sh], radius[sh] = knee, knee, ankle, sh_r
+        foot_a = ankle + ey * (ft_r * 0.5)[:, None]
+        joints[ft], a[ft], b[ft], radius[ft] = ankle, foot_a, foot_a + ex * ft_len[:, None], ft_r
+    return {"joints": torch.stack(joints, 1), "a": torch.stack(a, 1), "b": torch.stack(b, 1), "radius": torch.stack(radius, 1)}
+
+
+def sample_angles(N: int, n: int, alpha_deg: float, coupling: float, g: torch.Generator) -> torch.Tensor:
+    """Local joint rotations `(N, n, P)` in radians (distributions in the module docstring)."""
+    a = math.radians(alpha_deg)
+    u = lambda lo, hi: lo + (hi - lo) * torch.rand(N, n, generator=g)
+    ang = [u(-a, a) for _ in range(P)]
+    ang[0], ang[1] = u(-a / 3, a / 3), u(-a / 2, a / 2)
+    for j in (3, 6):  # upper arms: triangular on [-2a, 2a]
+        ang[j] = (u(-a, a) + u(-a, a))
+    for j, out_sign in ((9, 1.0), (12, -1.0)):  # thighs: outward-biased; + turns clockwise on screen
+        ang[j] = out_sign * u(-a / 2, a)
+    ang = torch.stack(ang, -1)
+    scale = torch.ones(P)
+    scale[DISTAL] = 1.0 - coupling
+    return ang * scale
+
+
+# --------------------------------------------------------------------------------------------------
+# textures and shapes
+
+
+def _sample_appearance(N: int, g: torch.Generator) -> dict:
+    colour = 0.1 + 0.85 * torch.rand(N, P, 3, generator=g)
+    kind = torch.randint(0, len(TEXTURES), (N, P), generator=g)
+    freq = (0.12 + 0.2 * torch.rand(N, P, 2, generator=g))  # cycles per pixel at S = 64 (scaled by S)
+    ang = math.pi * torch.rand(N, P, 2, generator=g)
+    phase = 2 * math.pi * torch.rand(N, P, 2, generator=g)
+    return {"colour": colour, "kind": kind, "freq": freq, "dir": torch.stack([ang.cos(), ang.sin()], -1), "phase": phase}
+
+
+def _texture(q: torch.Tensor, app: dict, j: int, S: int) -> torch.Tensor:
+    """Texture factor in [0, 1] at part-local bind coordinates `q (N, V, K², 2)` -> `(N, V, K²)`.
+
+    Two sinusoids s1, s2 along random directions make every kind: solid (0), stripes (s1),
+    checker (s1·s2), dots (where both peak), noise (their incommensurate sum); a per-part coefficient
+    vector picks the kind, which keeps this a handful of batched operations."""
+    f = app["freq"][:, j] * (64.0 / S)  # (N, 2) cycles per pixel
+    proj = torch.einsum("nvkc,nmc->nvkm", q, app["dir"][:, j])  # (N, V, K², 2) along the two directions
+    s = torch.sin(2 * math.pi * f[:, None, None] * proj + app["phase"][:, j][:, None, None])
+    s1, s2 = s[..., 0], s[..., 1]
+    c = _TEXTURE_COEF[app["kind"][:, j]][:, None, None]  # (N, 1, 1, 5)
+    dots = (s1 + s2 - 1.0).clamp_min(0)
+    return c[..., 0] + c[..., 1] * s1 + c[..., 2] * (s1 * s2) + c[..., 3] * dots + c[..., 4] * s2
+
+
+# rows: solid, stripes, checker, dots, noise; columns: constant, s1, s1*s2, dots, s2 (t stays in [0, 1])
+_TEXTURE_COEF = torch.tensor([
+    [0.0, 0.0, 0.0, 0.0, 0.0],
+    [0.5, 0.5, 0.0, 0.0, 0.0],
+    [0.5, 0.0, 0.5, 0.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0, 0.0],
+    [0.5, 0.25, 0.0, 0.0, 0.25],
+])
+
+
+def _sdf(q: torch.Tensor, a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, box: bool) -> torch.Tensor:
+    """Signed distance (pixels) of part-local points `q (N, V, K², 2)` to the capsule, or rounded box,
+    around segment a-b `(N, 2)` with half width `r (N,)`."""
+    a, b, r = a[:, None, None], b[:, None, None], r[:, None, None]
+    ab = b - a
+    L2 = (ab * ab).sum(-1).clamp_min(1e-9)
+    if not box:
+        h = (((q - a) * ab).sum(-1) / L2).clamp(0, 1)
+        return (q - a - h[..., None] * ab).norm(dim=-1) - r
+    L = L2.sqrt()
+    e = ab / L[..., None]
+    rel = q - (a + b) / 2
+    u = (rel * e).sum(-1).abs() - (L / 2 + 0.15 * r)
+    v = (rel[..., 0] * -e[..., 1] + rel[..., 1] * e[..., 0]).abs() - r
+    rc = 0.45 * r  # corner radius
+    du, dv = u + rc, v + rc
+    outside = torch.sqrt(du.clamp_min(0) ** 2 + dv.clamp_min(0) ** 2)
+    return outside + torch.minimum(torch.maximum(du, dv), torch.zeros_like(du)) - rc
+
+
+def _background(kind: str, N: int, S: int, g: torch.Generator, image=None) -> torch.Tensor:
+    """`(N, 3, S, S)` background colours."""
+    if kind == "solid":
+        return (0.1 + 0.8 * torch.rand(N, 3, 1, 1, generator=g)).expand(N, 3, S, S)
+    if kind == "noise":
+        low = torch.rand(N, 3, 6, 6, generator=g)
+        return torch.nn.functional.interpolate(low, size=(S, S), mode="bicubic", align_corners=False).clamp(0, 1)
+    if kind == "image":
+        if image is None:
+            raise ValueError("background='image' needs background_image (an (H, W, 3) array)")
+        img = torch.as_tensor(np.asarray(image), dtype=torch.float32)
+        if img.ndim != 3 or img.shape[-1] < 3:
+            raise ValueError(f"background_image must be (H, W, 3), got {tuple(img.shape)}")
+        img = img[..., :3].permute(2, 0, 1)[None] / (255.0 if img.max() > 1.5 else 1.0)
+        img = torch.nn.functional.interpolate(img, size=(S, S), mode="bilinear", antialias=True, align_corners=False)
+        return img.expand(N, 3, S, S)
+    raise ValueError(f"background must be one of {BACKGROUNDS}, got {kind!r}")
+
+
+# --------------------------------------------------------------------------------------------------
+# rendering
+
+
+def render_views(geom: dict, app: dict, world: torch.Tensor, S: int) -> tuple:
+    """Render N characters in V views. `world (N, V, P, 2, 3)` bind -> view transforms (pixels).
+
+    Returns `(images (N, V, 4, S, S) premultiplied, labels (N, V, S, S) int64, -1 background)`."""
+    N, V = world.shape[:2]
+    inv = transforms.invert(world)  # (N, V, P, 2, 3) view pixels -> bind pixels
+    canvas = torch.zeros(N * V * S * S + 1, 4)  # last row: a sink for window pixels off the image
+    labels = torch.full((N * V * S * S + 1,), -1, dtype=torch.int8)
+    img_base = (torch.arange(N * V) * (S * S)).view(N, V, 1)
+    for j in DRAW_ORDER:
+        a, b, r = geom["a"][:, j], geom["b"][:, j], geom["radius"][:, j]  # (N, 2), (N, 2), (N,)
+        L = (b - a).norm(dim=-1)
+        reach = torch.hypot(L / 2 + 0.15 * r, r) if j in BOX_PARTS else L / 2 + r  # (N,) from the centre
+        K = int(math.ceil(2 * float(reach.max()) + 2))  # + the anti-aliasing pixel on both sides
+        centre = transforms.apply(world[:, :, j], ((a + b) / 2)[:, None, None, :]).squeeze(-2)  # (N, V, 2)
+        origin = torch.round(centre - (K - 1) / 2)
+        k = torch.arange(K, dtype=torch.float32)
+        wy, wx = torch.meshgrid(k, k, indexing="ij")
+        pix = origin[:, :, None, :] + torch.stack([wx, wy], -1).reshape(1, 1, K * K, 2)  # (N, V, K², 2)
+        q = transforms.apply(inv[:, :, j], pix)  # (N, V, K², 2) bind-pose coordinates of the window
+        cov = (0.5 - _sdf(q, a, b, r, j in BOX_PARTS)).clamp(0, 1)  # (N, V, K²) anti-aliased coverage
+        t = _texture(q - a[:, None, None], app, j, S)
+        col = app["colour"][:, j][:, None, None, :] * (1 - 0.5 * t[..., None])  # (N, V, K², 3)
+        xi, yi = pix[..., 0].long(), pix[..., 1].long()
+        inside = (xi >= 0) & (xi < S) & (yi >= 0) & (yi < S) & (cov > 0)
+        idx = torch.where(inside, img_base + yi.clamp(0, S - 1) * S + xi.clamp(0, S - 1), N * V * S * S).reshape(-1)
+        c = cov.reshape(-1, 1)
+        old = canvas[idx]  # (N*V*K², 4)
+        old.mul_(1 - c)  # premultiplied "over"
+        old[:, :3] += col.reshape(-1, 3) * c
+        old[:, 3:] += c
+        canvas[idx] = old
+        labels[idx] = torch.where(c[:, 0] > 0.5, torch.tensor(j, dtype=torch.int8), labels[idx])
+    images = canvas[:-1].view(N, V, S, S, 4).permute(0, 1, 4, 2, 3).contiguous()
+    return images, labels[:-1].view(N, V, S, S).long()
+
+
+def generate(
+    N: int, config: CharacterConfig | None = None, seed: int = 0, background_image=None, chunk: int = 256, progress: bool = False
+) -> dict:
+    """N Dataset A samples (Algorithm 1), deterministic from `(seed, chunk)`.
+
+    Returns a dict of tensors (premultiplied float images):
+      bind (N, 4, S, S), targets (N, n, 4, S, S), parts (N, S, S) int64 (-1 background),
+      target_parts (N, n, S, S), target_transforms (N, n, P, 2, 3) bind -> target pixel maps,
+      joints (N, P, 2) bind pivots, parents (P,), part_names (list of P)."""
+    cfg = (config or CharacterConfig()).validate()
+    if N < 1:
+        raise ValueError(f"N (samples) must be >= 1, got {N}")
+    S, n = cfg.size, cfg.n
+    g = torch.Generator().manual_seed(int(seed))
+    out = {k: [] for k in ("bind", "targets", "parts", "target_parts", "target_transforms", "joints")}
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=N, desc="Dataset A", unit="sample", disable=not progress)
+    for start in range(0, N, chunk):
+        Nc = min(chunk, N - start)
+        geom = bind_geometry(Nc, S, g)
+        app = _sample_appearance(Nc, g)
+        angles = sample_angles(Nc, n, cfg.alpha, cfg.coupling, g)  # (Nc, n, P)
+        shift = (2 * torch.rand(Nc, n, 2, generator=g) - 1) * cfg.shift * S
+        T = skeleton.forward_kinematics(angles, geom["joints"][:, None], PARENTS, root_translation=shift)
+        world = torch.cat([transforms.identity(Nc, 1, P), T], 1)  # (Nc, V, P, 2, 3), view 0 = bind
+        images, labels = render_views(geom, app, world, S)
+        if cfg.background != "none":
+            bg = _background(cfg.background, Nc, S, g, background_image)  # (Nc, 3, S, S)
+            a = images[:, :, 3:4]
+            images = torch.cat([images[:, :, :3] + (1 - a) * bg[:, None], torch.ones_like(a)], 2)
+        out["bind"].append(images[:, 0])
+        out["targets"].append(images[:, 1:])
+        out["parts"].append(labels[:, 0])
+        out["target_parts"].append(labels[:, 1:])
+        out["target_transforms"].append(T)
+        out["joints"].append(geom["joints"])
+        bar.update(Nc)
+    bar.close()
+    res = {k: torch.cat(v) for k, v in out.items()}
+    res["parents"] = torch.as_tensor(PARENTS)
+    res["part_names"] = list(PART_NAMES)
+    return res
+
+
+def idealised_weights(parts: torch.Tensor, num_parts: int = P, background: str = "nearest") -> torch.Tensor:
+    """The idealised weights of thesis Fig. 4-9: one-hot of a part-label map.
+
+    parts `(B, H, W)` int (-1 background) -> `(B, P, H, W)` float. Background pixels get the weight of
+    the nearest part ("nearest", a partition of unity everywhere, so the whole canvas moves as in
+    exact LBS) or all zeros ("zero")."""
+    if parts.ndim != 3:
+        raise ValueError(f"parts must be (B, H, W), got {tuple(parts.shape)}")
+    lab = parts.clone()
+    if background == "nearest":
+        from scipy import ndimage
+
+        arr = lab.cpu().numpy()
+        for i in range(arr.shape[0]):  # one distance transform per image (scipy works per array)
+            bg = arr[i] < 0
+            if bg.all():
+                continue
+            _, (iy, ix) = ndimage.distance_transform_edt(bg, return_indices=True)
+            arr[i] = arr[i][iy, ix]
+        lab = torch.as_tensor(arr, device=parts.device)
+    elif background != "zero":
+        raise ValueError(f"background must be 'nearest' or 'zero', got {background!r}")
+    onehot = torch.nn.functional.one_hot(lab.clamp_min(0).long(), num_parts).permute(0, 3, 1, 2).float()
+    return onehot * (lab >= 0)[:, None].float()
+
+
+def skeleton_of(sample: dict, i: int = 0) -> skeleton.Skeleton:
+    """The ground-truth `Skeleton` of sample i of a `generate` result (or a loaded dataset)."""
+    return skeleton.Skeleton(parents=np.asarray(sample["parents"]), joints=np.asarray(sample["joints"][i]),
+                             names=list(sample["part_names"]))
+
+
+def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, seed: int = 0, force: bool = False,
+                   quiet: bool = False, background_image=None):
+    """Write a Dataset A file (schema of `dataset`) atomically; returns its path.
+
+    Idempotent: an existing file made with the same parameters is kept (and said so); one made with
+    other parameters is an error unless `force`."""
+    from pathlib import Path
+
+    from . import __version__, dataset
+
+    cfg = (config or CharacterConfig()).validate()
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    out = Path(out)
+    meta = {"generator": "dataset_a", "params": cfg.to_dict(), "seed": int(seed), "samples": int(samples),
+            "deeprig_lite": __version__}
+    if out.exists() and not force:
+        try:
+            old = dataset.load(out)["meta"]
+        except ValueError:
+            old = None
+        same = old is not None and all(old.get(k) == meta[k] for k in ("generator", "params", "seed", "samples"))
+        if same:
+            if not quiet:
+                print(f"{out} exists with the same parameters: kept (force to rebuild)")
+            return out
+        raise ValueError(f"{out} exists with different parameters or is not a dataset file; use --force to overwrite it")
+    res = generate(samples, cfg, seed=seed, background_image=background_image, progress=not quiet)
+    dataset.save(out, dataset.arrays_from_samples(res), meta)
+    if not quiet:
+        print(f"wrote {out}: {samples} samples, S={cfg.size}, n={cfg.n} ({out.stat().st_size / 2**20:.1f} MiB)")
+    return out
