@@ -19,6 +19,9 @@ Pose distributions (per target, per joint local rotation, α = `alpha`):
 - the distal joints (forearms, hands, shins, feet) are multiplied by (1 - `coupling`): coupling 1
   makes them rigid with their parents (thigh and shin move as one piece), 0 leaves them independent;
 - the root also translates by U[-shift, shift]·S in x and y.
+
+Every joint pivot lies on the visible boundary between its part and its parent's, so a rig can
+read it off a weights map (see `rigging.joints_from_weights`).
 """
 
 import math
@@ -39,7 +42,7 @@ PART_NAMES = [
 PARENTS = np.array([-1, 0, 1, 1, 3, 4, 1, 6, 7, 0, 9, 10, 0, 12, 13])
 P = len(PART_NAMES)
 DISTAL = [4, 5, 7, 8, 10, 11, 13, 14]  # forearms, hands, shins, feet: scaled by (1 - coupling)
-DRAW_ORDER = [9, 10, 11, 12, 13, 14, 0, 1, 3, 4, 5, 6, 7, 8, 2]  # back to front: legs, pelvis, chest, arms, head
+DRAW_ORDER = [9, 10, 11, 12, 13, 14, 0, 3, 4, 5, 6, 7, 8, 1, 2]  # back to front: legs, pelvis, arms, chest, head
 BOX_PARTS = (0, 1)  # pelvis and chest are rounded boxes, the rest capsules
 TEXTURES = ("solid", "stripes", "checker", "dots", "noise")
 BACKGROUNDS = ("none", "solid", "noise", "image")
@@ -96,6 +99,7 @@ def bind_geometry(N: int, S: int, g: torch.Generator) -> dict:
     head_r = R(0.075)
     ua_len, ua_r, fa_len, fa_r, hand_r = L(0.11), R(0.035), L(0.10), R(0.03), R(0.04)
     th_len, th_r, sh_len, sh_r, ft_len, ft_r = L(0.14), R(0.045), L(0.13), R(0.038), L(0.05), R(0.027)
+    pelvis_w = torch.maximum(pelvis_w, 1.45 * th_r)  # room for two thighs that do not touch
     waist = torch.stack([cx, hip_y - pelvis_h], -1)
     neck = waist - torch.stack([0 * cx, chest_len], -1)
     zeros = torch.zeros(N, 2)
@@ -109,14 +113,16 @@ def bind_geometry(N: int, S: int, g: torch.Generator) -> dict:
     for side, (ua, fa, hd, th, sh, ft) in ((-1, (3, 4, 5, 9, 10, 11)), (1, (6, 7, 8, 12, 13, 14))):
         ex = torch.stack([side * torch.ones(N), torch.zeros(N)], -1)  # outward
         ey = torch.tensor([0.0, 1.0]).expand(N, 2)  # down
-        shoulder = neck + ex * (chest_w + ua_r * 0.6)[:, None] + ey * (ua_r * 1.2)[:, None]
+        # joints sit on the visible boundary between a part and its parent (the shoulder on the
+        # chest's side, the hip on the pelvis's lower edge), so they can be read off the label map
+        shoulder = neck + ex * chest_w[:, None] + ey * (ua_r * 1.6)[:, None]
         elbow = shoulder + ex * ua_len[:, None]
         wrist = elbow + ex * fa_len[:, None]
         joints[ua], a[ua], b[ua], radius[ua] = shoulder, shoulder, elbow, ua_r
         joints[fa], a[fa], b[fa], radius[fa] = elbow, elbow, wrist, fa_r
         hand_c = wrist + ex * hand_r[:, None] * 0.8
         joints[hd], a[hd], b[hd], radius[hd] = wrist, hand_c, hand_c, hand_r
-        hip = pc + ex * (0.9 * pelvis_w - 0.3 * th_r)[:, None]
+        hip = pc + ex * torch.maximum(0.9 * pelvis_w - 0.3 * th_r, 1.25 * th_r)[:, None] + ey * pelvis_h[:, None]
         knee = hip + ey * th_len[:, None]
         ankle = knee + ey * sh_len[:, None]
         joints[th], a[th], b[th], radius[th] = hip, hip, knee, th_r
@@ -192,7 +198,7 @@ def _sdf(q: torch.Tensor, a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, box
     L = L2.sqrt()
     e = ab / L[..., None]
     rel = q - (a + b) / 2
-    u = (rel * e).sum(-1).abs() - (L / 2 + 0.15 * r)
+    u = (rel * e).sum(-1).abs() - L / 2
     v = (rel[..., 0] * -e[..., 1] + rel[..., 1] * e[..., 0]).abs() - r
     rc = 0.45 * r  # corner radius
     du, dv = u + rc, v + rc
@@ -235,7 +241,7 @@ def render_views(geom: dict, app: dict, world: torch.Tensor, S: int) -> tuple:
     for j in DRAW_ORDER:
         a, b, r = geom["a"][:, j], geom["b"][:, j], geom["radius"][:, j]  # (N, 2), (N, 2), (N,)
         L = (b - a).norm(dim=-1)
-        reach = torch.hypot(L / 2 + 0.15 * r, r) if j in BOX_PARTS else L / 2 + r  # (N,) from the centre
+        reach = torch.hypot(L / 2, r) if j in BOX_PARTS else L / 2 + r  # (N,) from the centre
         K = int(math.ceil(2 * float(reach.max()) + 2))  # + the anti-aliasing pixel on both sides
         centre = transforms.apply(world[:, :, j], ((a + b) / 2)[:, None, None, :]).squeeze(-2)  # (N, V, 2)
         origin = torch.round(centre - (K - 1) / 2)
@@ -261,20 +267,24 @@ def render_views(geom: dict, app: dict, world: torch.Tensor, S: int) -> tuple:
 
 
 def generate(
-    N: int, config: CharacterConfig | None = None, seed: int = 0, background_image=None, chunk: int = 256, progress: bool = False
+    N: int, config: CharacterConfig | None = None, seed: int = 0, background_image=None, chunk: int = 256, progress: bool = False,
+    return_state: bool = False,
 ) -> dict:
     """N Dataset A samples (Algorithm 1), deterministic from `(seed, chunk)`.
 
     Returns a dict of tensors (premultiplied float images):
       bind (N, 4, S, S), targets (N, n, 4, S, S), parts (N, S, S) int64 (-1 background),
       target_parts (N, n, S, S), target_transforms (N, n, P, 2, 3) bind -> target pixel maps,
-      joints (N, P, 2) bind pivots, parents (P,), part_names (list of P)."""
+      joints (N, P, 2) bind pivots, parents (P,), part_names (list of P);
+    with `return_state`, also `state`: the geometry and appearance, to render new poses of the same
+    characters with `render_views(state["geom"], state["app"], world, S)`."""
     cfg = (config or CharacterConfig()).validate()
     if N < 1:
         raise ValueError(f"N (samples) must be >= 1, got {N}")
     S, n = cfg.size, cfg.n
     g = torch.Generator().manual_seed(int(seed))
     out = {k: [] for k in ("bind", "targets", "parts", "target_parts", "target_transforms", "joints")}
+    geoms, apps = [], []
     from tqdm.auto import tqdm
 
     bar = tqdm(total=N, desc="Dataset A", unit="sample", disable=not progress)
@@ -297,11 +307,16 @@ def generate(
         out["target_parts"].append(labels[:, 1:])
         out["target_transforms"].append(T)
         out["joints"].append(geom["joints"])
+        geoms.append(geom)
+        apps.append(app)
         bar.update(Nc)
     bar.close()
     res = {k: torch.cat(v) for k, v in out.items()}
     res["parents"] = torch.as_tensor(PARENTS)
     res["part_names"] = list(PART_NAMES)
+    if return_state:
+        res["state"] = {"geom": {k: torch.cat([g[k] for g in geoms]) for k in geoms[0]},
+                        "app": {k: torch.cat([a[k] for a in apps]) for k in apps[0]}}
     return res
 
 

@@ -167,18 +167,18 @@ def render_eq32(
         return warped.sum(2)
 
     # poses stacked along the grid's height: one grid per (B, m) covering n images
-    grid = F.affine_grid(theta.reshape(-1, 2, 3), [B * n * m, C, H, W], align_corners=False)  # (B*n*m, H, W, 2)
-    grid = grid.view(B, n, m, H, W, 2).permute(0, 2, 1, 3, 4, 5)  # (B, m, n, H, W, 2)
     if layout == "stacked":
+        th = theta.transpose(1, 2).reshape(B * m * n, 2, 3)  # (B*m*n, 2, 3), joints outer
+        grid = F.affine_grid(th, [B * m * n, C, H, W], align_corners=False).view(B * m, n * H, W, 2)
         layers = (bind[:, None] * weights[:, :, None]).reshape(B * m, C, H, W)  # (B*m, C, H, W)
-        warped = F.grid_sample(layers, grid.reshape(B * m, n * H, W, 2), align_corners=False)  # (B*m, C, n*H, W)
+        warped = F.grid_sample(layers, grid, align_corners=False)  # (B*m, C, n*H, W)
         out = warped.view(B, m, C, n, H, W).sum(1)  # (B, C, n, H, W)
     else:  # loop over joints
         out = None
         for j in range(m):
             layer = bind * weights[:, j : j + 1]  # (B, C, H, W)
-            g = grid[:, j].reshape(B, n * H, W, 2)  # (B, n*H, W, 2)
-            warped = F.grid_sample(layer, g, align_corners=False)  # (B, C, n*H, W)
+            g = F.affine_grid(theta[:, :, j].reshape(B * n, 2, 3), [B * n, C, H, W], align_corners=False)
+            warped = F.grid_sample(layer, g.view(B, n * H, W, 2), align_corners=False)  # (B, C, n*H, W)
             out = warped if out is None else out + warped
         out = out.view(B, C, n, H, W)
     return out.permute(0, 2, 1, 3, 4)  # (B, n, C, H, W)

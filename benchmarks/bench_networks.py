@@ -1,0 +1,73 @@
+"""Benchmark Network A, Network B and a whole training step (B=8, n=4, m=15) at 64² and 128².
+
+    python benchmarks/bench_networks.py [--repeats 5]
+
+A training step = Procedure A (both networks + the Eq. 3.2 renderer), the L2 loss, backward and
+an Adam update. Network A inference is one 128² RGBA image, no grad. Ends with one JSON line holding
+`step_ms_64`, `step_ms_128`, `network_a_infer_ms_128`.
+"""
+
+import argparse
+import json
+import time
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import torch
+
+from deeprig_lite import networks, procedure
+
+
+def median_ms(fn, repeats, warmup=2):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * sorted(ts)[len(ts) // 2]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 128])
+    args = ap.parse_args(argv)
+    B, n, m = 8, 4, 15
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, B={B} n={n} m={m}")
+    torch.manual_seed(0)
+    net_a, net_b = networks.NetworkA(m=m), networks.NetworkB(m=m, n=n, seed=0)
+    print(f"parameters: Network A {networks.count_parameters(net_a):,}, Network B {networks.count_parameters(net_b):,}")
+    opt = torch.optim.Adam([*net_a.parameters(), *net_b.parameters()], lr=2.2e-4)
+    result = {"threads": torch.get_num_threads()}
+    for S in args.sizes:
+        stack = torch.rand(B, n + 1, 4, S, S)
+
+        def a_step():
+            net_a(stack[:, 0]).square().mean().backward()
+
+        def b_step():
+            net_b(stack).square().mean().backward()
+
+        def train_step():
+            opt.zero_grad(set_to_none=True)
+            loss, _, _ = procedure.training_loss(net_a, net_b, stack)
+            loss.backward()
+            opt.step()
+
+        a_ms, b_ms, step = median_ms(a_step, args.repeats), median_ms(b_step, args.repeats), median_ms(train_step, args.repeats)
+        print(f"S={S:4d}: Network A fwd+bwd {a_ms:7.1f} ms, Network B fwd+bwd {b_ms:7.1f} ms, training step {step:7.1f} ms "
+              f"({1e3 / step:.1f} steps/s)")
+        result.update({f"network_a_fwdbwd_ms_{S}": round(a_ms, 2), f"network_b_fwdbwd_ms_{S}": round(b_ms, 2),
+                       f"step_ms_{S}": round(step, 2)})
+    net_a.eval()
+    one = torch.rand(1, 4, 128, 128)
+    with torch.inference_mode():
+        infer = median_ms(lambda: net_a(one), 5 * args.repeats, warmup=5)
+    print(f"Network A inference, one 128² image: {infer:.2f} ms")
+    result["network_a_infer_ms_128"] = round(infer, 2)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,180 @@
+"""Measuring attachment weights against ground truth (thesis §4.3; the thesis reports no numbers,
+we do). Learned channels come in arbitrary order, so every part-level metric first matches channels
+to ground-truth parts with the Hungarian algorithm on IoU.
+
+- part mIoU: argmax of the weights inside the character vs the ground-truth part map, mean over
+  ground-truth parts of the matched IoU (an unmatched part counts 0);
+- grouped channels (§5.1.1, Fig. 5-1): channels whose argmax region covers >= 30 % of two or more
+  parts; split parts: parts of which no channel holds >= 70 %;
+- disconnected channels: argmax regions with more than one connected component;
+- weight properties: partition-of-unity error, the mean share of a channel's mass outside the
+  silhouette, mean influences (channels with w > 0.05) per character pixel, unused channels;
+- reconstruction of target stacks: MSE, PSNR and SSIM;
+- rig error on novel poses: deform the bind image with the weights and the matched ground-truth
+  transforms of poses never seen, against the idealised weights and the ground-truth render:
+  PSNR, and the mean / max displacement of the character's pixels.
+"""
+
+import math
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from . import characters, skeleton, skinning, transforms
+
+
+def iou_matrix(pred: np.ndarray, parts: np.ndarray, m: int, P: int) -> np.ndarray:
+    """`(m, P)` IoU between predicted regions (label map, -1 outside) and ground-truth parts."""
+    fg = parts >= 0
+    p = np.where(fg, pred, -1)
+    inter = np.zeros((m, P))
+    ok = fg & (p >= 0)
+    np.add.at(inter, (p[ok], parts[ok]), 1)
+    area_p = np.bincount(p[ok], minlength=m)[:m]
+    area_g = np.bincount(parts[fg], minlength=P)[:P]
+    union = area_p[:, None] + area_g[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+
+
+def match_channels(weights: torch.Tensor, parts: torch.Tensor) -> dict:
+    """Hungarian matching of channels to parts on IoU for one character.
+
+    weights `(m, H, W)`, parts `(H, W)` int (-1 background). Returns `{"assignment": {part: channel},
+    "iou": (m, P) matrix, "pred": label map}`."""
+    m = weights.shape[0]
+    par = parts.cpu().numpy().astype(np.int64)
+    P = int(par.max()) + 1 if (par >= 0).any() else 0
+    pred = weights.argmax(0).cpu().numpy()
+    iou = iou_matrix(pred, par, m, P)
+    rows, cols = linear_sum_assignment(-iou)
+    return {"assignment": {int(c): int(r) for r, c in zip(rows, cols)}, "iou": iou, "pred": np.where(par >= 0, pred, -1)}
+
+
+def _cover(pred: np.ndarray, parts: np.ndarray, m: int, P: int) -> np.ndarray:
+    """`(m, P)` share of each part's pixels that each channel's region holds."""
+    fg = parts >= 0
+    c = np.zeros((m, P))
+    np.add.at(c, (pred[fg], parts[fg]), 1)
+    return c / np.maximum(np.bincount(parts[fg], minlength=P)[:P], 1)[None]
+
+
+def part_metrics(weights: torch.Tensor, parts: torch.Tensor, min_component: int = 3) -> dict:
+    """Part-level metrics of one character: `part_miou`, `per_part_iou`, `grouped_channels`,
+    `split_parts`, `disconnected_channels`, and the matching."""
+    from skimage import measure
+
+    mt = match_channels(weights, parts)
+    iou, pred = mt["iou"], mt["pred"]
+    m, P = iou.shape
+    par = parts.cpu().numpy().astype(np.int64)
+    per_part = [float(iou[mt["assignment"][j], j]) if j in mt["assignment"] else 0.0 for j in range(P)]
+    cover = _cover(np.where(par >= 0, pred, 0), par, m, P)
+    present = np.bincount(par[par >= 0], minlength=P)[:P] > 0
+    grouped = int(((cover >= 0.3) & present[None]).sum(1).__ge__(2).sum())
+    split = int(((cover.max(0) < 0.7) & present).sum())
+    disconnected = 0
+    for i in range(m):
+        region = pred == i
+        if region.sum() == 0:
+            continue
+        lab = measure.label(region, connectivity=2)
+        sizes = np.bincount(lab.ravel())[1:]
+        disconnected += int((sizes >= min_component).sum() > 1)
+    return {"part_miou": float(np.mean([v for v, ok in zip(per_part, present) if ok])), "per_part_iou": per_part,
+            "grouped_channels": grouped, "split_parts": split, "disconnected_channels": disconnected,
+            "assignment": mt["assignment"]}
+
+
+def weight_properties(weights: torch.Tensor, alpha: torch.Tensor) -> dict:
+    """weights `(m, H, W)`, alpha `(H, W)`: `pou_error` (mean |Σ_j w_j − 1|), `mass_outside` (mean over
+    channels of the share of a channel's mass outside the silhouette), `influences` (mean number of
+    channels with w > 0.05 per character pixel), `unused_channels` (< 1 % of the character's mass)."""
+    fg = alpha > 0.5
+    mass = weights.sum((1, 2)).clamp_min(1e-9)
+    inside = (weights * fg).sum((1, 2))
+    share = inside / inside.sum().clamp_min(1e-9)
+    return {"pou_error": float((weights.sum(0) - 1).abs().mean()),
+            "mass_outside": float((1 - inside / mass).mean()),
+            "influences": float((weights > 0.05).sum(0)[fg].float().mean()) if fg.any() else 0.0,
+            "unused_channels": int((share < 0.01).sum())}
+
+
+def reconstruction(output: torch.Tensor, targets: torch.Tensor) -> dict:
+    """Output stack vs targets, `(N, n, C, S, S)` each: `mse`, `psnr` (dB), `ssim` (mean over images)."""
+    from skimage.metrics import structural_similarity
+
+    mse = (output - targets).square().mean((2, 3, 4)).clamp_min(1e-12)  # (N, n)
+    o = output.detach().cpu().clamp(0, 1).numpy()
+    t = targets.detach().cpu().numpy()
+    ss = [structural_similarity(o[i, k], t[i, k], channel_axis=0, data_range=1.0)
+          for i in range(o.shape[0]) for k in range(o.shape[1])]
+    return {"mse": float(mse.mean()), "psnr": float((10 * torch.log10(1 / mse)).mean()), "ssim": float(np.mean(ss))}
+
+
+def _psnr(a, b):
+    return float(10 * torch.log10(1 / (a - b).square().mean().clamp_min(1e-12)))
+
+
+def rig_error(weights: torch.Tensor, sample: dict, assignments: list, poses: int = 10, seed: int = 0,
+              alpha_deg: float = 35.0, state=None) -> dict:
+    """Rig error on novel poses (the RigNet avg/max-distance protocol over `poses` random poses).
+
+    weights `(N, m, S, S)`; `sample` holds bind, parts, joints, parents (a Dataset A batch);
+    `assignments[i]` maps part -> channel (from `part_metrics`). Each channel moves with the
+    ground-truth transform of the part it is matched to (or, unmatched, the part it covers most).
+    Reported: `rig_psnr` (learned weights vs the ground-truth render when `state` — the generator
+    state of `characters.generate(..., return_state=True)` — is given, else vs the idealised rig),
+    `ideal_psnr` (idealised weights vs ground truth), `disp_mean`, `disp_max` (pixels, learned vs
+    ground-truth motion of the character's pixels)."""
+    N, m, S, _ = weights.shape
+    P = len(sample["parents"])
+    g = torch.Generator().manual_seed(seed)
+    angles = characters.sample_angles(N, poses, alpha_deg, 0.0, g)  # (N, poses, P)
+    T = skeleton.forward_kinematics(angles, sample["joints"][:, None], np.asarray(sample["parents"]))
+    ideal = characters.idealised_weights(sample["parts"], P)
+    chan_T = torch.zeros(N, poses, m, 2, 3)
+    for i in range(N):
+        par = sample["parts"][i]
+        pred = weights[i].argmax(0)
+        for c in range(m):
+            owners = [p for p, ch in assignments[i].items() if ch == c]
+            if owners:
+                p = owners[0]
+            else:  # the part this channel covers most
+                cov = torch.bincount(par[(pred == c) & (par >= 0)], minlength=P)
+                p = int(cov.argmax()) if cov.sum() > 0 else 0
+            chan_T[i, :, c] = T[i, :, p]
+    learned = skinning.render_lbs(sample["bind"], weights, chan_T, max_supersample=3)  # (N, poses, C, S, S)
+    idealr = skinning.render_lbs(sample["bind"], ideal, T, max_supersample=3)
+    if state is not None:
+        world = T
+        truth, _ = characters.render_views(state["geom"], state["app"], world, S)
+        ref = truth
+    else:
+        ref = idealr
+    # displacement of the character's pixels: learned LBS vs each pixel's own part transform
+    pts = transforms.pixel_grid(S, S).reshape(1, 1, S * S, 2)
+    wl = weights.permute(0, 2, 3, 1).reshape(N, 1, S * S, m)
+    pos_l = skinning.lbs_points(pts, wl, chan_T)  # (N, poses, S*S, 2)
+    wi = ideal.permute(0, 2, 3, 1).reshape(N, 1, S * S, P)
+    pos_t = skinning.lbs_points(pts, wi, T)
+    fg = (sample["parts"] >= 0).reshape(N, 1, S * S).expand(N, poses, S * S)
+    d = (pos_l - pos_t).norm(dim=-1)[fg]
+    return {"rig_psnr": _psnr(learned, ref), "ideal_psnr": _psnr(idealr, ref) if state is not None else math.inf,
+            "disp_mean": float(d.mean()), "disp_max": float(d.max())}
+
+
+def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed: int = 0, state=None) -> dict:
+    """All weight metrics over N characters with ground truth (means; per-part IoU averaged per part).
+
+    weights `(N, m, S, S)`; sample: a Dataset A batch (bind, parts, joints, parents)."""
+    per = [part_metrics(weights[i], sample["parts"][i]) for i in range(weights.shape[0])]
+    props = [weight_properties(weights[i], sample["bind"][i, 3] if sample["bind"].shape[1] == 4 else
+                               (sample["parts"][i] >= 0).float()) for i in range(weights.shape[0])]
+    out = {k: float(np.mean([p[k] for p in per])) for k in ("part_miou", "grouped_channels", "split_parts", "disconnected_channels")}
+    out["per_part_iou"] = np.mean([p["per_part_iou"] for p in per], 0).round(4).tolist()
+    out.update({k: float(np.mean([p[k] for p in props])) for k in props[0]})
+    if poses:
+        out.update(rig_error(weights, sample, [p["assignment"] for p in per], poses=poses, seed=seed, state=state))
+    return out

@@ -1,0 +1,243 @@
+"""Network A (attachment weights, §3.3.1-3.3.2, Fig. 3-7/3-8) and Network B (transforms, §3.3.3,
+Fig. 3-9/3-10).
+
+Network A: bind image `(B, C, S, S)` -> attachment weights `(B, m, S, S)` (and optionally a mask
+`(B, 1, S, S)`). Convolutions and max-pooling, then a decoder that works at the weights-texture
+size w₂ = `fraction`·S (the thesis's best was 0.75), whose logits are bilinearly resized to S.
+Partition of unity comes from a **softmax over the m channels**; the thesis says a sigmoid enforces
+it, which it does not — `activation="sigmoid"` keeps that variant so the notebook can measure it.
+
+Network B: the whole input stack `(B, n+1, C, S, S)` -> θ, Δx, Δy for every (target, joint) ->
+inverse transforms `tinv (B, n, m, 2, 3)` in the renderer's convention (pixel space, see
+`transforms`). θ, Δx, Δy act in normalised coordinates: a rotation about the image centre and a
+shift in units of half the image, `T⁻¹_norm = [R(θ) | Δ]` (what `affine_grid` takes), converted
+to pixels once. `transform="affine"` predicts the 2x3 matrices directly (§3.4.1: allows scale and
+skew for elastic characters). Initialisation (`init`) is a documented choice: "random" (the thesis:
+the transforms start random, which §3.4.2's locking relies on) or "identity".
+"""
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import transforms
+
+
+def coord_channels(B: int, H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """`(B, 2, H, W)` normalised x and y coordinates in [-1, 1] (CoordConv inputs)."""
+    ys = torch.linspace(-1, 1, H, device=device, dtype=dtype)
+    xs = torch.linspace(-1, 1, W, device=device, dtype=dtype)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy]).expand(B, 2, H, W)
+
+
+def joint_hints(joints: torch.Tensor, S: int, sigma: float = 2.0, per_joint: bool = False) -> torch.Tensor:
+    """Joint-hint input channels (thesis §5.2, Fig. 5-4): Gaussian blobs at user-placed joints.
+
+    joints `(B, k, 2)` pixel (x, y) -> `(B, k, S, S)` one blob per channel (`per_joint`) or
+    `(B, 1, S, S)` all blobs in one channel (max over joints)."""
+    if joints.ndim != 3 or joints.shape[-1] != 2:
+        raise ValueError(f"joints must be (B, k, 2) pixel positions, got {tuple(joints.shape)}")
+    grid = transforms.pixel_grid(S, S, dtype=joints.dtype, device=joints.device)  # (S, S, 2)
+    d2 = (grid[None, None] - joints[:, :, None, None, :]).square().sum(-1)  # (B, k, S, S)
+    blobs = torch.exp(-d2 / (2 * sigma**2))
+    return blobs if per_joint else blobs.amax(1, keepdim=True)
+
+
+def _conv(cin, cout, k=3, norm: bool = False):
+    layers = [nn.Conv2d(cin, cout, k, padding=k // 2)]
+    if norm:
+        layers.append(nn.GroupNorm(min(8, cout), cout))
+    layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+@dataclass
+class NetworkAConfig:
+    """Network A hyper-parameters."""
+
+    m: int = 15  # weight channels (joints)
+    in_channels: int = 4  # RGBA bind image
+    hints: int = 0  # extra joint-hint input channels (§5.2)
+    fraction: float = 0.75  # weights-texture size w2 = fraction * S (§3.4.1)
+    activation: str = "softmax"  # "softmax" (partition of unity) or "sigmoid" (the thesis's text)
+    mask: bool = False  # extra sigmoid mask head (§3.3.2)
+    width: int = 16  # channels of the first layer (doubles with each pooling, capped at 4x)
+    coords: bool = True  # append x, y coordinate channels to the input (CoordConv)
+    norm: bool = False  # GroupNorm after every convolution
+
+
+class NetworkA(nn.Module):
+    """Bind image -> attachment weights (and mask). See the module docstring."""
+
+    POOLS = 3  # max-pooling layers: the smallest feature map is S / 8
+
+    def __init__(self, config: NetworkAConfig | None = None, **kw):
+        super().__init__()
+        cfg = config or NetworkAConfig(**kw)
+        if cfg.m < 1:
+            raise ValueError(f"m (weight channels) must be >= 1, got {cfg.m}")
+        if not 0 < cfg.fraction <= 1:
+            raise ValueError(f"fraction (weights-texture size / input size) must be in (0, 1], got {cfg.fraction}")
+        if cfg.activation not in ("softmax", "sigmoid"):
+            raise ValueError(f"activation must be 'softmax' or 'sigmoid', got {cfg.activation!r}")
+        self.config = cfg
+        c1, c2, c3 = cfg.width, 2 * cfg.width, 4 * cfg.width
+        cin = cfg.in_channels + cfg.hints + (2 if cfg.coords else 0)
+        self.e1 = _conv(cin, c1, norm=cfg.norm)  # S
+        self.e2 = _conv(c1, c2, norm=cfg.norm)  # S/2
+        self.e3 = _conv(c2, c3, norm=cfg.norm)  # S/4
+        self.e4 = _conv(c3, c3, norm=cfg.norm)  # S/8
+        self.d3 = _conv(2 * c3, c2, norm=cfg.norm)  # S/4
+        self.d2 = _conv(2 * c2, c1, norm=cfg.norm)  # S/2
+        self.head = nn.Sequential(nn.Conv2d(2 * c1 + (2 if cfg.coords else 0), c2, 1), nn.ReLU(inplace=True))  # at w2
+        self.weights_out = nn.Conv2d(c2, cfg.m, 1)
+        self.mask_out = nn.Conv2d(c2, 1, 1) if cfg.mask else None  # the mask head (§3.3.2), its own sigmoid
+
+    @property
+    def min_size(self) -> int:
+        """Smallest input side: the deepest feature map must keep at least 2x2 pixels."""
+        return 2 ** (self.POOLS + 1)
+
+    def logits(self, bind: torch.Tensor, hints: torch.Tensor | None = None) -> torch.Tensor:
+        """Pre-activation logits `(B, m [+1 mask], S, S)` (bilinearly resized from w2)."""
+        cfg = self.config
+        if bind.ndim != 4 or bind.shape[1] != cfg.in_channels:
+            raise ValueError(f"bind must be (B, {cfg.in_channels}, S, S), got {tuple(bind.shape)}")
+        B, _, H, W = bind.shape
+        if min(H, W) < self.min_size:
+            raise ValueError(f"image {H}x{W} is smaller than Network A's receptive field needs ({self.min_size}x{self.min_size})")
+        x = bind
+        if cfg.hints:
+            if hints is None or hints.shape != (B, cfg.hints, H, W):
+                got = None if hints is None else tuple(hints.shape)
+                raise ValueError(f"this Network A takes {cfg.hints} joint-hint channels (B, {cfg.hints}, {H}, {W}), got {got}")
+            x = torch.cat([x, hints], 1)
+        if cfg.coords:
+            x = torch.cat([x, coord_channels(B, H, W, x.device, x.dtype)], 1)
+        e1 = self.e1(x)  # (B, c1, S, S)
+        e2 = self.e2(F.max_pool2d(e1, 2))  # (B, c2, S/2, S/2)
+        e3 = self.e3(F.max_pool2d(e2, 2))  # (B, c3, S/4, S/4)
+        e4 = self.e4(F.max_pool2d(e3, 2))  # (B, c3, S/8, S/8)
+        d3 = self.d3(torch.cat([F.interpolate(e4, size=e3.shape[-2:], mode="bilinear", align_corners=False), e3], 1))
+        d2 = self.d2(torch.cat([F.interpolate(d3, size=e2.shape[-2:], mode="bilinear", align_corners=False), e2], 1))
+        h2, w2 = max(1, round(cfg.fraction * H)), max(1, round(cfg.fraction * W))  # the weights texture
+        feats = [F.interpolate(d2, size=(h2, w2), mode="bilinear", align_corners=False),
+                 F.interpolate(e1, size=(h2, w2), mode="bilinear", align_corners=False, antialias=cfg.fraction < 1)]
+        if cfg.coords:
+            feats.append(coord_channels(B, h2, w2, x.device, x.dtype))
+        h = self.head(torch.cat(feats, 1))  # (B, c2, h2, w2)
+        z = self.weights_out(h) if self.mask_out is None else torch.cat([self.weights_out(h), self.mask_out(h)], 1)
+        return F.interpolate(z, size=(H, W), mode="bilinear", align_corners=False)  # (B, m [+1], S, S)
+
+    def forward(self, bind: torch.Tensor, hints: torch.Tensor | None = None):
+        """`bind (B, C, S, S)` -> `weights (B, m, S, S)`, or `(weights, mask (B, 1, S, S))` with a mask head."""
+        z = self.logits(bind, hints)
+        m = self.config.m
+        wz = z[:, :m]
+        weights = torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
+        if self.config.mask:
+            return weights, torch.sigmoid(z[:, m:])
+        return weights
+
+    def mask_parameters(self):
+        """Parameters that only feed the mask output (locked by staggered training, §3.4.2)."""
+        return list(self.mask_out.parameters()) if self.mask_out is not None else []
+
+
+@dataclass
+class NetworkBConfig:
+    """Network B hyper-parameters."""
+
+    m: int = 15  # joints
+    n: int = 4  # target poses
+    in_channels: int = 4  # channels per image of the stack
+    transform: str = "rigid"  # "rigid" (θ, Δx, Δy) or "affine" (2x3 directly, §3.4.1)
+    init: str = "random"  # "random" (the thesis) or "identity"
+    init_angle: float = 0.5  # random init: θ ~ U[-init_angle, init_angle] radians
+    init_shift: float = 0.1  # random init: Δ ~ U[-init_shift, init_shift] (normalised units)
+    width: int = 32  # channels of the first layer
+    coords: bool = True  # coordinate channels on the input
+    norm: bool = False  # GroupNorm after every convolution
+
+
+class NetworkB(nn.Module):
+    """Input stack -> inverse transforms `tinv (B, n, m, 2, 3)`. See the module docstring."""
+
+    def __init__(self, config: NetworkBConfig | None = None, seed: int | None = None, **kw):
+        super().__init__()
+        cfg = config or NetworkBConfig(**kw)
+        if cfg.m < 1 or cfg.n < 1:
+            raise ValueError(f"m and n must be >= 1, got m={cfg.m}, n={cfg.n}")
+        if cfg.transform not in ("rigid", "affine"):
+            raise ValueError(f"transform must be 'rigid' or 'affine', got {cfg.transform!r}")
+        if cfg.init not in ("random", "identity"):
+            raise ValueError(f"init must be 'random' or 'identity', got {cfg.init!r}")
+        self.config = cfg
+        w = cfg.width
+        cin = (cfg.n + 1) * cfg.in_channels + (2 if cfg.coords else 0)
+        self.features = nn.Sequential(
+            _conv(cin, w, norm=cfg.norm), nn.MaxPool2d(2),
+            _conv(w, 2 * w, norm=cfg.norm), nn.MaxPool2d(2),
+            _conv(2 * w, 4 * w, norm=cfg.norm), nn.MaxPool2d(2),
+            _conv(4 * w, 4 * w, norm=cfg.norm), nn.AdaptiveAvgPool2d(4),
+        )
+        self.k = 3 if cfg.transform == "rigid" else 6
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(4 * w * 16, 256), nn.ReLU(inplace=True),
+                                nn.Linear(256, cfg.n * cfg.m * self.k))
+        self.reset_output(seed)
+
+    def reset_output(self, seed: int | None = None):
+        """Initialise the last layer: small weights, and a bias that is the identity or random transforms."""
+        cfg, last = self.config, self.fc[-1]
+        g = torch.Generator().manual_seed(seed) if seed is not None else None
+        with torch.no_grad():
+            last.weight.mul_(0.01)
+            bias = torch.zeros(cfg.n, cfg.m, self.k)
+            if cfg.init == "random":
+                u = lambda *shape: 2 * torch.rand(*shape, generator=g) - 1
+                if cfg.transform == "rigid":
+                    bias[..., 0] = cfg.init_angle * u(cfg.n, cfg.m)
+                    bias[..., 1:] = cfg.init_shift * u(cfg.n, cfg.m, 2)
+                else:
+                    th = cfg.init_angle * u(cfg.n, cfg.m)
+                    bias[..., 0], bias[..., 1] = th.cos() - 1, -th.sin()
+                    bias[..., 3], bias[..., 4] = th.sin(), th.cos() - 1
+                    bias[..., 2], bias[..., 5] = cfg.init_shift * u(cfg.n, cfg.m), cfg.init_shift * u(cfg.n, cfg.m)
+            last.bias.copy_(bias.flatten())
+
+    def params(self, stack: torch.Tensor) -> torch.Tensor:
+        """Raw outputs `(B, n, m, 3)` (θ, Δx, Δy) or `(B, n, m, 6)` (affine offsets from the identity)."""
+        cfg = self.config
+        if stack.ndim != 5 or stack.shape[1] != cfg.n + 1 or stack.shape[2] != cfg.in_channels:
+            raise ValueError(f"stack must be (B, n+1={cfg.n + 1}, C={cfg.in_channels}, S, S), got {tuple(stack.shape)}")
+        B, V, C, H, W = stack.shape
+        if min(H, W) < 16:
+            raise ValueError(f"image {H}x{W} is smaller than Network B's receptive field needs (16x16)")
+        x = stack.reshape(B, V * C, H, W)
+        if cfg.coords:
+            x = torch.cat([x, coord_channels(B, H, W, x.device, x.dtype)], 1)
+        return self.fc(self.features(x)).view(B, cfg.n, cfg.m, self.k)
+
+    def forward(self, stack: torch.Tensor) -> torch.Tensor:
+        """`stack (B, n+1, C, S, S)` (bind first) -> `tinv (B, n, m, 2, 3)` pixel-space inverse transforms."""
+        p = self.params(stack)
+        H, W = stack.shape[-2:]
+        if self.config.transform == "rigid":
+            tinv_norm = transforms.rigid(p[..., 0], p[..., 1], p[..., 2])  # (B, n, m, 2, 3)
+        else:
+            tinv_norm = transforms.identity(dtype=p.dtype, device=p.device) + p.view(*p.shape[:-1], 2, 3)
+        return transforms.to_pixel(tinv_norm, H, W)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def config_dict(net) -> dict:
+    return asdict(net.config)
+
+
+__all__ = ["NetworkA", "NetworkAConfig", "NetworkB", "NetworkBConfig", "joint_hints", "coord_channels"]

@@ -1,0 +1,144 @@
+"""Procedure A (Fig. 3-12): Network A on the bind image, Network B on the whole stack, the Eq. 3.2
+renderer (Fig. 3-11) — and the loss of one training iteration with the regularisation of §3.3.5
+(Fig. 3-13), Eq. 3.3.
+
+The data path, top to bottom, is `procedure_a`. With a mask head (§3.3.2) the bind image is split
+into a character layer (bind · mask), which is skinned, and a background; the skinned layer is
+composited over a background estimate (the per-pixel median of the input stack, our choice: the
+thesis does not say how a masked output meets a target that has a background).
+
+Regularisation, selectable (`regularizer`):
+- "thesis": as written — run Procedure A on the input stack (Stack A, Weights A) and on n+1 copies
+  of the bind image (Stack B, Weights B), append Weights A to Stack A and Weights B to the reference
+  stack, L2. Network A sees only the bind image in both runs, so for a deterministic Network A,
+  Weights A == Weights B and the term is **exactly zero** (and Stack B never enters the loss).
+- "identity": reading (a) — Stack B must reproduce the bind copies, which ties Network B's output
+  to the identity when nothing moved.
+- "equivariance": reading (b) — Network A's weights of a slightly moved bind image must equal the
+  moved weights of the bind image.
+- "none".
+"""
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from . import skinning, transforms
+
+REGULARIZERS = ("none", "thesis", "identity", "equivariance")
+
+
+@dataclass
+class ProcedureOutput:
+    output: torch.Tensor  # (B, n, C, S, S) the output stack
+    weights: torch.Tensor  # (B, m, S, S) attachment weights
+    tinv: torch.Tensor  # (B, n, m, 2, 3) inverse transforms (pixels)
+    mask: torch.Tensor | None = None  # (B, 1, S, S) when Network A has a mask head
+
+
+def _check_stack(stack: torch.Tensor) -> None:
+    if stack.ndim != 5:
+        raise ValueError(f"input stack must be (B, n+1, C, S, S) with the bind image first, got {tuple(stack.shape)}")
+    if not torch.isfinite(stack).all():
+        raise ValueError("input stack contains non-finite values")
+
+
+def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop") -> ProcedureOutput:
+    """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
+    output stack `(B, n, C, S, S)`, weights `(B, m, S, S)`, tinv, and the mask if any."""
+    _check_stack(stack)
+    bind = stack[:, 0]  # (B, C, S, S)
+    a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
+    weights, mask = a if isinstance(a, tuple) else (a, None)
+    tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
+    if mask is None:
+        output = skinning.render_eq32(bind, weights, tinv, layout=layout, check=False)  # Eq. 3.2
+    else:
+        layer = torch.cat([bind[:, :3] * mask, mask], 1)  # the character: colour and coverage
+        moved = skinning.render_eq32(layer, weights, tinv, layout=layout, check=False)  # (B, n, 4, S, S)
+        background = stack.median(dim=1).values[:, None]  # (B, 1, C, S, S) static-background estimate
+        colour = moved[:, :, :3] + (1 - moved[:, :, 3:4]) * background[:, :, :3]
+        output = torch.cat([colour, background[:, :, 3:].expand_as(moved[:, :, 3:])], 2) if stack.shape[2] == 4 else colour
+    return ProcedureOutput(output, weights, tinv, mask)
+
+
+def l2(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Eq. 3.3: mean squared error."""
+    return (x - y).square().mean()
+
+
+def random_small_motion(B: int, S: int, max_angle: float = 0.15, max_shift: float = 0.06, generator=None, device=None):
+    """Small random rigid motions about the image centre `(B, 2, 3)` in pixels (for equivariance)."""
+    u = lambda: 2 * torch.rand(B, generator=generator) - 1
+    theta, dx, dy = max_angle * u(), max_shift * S * u(), max_shift * S * u()
+    centre = torch.full((B, 2), (S - 1) / 2)
+    T = transforms.compose(transforms.rigid(torch.zeros(B), dx, dy), transforms.rotation_about(theta, centre))
+    return T.to(device) if device is not None else T
+
+
+def warp_image(img: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Move image content by pixel transforms `T (B, 2, 3)`: out(v) = img(T⁻¹ v). `(B, C, S, S)`."""
+    B, C, H, W = img.shape
+    theta = transforms.to_normalized(transforms.invert(T), H, W).to(img.dtype)
+    grid = F.affine_grid(theta, [B, C, H, W], align_corners=False)
+    return F.grid_sample(img, grid, align_corners=False)
+
+
+def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of `(..., C, H, W)` images (zero padding); identity for sigma <= 0.3."""
+    if sigma <= 0.3:
+        return x
+    r = max(1, int(math.ceil(2.5 * sigma)))
+    k = torch.exp(-torch.arange(-r, r + 1, dtype=x.dtype, device=x.device).square() / (2 * sigma**2))
+    k = k / k.sum()
+    shape = x.shape
+    y = x.reshape(-1, 1, *shape[-2:])
+    y = F.conv2d(F.pad(y, (r, r, 0, 0)), k.view(1, 1, 1, -1))
+    y = F.conv2d(F.pad(y, (0, 0, r, r)), k.view(1, 1, -1, 1))
+    return y.reshape(shape)
+
+
+def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
+                  hints=None, generator=None, blur: float = 0.0) -> tuple:
+    """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
+
+    `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
+    coarse-to-fine loss that still has a gradient when a part landed far from its target.
+
+    Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
+    (`recon`, `reg`), and the ProcedureOutput of the input stack."""
+    if regularizer not in REGULARIZERS:
+        raise ValueError(f"regularizer must be one of {REGULARIZERS}, got {regularizer!r}")
+    out = procedure_a(net_a, net_b, stack, hints)
+    targets = stack[:, 1:]
+    recon = l2(out.output, targets)
+    fit = l2(gaussian_blur(out.output, blur), gaussian_blur(targets, blur)) if blur > 0.3 else recon
+    reg = torch.zeros((), device=stack.device)
+    loss = fit
+    if regularizer == "thesis":
+        copies = stack[:, :1].expand_as(stack)  # n+1 copies of the bind image
+        out_b = procedure_a(net_a, net_b, copies, hints)
+        reg = l2(out.weights, out_b.weights)  # Weights A against Weights B
+        # Stack A ⊕ Weights A against the reference stack ⊕ Weights B, one L2, as Fig. 3-13 draws it
+        loss = l2(torch.cat([out.output.flatten(1), out.weights.flatten(1)], 1),
+                  torch.cat([targets.flatten(1), out_b.weights.flatten(1)], 1))
+    elif regularizer == "identity":
+        copies = stack[:, :1].expand_as(stack)
+        out_b = procedure_a(net_a, net_b, copies, hints)
+        reg = l2(out_b.output, copies[:, 1:])
+    elif regularizer == "equivariance":
+        S = stack.shape[-1]
+        T = random_small_motion(stack.shape[0], S, generator=generator, device=stack.device)
+        moved_bind = warp_image(stack[:, 0], T)
+        a = net_a(moved_bind)
+        w_moved = a[0] if isinstance(a, tuple) else a
+        inside = moved_bind[:, 3:4] if stack.shape[2] == 4 else torch.ones_like(moved_bind[:, :1])
+        reg = ((w_moved - warp_image(out.weights, T)).square() * inside).mean()
+    if regularizer in ("identity", "equivariance"):
+        loss = fit + reg_weight * reg
+    return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
+
+
+__all__ = ["procedure_a", "training_loss", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -1,0 +1,142 @@
+import numpy as np
+import pytest
+import torch
+
+from deeprig_lite import baselines, metrics, rigging
+from deeprig_lite import characters as ch
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return ch.generate(6, ch.CharacterConfig(size=64), seed=5, return_state=True)
+
+
+def test_perfect_and_permuted_weights_score_one(sample):
+    ideal = ch.idealised_weights(sample["parts"])
+    r = metrics.evaluate_weights(ideal, sample, poses=0)
+    assert r["part_miou"] == 1.0 and r["grouped_channels"] == 0 and r["split_parts"] == 0
+    perm = ideal[:, torch.randperm(15, generator=torch.Generator().manual_seed(0))]
+    assert metrics.evaluate_weights(perm, sample, poses=0)["part_miou"] == 1.0
+
+
+def test_two_parts_merged_are_one_grouped_channel_and_cost_the_expected_iou(sample):
+    ideal = ch.idealised_weights(sample["parts"][:1])
+    merged = ideal.clone()
+    merged[:, 4] += merged[:, 5]  # the left hand joins the left forearm's channel
+    merged[:, 5] = 0
+    r = metrics.part_metrics(merged[0], sample["parts"][0])
+    assert r["grouped_channels"] == 1 and r["split_parts"] == 0
+    parts = sample["parts"][0]
+    a4, a5 = (parts == 4).sum().item(), (parts == 5).sum().item()
+    # forearm matched to the merged channel: IoU a4 / (a4 + a5); the hand gets an empty channel: 0
+    expected = (13 + a4 / (a4 + a5) + 0) / 15
+    assert r["part_miou"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_split_and_disconnected_channels(sample):
+    parts = sample["parts"][0]
+    ideal = ch.idealised_weights(parts[None])[0]
+    split = ideal.clone()
+    chest = parts == 1
+    ys, xs = torch.nonzero(chest, as_tuple=True)
+    left = torch.zeros_like(chest)
+    left[ys[xs < xs.float().mean()], xs[xs < xs.float().mean()]] = True
+    split[1][left] = 0
+    split[0][left] = 1  # half the chest goes to the pelvis channel
+    r = metrics.part_metrics(split, parts)
+    assert r["split_parts"] >= 1
+    both_hands = ideal.clone()
+    both_hands[5] += both_hands[8]
+    both_hands[8] = 0
+    assert metrics.part_metrics(both_hands, parts)["disconnected_channels"] == 1  # Fig. 5-1
+
+
+def test_weight_properties_and_reconstruction(sample):
+    ideal = ch.idealised_weights(sample["parts"][:1])[0]
+    p = metrics.weight_properties(ideal, sample["bind"][0, 3])
+    assert p["pou_error"] < 1e-6 and p["influences"] == 1.0 and p["unused_channels"] == 0
+    sig = torch.full((15, 64, 64), 0.5)
+    assert metrics.weight_properties(sig, sample["bind"][0, 3])["pou_error"] == pytest.approx(6.5)
+    t = sample["targets"][:2]
+    r = metrics.reconstruction(t, t)
+    assert r["mse"] < 1e-10 and r["ssim"] == pytest.approx(1.0) and r["psnr"] > 90
+    r2 = metrics.reconstruction(torch.zeros_like(t), t)
+    assert r2["psnr"] < 20 and r2["ssim"] < 0.9
+
+
+def test_rig_error_is_zero_for_the_idealised_weights_and_grows_for_bad_ones(sample):
+    ideal = ch.idealised_weights(sample["parts"][:3])
+    sub = {k: (v[:3] if torch.is_tensor(v) and v.shape[0] == 6 else v) for k, v in sample.items() if k != "state"}
+    state = {g: {k: v[:3] for k, v in sample["state"][g].items()} for g in ("geom", "app")}
+    r = metrics.evaluate_weights(ideal, sub, poses=3, state=state)
+    assert r["disp_mean"] == 0 and r["rig_psnr"] == pytest.approx(r["ideal_psnr"]) and r["rig_psnr"] > 20
+    blurred = torch.nn.functional.avg_pool2d(ideal, 9, 1, 4)
+    blurred = blurred / blurred.sum(1, keepdim=True)
+    rb = metrics.evaluate_weights(blurred, sub, poses=3, state=state)
+    assert rb["disp_mean"] > 0.3 and rb["rig_psnr"] < r["rig_psnr"]
+
+
+def test_bone_heat_is_a_partition_of_unity_and_one_on_its_own_bone(sample):
+    i = 0
+    parts, joints = sample["parts"][i].numpy(), sample["joints"][i].numpy()
+    w = baselines.baseline_weights("bone_heat", joints, sample["parents"], parts, sample["bind"][i, 3])
+    assert (w >= 0).all()
+    torch.testing.assert_close(w.sum(0), torch.ones(64, 64), atol=1e-5, rtol=0)
+    bones = baselines.bones_from_skeleton(joints, sample["parents"], parts)
+    dist = baselines.bone_distances(bones, 64, 64)
+    core = 0
+    for j in range(15):  # pixels on bone j and >= 2 px from every other bone: the bone's core
+        others = np.delete(dist, j, 0).min(0)
+        on = (dist[j] < 0.5) & (others > 2) & (parts >= 0)
+        if on.any():
+            assert w[j][torch.as_tensor(on)].min() > 0.95, j
+            core += 1
+    assert core >= 12
+    for method in ("nearest_bone", "inverse_distance"):
+        wb = baselines.baseline_weights(method, joints, sample["parents"], parts)
+        torch.testing.assert_close(wb.sum(0), torch.ones(64, 64), atol=1e-5, rtol=0)
+
+
+def test_joints_and_hierarchy_recovered_from_idealised_weights(sample):
+    ideal = ch.idealised_weights(sample["parts"])
+    errs = []
+    for i in range(6):
+        alpha = sample["bind"][i, 3]
+        parents = rigging.hierarchy_from_weights(ideal[i], alpha, root=0)
+        assert parents.tolist() == ch.PARENTS.tolist()
+        J = rigging.joints_from_weights(ideal[i], parents, alpha)
+        errs.append((J - sample["joints"][i]).norm(dim=-1))
+    per_part = torch.stack(errs).mean(0)
+    assert per_part.max() <= 1.5, per_part
+    # Algorithm 3 as printed does not divide by the channel's mass: it returns sums, not positions
+    thesis = rigging.algorithm3_as_written(ideal[0].permute(2, 1, 0).numpy())
+    assert np.abs(thesis).max() > 64
+    cent = rigging.weighted_centroids(ideal[0], sample["bind"][0, 3])
+    assert (cent >= 0).all() and (cent < 64).all()
+
+
+def test_pivots_from_transforms_recover_the_joint():
+    from deeprig_lite import transforms as tf
+
+    pivot = torch.tensor([20.0, 30.0])
+    T = torch.stack([torch.stack([tf.identity(), tf.rotation_about(torch.tensor(a), pivot)]) for a in (0.3, -0.5, 0.9)])
+    est = rigging.pivots_from_transforms(tf.invert(T), np.array([-1, 0]))
+    torch.testing.assert_close(est[1], pivot, atol=1e-3, rtol=0)
+
+
+def test_rig_from_weights_poses_and_animations_decode(tmp_path, sample):
+    import imageio.v3 as iio
+
+    ideal = ch.idealised_weights(sample["parts"][:1])[0]
+    rig = rigging.Rig.from_weights(sample["bind"][0], ideal, root=0, names=ch.PART_NAMES)
+    assert rig.skeleton.parents[0] == -1 and all(p < j for j, p in enumerate(rig.skeleton.parents) if j)
+    frames = rig.render(torch.zeros(3, 15))
+    torch.testing.assert_close(frames, sample["bind"][:1].expand(3, 4, 64, 64), atol=2e-3, rtol=0)
+    walk = rigging.walk_cycle(rig.skeleton.names, frames=6)
+    imgs = rig.render(walk)
+    for suffix in ("gif", "mp4"):
+        path = rigging.write_animation(imgs, tmp_path / f"walk.{suffix}")
+        back = iio.imread(path, index=None)
+        assert back.shape[0] == 6, (suffix, back.shape)
+    dis = rig.render_dissected(walk[:2])
+    assert dis.shape == (2, 15, 4, 64, 64)

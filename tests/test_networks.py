@@ -1,0 +1,155 @@
+import math
+
+import pytest
+import torch
+
+from deeprig_lite import characters as ch
+from deeprig_lite import networks as nw
+from deeprig_lite import procedure as pr
+from deeprig_lite import transforms as tf
+
+
+@pytest.mark.parametrize("S,m,n", [(16, 1, 1), (32, 5, 2), (64, 15, 4), (48, 13, 3)])
+def test_shapes_and_dtypes_through_both_networks(S, m, n):
+    a, b = nw.NetworkA(m=m), nw.NetworkB(m=m, n=n, seed=0)
+    stack = torch.rand(2, n + 1, 4, S, S)
+    w, tinv = a(stack[:, 0]), b(stack)
+    assert w.shape == (2, m, S, S) and w.dtype == torch.float32
+    assert tinv.shape == (2, n, m, 2, 3) and tinv.dtype == torch.float32
+    out = pr.procedure_a(a, b, stack)
+    assert out.output.shape == (2, n, 4, S, S) and out.mask is None
+
+
+def test_softmax_is_a_partition_of_unity_and_the_thesis_sigmoid_is_not():
+    x = torch.rand(3, 4, 32, 32)
+    w = nw.NetworkA(m=7)(x)
+    assert (w.sum(1) - 1).abs().max() < 1e-5 and (w >= 0).all()
+    ws = nw.NetworkA(m=7, activation="sigmoid")(x)
+    assert (ws.sum(1) - 1).abs().mean() > 1.0  # seven sigmoids near 0.5 sum to ~3.5, not 1
+
+
+def test_mask_head_is_separate_and_in_0_1():
+    a = nw.NetworkA(m=5, mask=True)
+    w, mask = a(torch.rand(2, 4, 32, 32))
+    assert mask.shape == (2, 1, 32, 32) and (mask > 0).all() and (mask < 1).all()
+    assert (w.sum(1) - 1).abs().max() < 1e-5
+    ids = {id(p) for p in a.mask_parameters()}
+    assert ids and all(id(p) in {id(q) for q in a.mask_out.parameters()} for p in a.mask_parameters())
+    assert not ids & {id(p) for p in a.weights_out.parameters()}
+
+
+def test_joint_hints_add_input_channels():
+    joints = torch.tensor([[[10.0, 12.0], [20.0, 5.0]]])
+    h = nw.joint_hints(joints, 32, sigma=2.0, per_joint=True)
+    assert h.shape == (1, 2, 32, 32) and h[0, 0, 12, 10] == 1 and h[0, 1, 5, 20] == 1
+    a = nw.NetworkA(m=4, hints=2)
+    assert a(torch.rand(1, 4, 32, 32), h).shape == (1, 4, 32, 32)
+    with pytest.raises(ValueError, match="takes 2 joint-hint channels"):
+        a(torch.rand(1, 4, 32, 32))
+
+
+def test_fraction_sets_the_weights_texture_size():
+    # a weights texture of w2 pixels cannot hold detail finer than S / w2: compare high frequencies
+    x = torch.rand(1, 4, 64, 64)
+    torch.manual_seed(0)
+    hi = nw.NetworkA(m=3, fraction=1.0).logits(x)
+    torch.manual_seed(0)
+    lo = nw.NetworkA(m=3, fraction=0.25).logits(x)
+    rough = lambda z: (z[..., 1:] - z[..., :-1]).abs().mean()
+    assert rough(lo) < 0.6 * rough(hi)
+
+
+def test_identity_transforms_from_network_b_reproduce_the_bind_image():
+    b = nw.NetworkB(m=6, n=3, init="identity")
+    with torch.no_grad():
+        b.fc[-1].weight.zero_()
+    stack = ch.generate(2, ch.CharacterConfig(size=32, n=3), seed=0)
+    s = torch.cat([stack["bind"][:, None], stack["targets"]], 1)
+    torch.testing.assert_close(b(s), tf.identity(2, 3, 6), atol=1e-5, rtol=0)
+    out = pr.procedure_a(nw.NetworkA(m=6), b, s)
+    torch.testing.assert_close(out.output, s[:, :1].expand(2, 3, 4, 32, 32), atol=1e-5, rtol=0)
+
+
+def test_network_b_random_init_and_affine_variant():
+    b = nw.NetworkB(m=5, n=2, init="random", init_angle=0.5, seed=1)
+    p = b.params(torch.rand(1, 3, 4, 32, 32))
+    assert p[..., 0].abs().max() <= 0.5 + 0.05 and p[..., 0].std() > 0.1  # random angles
+    assert nw.NetworkB(m=5, n=2, seed=1).params(torch.zeros(1, 3, 4, 32, 32)).shape == (1, 2, 5, 3)
+    aff = nw.NetworkB(m=5, n=2, transform="affine", init="random", seed=1)
+    tinv = aff(torch.rand(1, 3, 4, 32, 32))
+    R = tf.to_normalized(tinv, 32, 32)[..., :2]
+    det = torch.linalg.det(R)
+    assert tinv.shape == (1, 2, 5, 2, 3) and (det - 1).abs().max() < 0.1  # starts near rotations
+
+
+def test_rigid_outputs_use_the_renderer_convention():
+    """θ, Δ are normalised: a rotation about the image centre (which stays put in pixels)."""
+    b = nw.NetworkB(m=1, n=1, init="identity")
+    with torch.no_grad():
+        b.fc[-1].weight.zero_()
+        b.fc[-1].bias.copy_(torch.tensor([math.pi / 2, 0.0, 0.0]))
+    tinv = b(torch.rand(1, 2, 4, 32, 32))[0, 0, 0]
+    centre = torch.tensor([[15.5, 15.5]])
+    torch.testing.assert_close(tf.apply(tinv, centre), centre, atol=1e-4, rtol=0)
+
+
+def test_gradients_reach_every_parameter_of_both_networks():
+    a, b = nw.NetworkA(m=4, mask=True), nw.NetworkB(m=4, n=2, seed=0)
+    s = torch.rand(2, 3, 4, 32, 32)
+    loss, _, _ = pr.training_loss(a, b, s, "none")
+    loss.backward()
+    for net in (a, b):
+        for name, p in net.named_parameters():
+            assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_regularizers_are_zero_exactly_when_the_text_says():
+    d = ch.generate(2, ch.CharacterConfig(size=32, n=2), seed=0)
+    s = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    a, b = nw.NetworkA(m=5), nw.NetworkB(m=5, n=2, seed=0)
+    loss_none, t_none, _ = pr.training_loss(a, b, s, "none")
+    _, t_thesis, _ = pr.training_loss(a, b, s, "thesis")
+    assert t_thesis["reg"] == 0.0  # Network A sees the same bind image twice: Weights A == Weights B
+    _, t_id, _ = pr.training_loss(a, b, s, "identity")
+    assert t_id["reg"] > 1e-4  # random initial transforms do not reproduce the bind copies
+    bi = nw.NetworkB(m=5, n=2, init="identity")
+    with torch.no_grad():
+        bi.fc[-1].weight.zero_()
+    assert pr.training_loss(a, bi, s, "identity")[1]["reg"] < 1e-10  # ... the identity does
+    # equivariance: zero for weights that move with the image (a constant), non-zero for a network
+    # that pins its weights to the canvas
+    _, t_eq, _ = pr.training_loss(a, b, s, "equivariance", generator=torch.Generator().manual_seed(0))
+    assert t_eq["reg"] >= 0
+
+    class Pinned(torch.nn.Module):
+        def forward(self, x):
+            xs = torch.linspace(0, 1, x.shape[-1])
+            w = torch.stack([xs.expand(x.shape[-2], -1), 1 - xs.expand(x.shape[-2], -1)])
+            return w.expand(x.shape[0], 2, *x.shape[-2:])
+
+    class Uniform(torch.nn.Module):
+        def forward(self, x):
+            return torch.full((x.shape[0], 2, *x.shape[-2:]), 0.5)
+
+    b2 = nw.NetworkB(m=2, n=2, seed=0)
+    g = lambda: torch.Generator().manual_seed(0)
+    assert pr.training_loss(Pinned(), b2, s, "equivariance", generator=g())[1]["reg"] > 1e-4
+    assert pr.training_loss(Uniform(), b2, s, "equivariance", generator=g())[1]["reg"] < 1e-3
+
+
+@pytest.mark.parametrize("make,msg", [
+    (lambda: nw.NetworkA(m=0), "m \\(weight channels\\) must be >= 1"),
+    (lambda: nw.NetworkA(fraction=0.0), "fraction"),
+    (lambda: nw.NetworkA(fraction=1.5), "fraction"),
+    (lambda: nw.NetworkA(activation="relu"), "activation"),
+    (lambda: nw.NetworkA(m=3)(torch.rand(1, 4, 8, 8)), "smaller than Network A's receptive field"),
+    (lambda: nw.NetworkB(m=3, n=2)(torch.rand(1, 3, 4, 8, 8)), "smaller than Network B's receptive field"),
+    (lambda: nw.NetworkB(m=3, n=2)(torch.rand(1, 4, 4, 32, 32)), "n\\+1=3"),
+    (lambda: nw.NetworkB(m=0, n=2), "m and n must be >= 1"),
+    (lambda: nw.NetworkB(transform="skew"), "transform"),
+    (lambda: nw.NetworkB(init="zeros"), "init"),
+    (lambda: pr.training_loss(nw.NetworkA(m=2), nw.NetworkB(m=2, n=1), torch.rand(1, 2, 4, 32, 32), "bogus"), "regularizer"),
+])
+def test_bad_configuration_is_a_clear_error(make, msg):
+    with pytest.raises(ValueError, match=msg):
+        make()
