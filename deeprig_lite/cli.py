@@ -1,7 +1,12 @@
 """The `deeprig-lite` command line (also `python -m deeprig_lite`).
 
-Subcommands so far:
+Subcommands:
+  demo            train on streamed characters, evaluate on held-out ones, write figures and an animation
   make-dataset a  write a Dataset A file (procedural characters with ground truth)
+  train           train Network A and Network B (a dataset file, or --stream)
+  weights         attachment weights of a trained run for a dataset file or one image
+  evaluate        part metrics, baselines and rig error of a trained run on a file with ground truth
+  animate         rig one image from its generated weights and animate it
   notebook NAME   execute one of the teaching notebooks at full size and keep its figures
 """
 
@@ -86,6 +91,164 @@ def _cmd_make_dataset(args) -> int:
     raise UserError(f"unknown dataset kind {args.kind!r}")
 
 
+def _load_run(run_dir):
+    from . import training
+
+    try:
+        return training.load_run(run_dir)
+    except (FileNotFoundError, training.TrainingError) as e:
+        raise UserError(str(e)) from e
+
+
+def _load_data(path, need_gt=False):
+    from . import dataset
+
+    try:
+        arrays = dataset.load(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise UserError(str(e)) from e
+    if need_gt and "parts" not in arrays:
+        raise UserError(f"{path} has no ground truth (parts, joints, ...): evaluation needs a Dataset A file")
+    return arrays
+
+
+def _check_size(cfg, S, what):
+    if cfg.size != S:
+        raise UserError(f"size mismatch: the model was trained at {cfg.size}x{cfg.size}, {what} is {S}x{S}")
+
+
+def _read_image(path, S):
+    """An RGBA/RGB image file -> premultiplied (1, 4, S, S), resized with anti-aliasing."""
+    import imageio.v3 as iio
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"no image file at {p}")
+    try:
+        img = np.asarray(iio.imread(p))
+    except Exception as e:
+        raise UserError(f"cannot read image {p}: {e}") from e
+    if img.ndim != 3 or img.shape[-1] not in (3, 4):
+        raise UserError(f"image must be (H, W, 4) RGBA or (H, W, 3) RGB, got {img.shape}")
+    x = torch.as_tensor(img[..., :4].astype(np.float32) / 255).permute(2, 0, 1)[None]
+    if x.shape[1] == 3:
+        x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
+    x = torch.cat([x[:, :3] * x[:, 3:], x[:, 3:]], 1)  # premultiply
+    h, w = x.shape[-2:]
+    side = max(h, w)  # pad to a square, keep the aspect ratio
+    x = F.pad(x, ((side - w) // 2, side - w - (side - w) // 2, (side - h) // 2, side - h - (side - h) // 2))
+    return F.interpolate(x, size=(S, S), mode="bilinear", antialias=True, align_corners=False).clamp(0, 1)
+
+
+def _cmd_train(args) -> int:
+    from . import training
+
+    if bool(args.data) == bool(args.stream):
+        raise UserError("give exactly one of --data FILE.npz or --stream")
+    if args.data and not Path(args.data).exists():
+        raise UserError(f"no dataset file at {args.data}")
+    if args.m < 1:
+        raise UserError(f"--m must be >= 1, got {args.m}")
+    if args.data:
+        _load_data(args.data)
+    fields = dict(recipe=args.recipe, data=args.data, m=args.m, size=args.size, n=args.n, max_minutes=args.max_minutes,
+                  max_steps=args.max_steps, seed=args.seed, epochs=args.epochs, mask=args.mask,
+                  lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs)
+    for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling"):
+        if getattr(args, k) is not None:
+            fields[k] = getattr(args, k)
+    try:
+        cfg = training.TrainConfig(**fields)
+        res = training.train(cfg, args.out, resume=args.resume, quiet=args.quiet)
+    except (ValueError, training.TrainingError) as e:
+        raise UserError(str(e)) from e
+    h = res["history"][-1] if res["history"] else {}
+    print(f"{res['stopped']} after {res['step']} steps: test loss {h.get('test_loss', float('nan')):.5f}, "
+          f"part mIoU {h.get('part_miou', float('nan')):.3f}; run in {args.out}")
+    return 0
+
+
+def _cmd_weights(args) -> int:
+    import numpy as np
+
+    from . import dataset, metrics, viz
+
+    rig, cfg = _load_run(args.run)
+    if bool(args.data) == bool(args.image):
+        raise UserError("give exactly one of --data FILE.npz or --image PNG")
+    if args.data:
+        arrays = _load_data(args.data)
+        _check_size(cfg, arrays["bind"].shape[1], args.data)
+        bind = dataset.from_uint8(arrays["bind"])
+    else:
+        bind = _read_image(args.image, cfg.size)
+    w = metrics.learned_weights(rig, bind)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, weights=w.numpy().astype(np.float32))
+    print(f"wrote {out}: weights {tuple(w.shape)} (partition of unity, max |sum - 1| = {(w.sum(1) - 1).abs().max():.1e})")
+    if args.image:
+        import matplotlib.pyplot as plt
+
+        png = out.with_suffix(".png")
+        plt.imsave(png, viz.colorize_weights(w[0], bind[0, 3]))
+        print(f"wrote {png}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    import json
+
+    from . import dataset, metrics
+
+    rig, cfg = _load_run(args.run)
+    arrays = _load_data(args.data, need_gt=True)
+    _check_size(cfg, arrays["bind"].shape[1], args.data)
+    N = min(args.limit, arrays["bind"].shape[0]) if args.limit else arrays["bind"].shape[0]
+    sample = dataset.to_tensors(arrays, slice(0, N))
+    if sample["targets"].shape[1] != cfg.n:
+        raise UserError(f"the model's Network B takes n = {cfg.n} targets, {args.data} has {sample['targets'].shape[1]}")
+    res = metrics.compare_methods(rig, sample, poses=args.poses)
+    res["data"] = {"file": str(args.data), "samples": N}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    from .demo import summary_table
+
+    print(summary_table(res))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_animate(args) -> int:
+    import torch
+
+    from . import metrics, rigging
+
+    rig, cfg = _load_run(args.run)
+    bind = _read_image(args.image, cfg.size)
+    w = metrics.learned_weights(rig, bind)[0]
+    character = rigging.Rig.from_weights(bind[0], w)
+    angles = rigging.wave_motion(character.skeleton.P, args.frames, amplitude=args.amplitude)
+    frames = character.render(angles)
+    if args.dissected:
+        layers = character.render_dissected(angles)  # (k, m, C, H, W)
+        frames = torch.cat([frames, layers.sum(1)], -1)
+    path = rigging.write_animation(frames, args.out, fps=args.fps, scale=args.scale)
+    print(f"wrote {path}: {args.frames} frames, {character.skeleton.P} joints read off the weights")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out, minutes=args.minutes, held_out=args.held_out, seed=args.seed, fresh=args.fresh,
+             quiet=args.quiet, recipe=args.recipe, max_steps=args.max_steps, poses=args.poses)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="deeprig-lite", description="Unsupervised 2D attachment weights (Deep Rigging).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -105,6 +268,71 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
     a.set_defaults(func=_cmd_make_dataset)
+
+    from .training import DEFAULT_RECIPE, RECIPES
+
+    t = sub.add_parser("train", help="train Network A and Network B")
+    t.add_argument("--data", help="dataset .npz (Dataset A or B)")
+    t.add_argument("--stream", action="store_true", help="fresh Dataset A characters every batch instead of a file")
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--m", type=int, default=15, help="weight channels / joints (default 15)")
+    t.add_argument("--recipe", default=DEFAULT_RECIPE, choices=sorted(RECIPES), help=f"training recipe (default {DEFAULT_RECIPE})")
+    t.add_argument("--max-minutes", type=float, help="stop cleanly after this many minutes")
+    t.add_argument("--max-steps", type=int, help="stop cleanly after this many steps")
+    t.add_argument("--epochs", type=int, default=500)
+    t.add_argument("--steps-per-epoch", type=int, help="streaming: steps per epoch (default 50)")
+    t.add_argument("--size", type=int, default=64, help="streaming: image side (default 64)")
+    t.add_argument("--n", type=int, default=4, help="streaming: targets per sample (default 4)")
+    t.add_argument("--alpha", type=float, help="streaming: pose range in degrees")
+    t.add_argument("--coupling", type=float, help="streaming: coupling in [0, 1]")
+    t.add_argument("--lr", type=float)
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--regularizer", choices=["none", "thesis", "identity", "equivariance"])
+    t.add_argument("--mask", action="store_true", help="Network A with a mask head (§3.3.2)")
+    t.add_argument("--lock-b-epochs", type=int, default=0, help="staggered training: freeze Network B for h epochs")
+    t.add_argument("--lock-mask-epochs", type=int, default=0, help="staggered training: freeze the mask head for k epochs")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_cmd_train)
+
+    w = sub.add_parser("weights", help="attachment weights of a trained run")
+    w.add_argument("--run", required=True)
+    w.add_argument("--data", help="dataset .npz: one row of weights per sample's bind image")
+    w.add_argument("--image", help="one RGBA image (a colourised PNG is written beside the array)")
+    w.add_argument("--out", required=True, help="output .npz with array `weights` (N, m, S, S)")
+    w.set_defaults(func=_cmd_weights)
+
+    e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset file with ground truth")
+    e.add_argument("--run", required=True)
+    e.add_argument("--data", required=True)
+    e.add_argument("--out", required=True, help="metrics .json")
+    e.add_argument("--limit", type=int, default=64, help="evaluate the first N samples (default 64; 0 = all)")
+    e.add_argument("--poses", type=int, default=10, help="novel poses for the rig error (default 10)")
+    e.set_defaults(func=_cmd_evaluate)
+
+    an = sub.add_parser("animate", help="rig an image from its generated weights and animate it")
+    an.add_argument("--run", required=True)
+    an.add_argument("--image", required=True)
+    an.add_argument("--out", required=True, help=".gif or .mp4")
+    an.add_argument("--frames", type=int, default=24)
+    an.add_argument("--fps", type=int, default=12)
+    an.add_argument("--amplitude", type=float, default=0.35, help="joint swing in radians")
+    an.add_argument("--scale", type=int, default=3, help="pixel upscaling of the frames")
+    an.add_argument("--dissected", action="store_true", help="also draw each channel's layer (Appendix A-4)")
+    an.set_defaults(func=_cmd_animate)
+
+    d = sub.add_parser("demo", help="train, evaluate on held-out characters, write figures + animation")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--minutes", type=float, default=10.0, help="training time (default 10)")
+    d.add_argument("--max-steps", type=int, help="also stop after this many steps")
+    d.add_argument("--held-out", type=int, default=16, help="held-out characters to evaluate on")
+    d.add_argument("--poses", type=int, default=10, help="novel poses for the rig error")
+    d.add_argument("--recipe", choices=sorted(RECIPES), help=f"training recipe (default {DEFAULT_RECIPE})")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--fresh", action="store_true", help="delete an earlier demo in --out and start clean")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=_cmd_demo)
     p = sub.add_parser("notebook", help="execute a teaching notebook and keep its figures")
     p.add_argument("name", help="notebook number or name, e.g. 01")
     p.add_argument("--out", help="folder for the executed notebook and figures (default runs/notebooks/NAME)")

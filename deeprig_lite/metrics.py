@@ -178,3 +178,48 @@ def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed:
     if poses:
         out.update(rig_error(weights, sample, [p["assignment"] for p in per], poses=poses, seed=seed, state=state))
     return out
+
+
+def learned_weights(rig, bind: torch.Tensor, batch: int = 64) -> torch.Tensor:
+    """Network A's weights for bind images `(N, C, S, S)` -> `(N, m, S, S)` (no grad, in batches)."""
+    dev = next(rig.parameters()).device
+    out = []
+    with torch.no_grad():
+        for k in range(0, bind.shape[0], batch):
+            a = rig.net_a(bind[k:k + batch].to(dev))
+            out.append((a[0] if isinstance(a, tuple) else a).cpu())
+    return torch.cat(out)
+
+
+def compare_methods(rig, sample: dict, state=None, poses: int = 10, seed: int = 0, methods=("bone_heat",)) -> dict:
+    """Metrics of the learned weights beside the classical baselines and the idealised weights, on
+    the same characters (a Dataset A batch with ground truth).
+
+    `psnr`/`ssim`: reconstruction of the sample's target stacks — by Procedure A (the model's own
+    Network B) for the learned weights, and by Eq. 3.2 with the ground-truth transforms for the
+    idealised and baseline weights (which have no Network B). Also `seconds_per_character`."""
+    import time
+
+    from . import baselines, procedure
+
+    stack = torch.cat([sample["bind"][:, None], sample["targets"]], 1)
+    res = {}
+    t0 = time.perf_counter()
+    w = learned_weights(rig, sample["bind"])
+    t_learned = (time.perf_counter() - t0) / len(w)
+    dev = next(rig.parameters()).device
+    with torch.no_grad():
+        outs = [procedure.procedure_a(rig.net_a, rig.net_b, stack[k:k + 32].to(dev)).output.cpu() for k in range(0, len(stack), 32)]
+    res["learned"] = {**evaluate_weights(w, sample, poses, seed, state), **reconstruction(torch.cat(outs), sample["targets"]),
+                      "seconds_per_character": t_learned}
+    tinv = transforms.invert(sample["target_transforms"])
+    others = {"ideal": (characters.idealised_weights(sample["parts"]), 0.0)}
+    for method in methods:
+        t0 = time.perf_counter()
+        wb = torch.stack([baselines.baseline_weights(method, sample["joints"][i], sample["parents"], sample["parts"][i],
+                                                     sample["bind"][i, 3]) for i in range(len(w))])
+        others[method] = (wb, (time.perf_counter() - t0) / len(w))
+    for name, (wb, secs) in others.items():
+        rec = reconstruction(skinning.render_eq32(sample["bind"], wb, tinv), sample["targets"])
+        res[name] = {**evaluate_weights(wb, sample, poses, seed, state), **rec, "seconds_per_character": secs}
+    return res

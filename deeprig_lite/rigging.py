@@ -334,3 +334,13 @@ def _write_mp4_ffmpeg(imgs: np.ndarray, path: str, fps: int):
     for im in imgs:
         writer.send(np.ascontiguousarray(im))
     writer.close()
+
+
+def wave_motion(P: int, frames: int = 24, amplitude: float = 0.35) -> torch.Tensor:
+    """Generic local angles `(frames, P)` for any skeleton: every non-root joint swings sinusoidally,
+    each with its own phase, the root stays still."""
+    t = torch.linspace(0, 2 * np.pi, frames + 1)[:-1, None]
+    phase = torch.arange(P, dtype=torch.float32)[None] * 1.3
+    a = amplitude * torch.sin(t + phase)
+    a[:, 0] = 0
+    return a

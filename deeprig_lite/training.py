@@ -37,6 +37,9 @@ RECIPES = {
 }
 
 
+DEFAULT_RECIPE = "thesis"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
+
+
 @dataclass
 class TrainConfig:
     """Everything a run needs; saved as `config.json`."""
@@ -249,7 +252,10 @@ def plot_history(history: list, path: Path):
     ep = [h["epoch"] for h in history]
     ax.plot(ep, [h["train_loss"] for h in history], color="tab:blue", label="train")
     ax.plot(ep, [h["test_loss"] for h in history], color="tab:orange", label="test")
-    ax.set_xlabel("epoch"); ax.set_ylabel("L2 loss (Eq. 3.3)"); ax.set_yscale("log"); ax.legend()
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("L2 loss (Eq. 3.3)")
+    ax.set_yscale("log")
+    ax.legend()
     ax.set_title("Loss per epoch (cf. Fig. 4-2)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)

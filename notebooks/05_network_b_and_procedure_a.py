@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
 
-from deeprig_lite import characters, networks, procedure, skinning, transforms, viz
+from deeprig_lite import characters, networks, procedure, transforms, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
