@@ -16,6 +16,7 @@ to ground-truth parts with the Hungarian algorithm on IoU.
 """
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -37,14 +38,15 @@ def iou_matrix(pred: np.ndarray, parts: np.ndarray, m: int, P: int) -> np.ndarra
     return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
 
 
-def match_channels(weights: torch.Tensor, parts: torch.Tensor) -> dict:
+def match_channels(weights: torch.Tensor, parts: torch.Tensor, P: int | None = None) -> dict:
     """Hungarian matching of channels to parts on IoU for one character.
 
     weights `(m, H, W)`, parts `(H, W)` int (-1 background). Returns `{"assignment": {part: channel},
     "iou": (m, P) matrix, "pred": label map}`."""
     m = weights.shape[0]
     par = parts.cpu().numpy().astype(np.int64)
-    P = int(par.max()) + 1 if (par >= 0).any() else 0
+    if P is None:
+        P = int(par.max()) + 1 if (par >= 0).any() else 0
     pred = weights.argmax(0).cpu().numpy()
     iou = iou_matrix(pred, par, m, P)
     rows, cols = linear_sum_assignment(-iou)
@@ -59,18 +61,20 @@ def _cover(pred: np.ndarray, parts: np.ndarray, m: int, P: int) -> np.ndarray:
     return c / np.maximum(np.bincount(parts[fg], minlength=P)[:P], 1)[None]
 
 
-def part_metrics(weights: torch.Tensor, parts: torch.Tensor, min_component: int = 3) -> dict:
-    """Part-level metrics of one character: `part_miou`, `per_part_iou`, `grouped_channels`,
-    `split_parts`, `disconnected_channels`, and the matching."""
+def part_metrics(weights: torch.Tensor, parts: torch.Tensor, min_component: int = 3, P: int | None = None) -> dict:
+    """Part-level metrics of one character: `part_miou`, `per_part_iou` (NaN for parts not in the
+    image), `grouped_channels`, `split_parts`, `disconnected_channels`, and the matching.
+    P: the number of ground-truth parts (default: the largest label + 1)."""
     from skimage import measure
 
-    mt = match_channels(weights, parts)
+    mt = match_channels(weights, parts, P)
     iou, pred = mt["iou"], mt["pred"]
     m, P = iou.shape
     par = parts.cpu().numpy().astype(np.int64)
-    per_part = [float(iou[mt["assignment"][j], j]) if j in mt["assignment"] else 0.0 for j in range(P)]
-    cover = _cover(np.where(par >= 0, pred, 0), par, m, P)
     present = np.bincount(par[par >= 0], minlength=P)[:P] > 0
+    per_part = [(float(iou[mt["assignment"][j], j]) if j in mt["assignment"] else 0.0) if present[j] else float("nan")
+                for j in range(P)]
+    cover = _cover(np.where(par >= 0, pred, 0), par, m, P)
     grouped = int(((cover >= 0.3) & present[None]).sum(1).__ge__(2).sum())
     split = int(((cover.max(0) < 0.7) & present).sum())
     disconnected = 0
@@ -81,7 +85,7 @@ def part_metrics(weights: torch.Tensor, parts: torch.Tensor, min_component: int 
         lab = measure.label(region, connectivity=2)
         sizes = np.bincount(lab.ravel())[1:]
         disconnected += int((sizes >= min_component).sum() > 1)
-    return {"part_miou": float(np.mean([v for v, ok in zip(per_part, present) if ok])), "per_part_iou": per_part,
+    return {"part_miou": float(np.nanmean(per_part)) if present.any() else 0.0, "per_part_iou": per_part,
             "grouped_channels": grouped, "split_parts": split, "disconnected_channels": disconnected,
             "assignment": mt["assignment"]}
 
@@ -169,11 +173,14 @@ def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed:
     """All weight metrics over N characters with ground truth (means; per-part IoU averaged per part).
 
     weights `(N, m, S, S)`; sample: a Dataset A batch (bind, parts, joints, parents)."""
-    per = [part_metrics(weights[i], sample["parts"][i]) for i in range(weights.shape[0])]
+    P = len(sample["parents"])
+    per = [part_metrics(weights[i], sample["parts"][i], P=P) for i in range(weights.shape[0])]
     props = [weight_properties(weights[i], sample["bind"][i, 3] if sample["bind"].shape[1] == 4 else
                                (sample["parts"][i] >= 0).float()) for i in range(weights.shape[0])]
     out = {k: float(np.mean([p[k] for p in per])) for k in ("part_miou", "grouped_channels", "split_parts", "disconnected_channels")}
-    out["per_part_iou"] = np.mean([p["per_part_iou"] for p in per], 0).round(4).tolist()
+    with warnings.catch_warnings():  # a part absent from every image gives NaN, on purpose
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out["per_part_iou"] = np.nanmean([p["per_part_iou"] for p in per], 0).round(4).tolist()
     out.update({k: float(np.mean([p[k] for p in props])) for k in props[0]})
     if poses:
         out.update(rig_error(weights, sample, [p["assignment"] for p in per], poses=poses, seed=seed, state=state))
