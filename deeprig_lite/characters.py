@@ -268,7 +268,7 @@ def render_views(geom: dict, app: dict, world: torch.Tensor, S: int) -> tuple:
 
 def generate(
     N: int, config: CharacterConfig | None = None, seed: int = 0, background_image=None, chunk: int = 256, progress: bool = False,
-    return_state: bool = False,
+    return_state: bool = False, same_character: bool = False,
 ) -> dict:
     """N Dataset A samples (Algorithm 1), deterministic from `(seed, chunk)`.
 
@@ -277,7 +277,9 @@ def generate(
       target_parts (N, n, S, S), target_transforms (N, n, P, 2, 3) bind -> target pixel maps,
       joints (N, P, 2) bind pivots, parents (P,), part_names (list of P);
     with `return_state`, also `state`: the geometry and appearance, to render new poses of the same
-    characters with `render_views(state["geom"], state["app"], world, S)`."""
+    characters with `render_views(state["geom"], state["app"], world, S)`.
+    `same_character`: one character (drawn once from the seed) in N different pose sets — the
+    per-character regime of the thesis's Dataset B."""
     cfg = (config or CharacterConfig()).validate()
     if N < 1:
         raise ValueError(f"N (samples) must be >= 1, got {N}")
@@ -288,10 +290,16 @@ def generate(
     from tqdm.auto import tqdm
 
     bar = tqdm(total=N, desc="Dataset A", unit="sample", disable=not progress)
+    if same_character:
+        geom1, app1 = bind_geometry(1, S, g), _sample_appearance(1, g)
     for start in range(0, N, chunk):
         Nc = min(chunk, N - start)
-        geom = bind_geometry(Nc, S, g)
-        app = _sample_appearance(Nc, g)
+        if same_character:
+            geom = {k: v.expand(Nc, *v.shape[1:]).clone() for k, v in geom1.items()}
+            app = {k: v.expand(Nc, *v.shape[1:]).clone() for k, v in app1.items()}
+        else:
+            geom = bind_geometry(Nc, S, g)
+            app = _sample_appearance(Nc, g)
         angles = sample_angles(Nc, n, cfg.alpha, cfg.coupling, g)  # (Nc, n, P)
         shift = (2 * torch.rand(Nc, n, 2, generator=g) - 1) * cfg.shift * S
         T = skeleton.forward_kinematics(angles, geom["joints"][:, None], PARENTS, root_translation=shift)
@@ -353,7 +361,7 @@ def skeleton_of(sample: dict, i: int = 0) -> skeleton.Skeleton:
 
 
 def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, seed: int = 0, force: bool = False,
-                   quiet: bool = False, background_image=None):
+                   quiet: bool = False, background_image=None, same_character: bool = False):
     """Write a Dataset A file (schema of `dataset`) atomically; returns its path.
 
     Idempotent: an existing file made with the same parameters is kept (and said so); one made with
@@ -366,8 +374,8 @@ def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, see
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
     out = Path(out)
-    meta = {"generator": "dataset_a", "params": cfg.to_dict(), "seed": int(seed), "samples": int(samples),
-            "deeprig_lite": __version__}
+    meta = {"generator": "dataset_a", "params": {**cfg.to_dict(), "same_character": same_character}, "seed": int(seed),
+            "samples": int(samples), "deeprig_lite": __version__}
     if out.exists() and not force:
         try:
             old = dataset.load(out)["meta"]
@@ -379,7 +387,7 @@ def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, see
                 print(f"{out} exists with the same parameters: kept (force to rebuild)")
             return out
         raise ValueError(f"{out} exists with different parameters or is not a dataset file; use --force to overwrite it")
-    res = generate(samples, cfg, seed=seed, background_image=background_image, progress=not quiet)
+    res = generate(samples, cfg, seed=seed, background_image=background_image, progress=not quiet, same_character=same_character)
     dataset.save(out, dataset.arrays_from_samples(res), meta)
     if not quiet:
         print(f"wrote {out}: {samples} samples, S={cfg.size}, n={cfg.n} ({out.stat().st_size / 2**20:.1f} MiB)")

@@ -16,6 +16,7 @@ skew for elastic characters). Initialisation (`init`) is a documented choice: "r
 the transforms start random, which §3.4.2's locking relies on) or "identity".
 """
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -161,6 +162,79 @@ class NetworkBConfig:
     width: int = 32  # channels of the first layer
     coords: bool = True  # coordinate channels on the input
     norm: bool = False  # GroupNorm after every convolution
+    design: str = "regress"  # "regress" (the thesis: the whole stack -> numbers) or "keypoints" (see KeypointNetworkB)
+    temperature: float = 0.1  # keypoints: softmax temperature of the heatmaps
+
+
+class KeypointNetworkB(nn.Module):
+    """Network B, keypoint design (our variant, after FOMM/MRAA): one shared network reads each image
+    of the stack on its own and finds, per joint, a keypoint (soft-argmax of a heatmap) and an
+    orientation (heatmap-pooled cos/sin). The transform of joint j into target t is the rigid map
+    that takes the target's keypoint and orientation to the bind image's:
+    T⁻¹_norm(x) = R(φ_bind − φ_t) (x − p_t) + p_bind. Same inputs and outputs as `NetworkB`;
+    the joints' identities are shared across images, which the regressing design must learn."""
+
+    def __init__(self, cfg: "NetworkBConfig", seed: int | None = None):
+        super().__init__()
+        self.config = cfg
+        if cfg.transform != "rigid":
+            raise ValueError("the keypoint design of Network B predicts rigid transforms only")
+        w = max(4, cfg.width // 2)  # it runs on every image of the stack: kept light
+        cin = cfg.in_channels + (2 if cfg.coords else 0)
+        self.e1, self.e2, self.e3 = _conv(cin, w, norm=cfg.norm), _conv(w, 2 * w, norm=cfg.norm), _conv(2 * w, 2 * w, norm=cfg.norm)
+        self.d = _conv(4 * w, 2 * w, k=1, norm=cfg.norm)
+        self.out = nn.Conv2d(2 * w, 3 * cfg.m, 1)  # heatmap logit, cos, sin per joint, at S/2
+        g = torch.Generator().manual_seed(seed if seed is not None else 0)
+        # distinct starting places for the joints' keypoints (a weak prior, learnable away)
+        self.register_buffer("prior_centres", 1.2 * torch.rand(cfg.m, 2, generator=g) - 0.6)
+        with torch.no_grad():
+            self.out.weight.mul_(0.1)
+            self.out.bias.zero_()
+            ang = 2 * math.pi * torch.rand(cfg.m, generator=g)
+            self.out.bias[cfg.m:2 * cfg.m] = ang.cos()
+            self.out.bias[2 * cfg.m:] = ang.sin()
+
+    def keypoints(self, images: torch.Tensor):
+        """images `(N, C, S, S)` -> keypoints `(N, m, 2)` normalised (x, y), angles `(N, m)`, heatmaps."""
+        N, C, H, W = images.shape
+        x = images
+        if self.config.coords:
+            x = torch.cat([x, coord_channels(N, H, W, x.device, x.dtype)], 1)
+        e1 = self.e1(x)  # (N, w, S, S)
+        e2 = self.e2(F.max_pool2d(e1, 2))  # (N, 2w, S/2)
+        e3 = self.e3(F.max_pool2d(e2, 2))  # (N, 2w, S/4)
+        d = self.d(torch.cat([F.interpolate(e3, size=e2.shape[-2:], mode="bilinear", align_corners=False), e2], 1))
+        z = self.out(d)  # (N, 3m, S/2, S/2)
+        m = self.config.m
+        h, w = z.shape[-2:]
+        grid = coord_channels(1, h, w, z.device, z.dtype)[0]  # (2, h, w)
+        prior = -(grid[None] - self.prior_centres[:, :, None, None]).square().sum(1) / (2 * 0.35**2)  # (m, h, w)
+        logits = (z[:, :m] + prior[None]) / self.config.temperature
+        heat = torch.softmax(logits.flatten(2), -1).view(N, m, h, w)
+        kp = torch.einsum("nmhw,chw->nmc", heat, grid)  # (N, m, 2)
+        cs = torch.einsum("nmhw,nmhw->nm", heat, z[:, m:2 * m]), torch.einsum("nmhw,nmhw->nm", heat, z[:, 2 * m:])
+        return kp, torch.atan2(cs[1], cs[0]), heat
+
+    def params(self, stack: torch.Tensor) -> torch.Tensor:
+        cfg = self.config
+        if stack.ndim != 5 or stack.shape[1] != cfg.n + 1 or stack.shape[2] != cfg.in_channels:
+            raise ValueError(f"stack must be (B, n+1={cfg.n + 1}, C={cfg.in_channels}, S, S), got {tuple(stack.shape)}")
+        B, V, C, H, W = stack.shape
+        if min(H, W) < 16:
+            raise ValueError(f"image {H}x{W} is smaller than Network B's receptive field needs (16x16)")
+        kp, ang, _ = self.keypoints(stack.reshape(B * V, C, H, W))
+        kp, ang = kp.view(B, V, -1, 2), ang.view(B, V, -1)
+        dphi = ang[:, :1] - ang[:, 1:]  # (B, n, m) bind minus target orientation
+        c, s = dphi.cos(), dphi.sin()
+        pt, pb = kp[:, 1:], kp[:, :1].expand_as(kp[:, 1:])  # (B, n, m, 2)
+        ax = pb[..., 0] - (c * pt[..., 0] - s * pt[..., 1])
+        ay = pb[..., 1] - (s * pt[..., 0] + c * pt[..., 1])
+        return torch.stack([dphi, ax, ay], -1)  # (B, n, m, 3): θ, Δx, Δy of T⁻¹_norm
+
+    def forward(self, stack: torch.Tensor) -> torch.Tensor:
+        p = self.params(stack)
+        H, W = stack.shape[-2:]
+        return transforms.to_pixel(transforms.rigid(p[..., 0], p[..., 1], p[..., 2]), H, W)
 
 
 class NetworkB(nn.Module):
@@ -175,6 +249,8 @@ class NetworkB(nn.Module):
             raise ValueError(f"transform must be 'rigid' or 'affine', got {cfg.transform!r}")
         if cfg.init not in ("random", "identity"):
             raise ValueError(f"init must be 'random' or 'identity', got {cfg.init!r}")
+        if cfg.design not in ("regress", "keypoints"):
+            raise ValueError(f"design must be 'regress' or 'keypoints', got {cfg.design!r}")
         self.config = cfg
         w = cfg.width
         cin = (cfg.n + 1) * cfg.in_channels + (2 if cfg.coords else 0)
@@ -241,3 +317,12 @@ def config_dict(net) -> dict:
 
 
 __all__ = ["NetworkA", "NetworkAConfig", "NetworkB", "NetworkBConfig", "joint_hints", "coord_channels"]
+
+
+def make_network_b(config: NetworkBConfig | None = None, seed: int | None = None, **kw) -> nn.Module:
+    """Network B of the configured design ("regress": `NetworkB`, "keypoints": `KeypointNetworkB`)."""
+    cfg = config or NetworkBConfig(**kw)
+    if cfg.design == "keypoints":
+        NetworkB(NetworkBConfig(**{**asdict(cfg), "design": "regress"}))  # same argument checks
+        return KeypointNetworkB(cfg, seed)
+    return NetworkB(cfg, seed)

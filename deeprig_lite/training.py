@@ -65,6 +65,7 @@ class TrainConfig:
     reg_weight: float = 1.0
     init: str = "random"  # Network B's initial transforms: random (thesis) / identity
     transform: str = "rigid"  # Network B output: rigid / affine
+    b_design: str = "regress"  # Network B: "regress" (thesis) or "keypoints" (networks.KeypointNetworkB)
     fraction: float = 0.75  # Network A weights-texture size
     activation: str = "softmax"  # Network A: softmax / sigmoid (thesis text)
     mask: bool = False  # Network A mask head (§3.3.2)
@@ -120,8 +121,8 @@ class Rig(nn.Module):
         super().__init__()
         self.net_a = networks.NetworkA(m=cfg.m, in_channels=in_channels, fraction=cfg.fraction,
                                        activation=cfg.activation, mask=cfg.mask)
-        self.net_b = networks.NetworkB(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
-                                       init=cfg.init, seed=cfg.seed)
+        self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
+                                             init=cfg.init, design=cfg.b_design, seed=cfg.seed)
 
     def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None):
         loss, terms, out = procedure.training_loss(self.net_a, self.net_b, stack, regularizer, reg_weight,
@@ -217,7 +218,7 @@ def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise TrainingError(f"checkpoint {path} is not a deeprig-lite checkpoint")
     if cfg is not None:
-        keys = ("m", "n", "size", "mask", "transform", "fraction", "activation", "data", "recipe", "seed")
+        keys = ("m", "n", "size", "mask", "transform", "b_design", "fraction", "activation", "data", "recipe", "seed")
         diff = {k: (ck["config"].get(k), getattr(cfg, k)) for k in keys if ck["config"].get(k) != getattr(cfg, k)}
         if diff:
             raise TrainingError(f"checkpoint {path} was made with another configuration: "

@@ -1,0 +1,96 @@
+"""Rig quality (issue: make the learned weights isolate body parts): both regimes within their budgets.
+
+    python benchmarks/rig_quality.py [--recipe NAME] [--minutes 10]      # full size (default)
+    DEEPRIG_SMOKE=1 python benchmarks/rig_quality.py                      # a quick check of the code path
+
+1. Streaming Dataset A at 64², m = 15, for `--minutes` on this machine: held-out part mIoU (characters
+   never seen in training), grouped channels per character, largest-channel share.
+2. Per-character: one Dataset A character, 300 samples of it (10 % held out), for `--minutes`:
+   part mIoU of its weights, and the reconstruction MSE of its held-out poses against the
+   true-parts ceiling (idealised weights and ground-truth transforms through the same Eq. 3.2).
+Ends with one JSON line: `streaming_part_miou`, `streaming_grouped`, `character_part_miou`,
+`character_mse`, `seconds` (and more).
+"""
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import torch
+
+from deeprig_lite import characters, dataset, metrics, procedure, skinning, training, transforms
+from deeprig_lite.config import SMOKE
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--recipe", default=training.DEFAULT_RECIPE, choices=sorted(training.RECIPES))
+    ap.add_argument("--minutes", type=float, default=0.2 if SMOKE else 10.0, help="budget of each regime")
+    ap.add_argument("--size", type=int, default=32 if SMOKE else 64)
+    ap.add_argument("--held-out", type=int, default=8 if SMOKE else 64)
+    ap.add_argument("--samples", type=int, default=40 if SMOKE else 300, help="per-character regime: samples")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="keep the runs here (default: a temporary folder)")
+    ap.add_argument("--regimes", nargs="+", default=["streaming", "character"])
+    args = ap.parse_args(argv)
+    work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rig_quality_"))
+    t_all = time.perf_counter()
+    res = {"recipe": args.recipe, "size": args.size, "minutes": args.minutes, "threads": torch.get_num_threads()}
+    S = args.size
+
+    if "streaming" in args.regimes:
+        run = work / "streaming"
+        shutil.rmtree(run, ignore_errors=True)
+        cfg = training.TrainConfig(recipe=args.recipe, size=S, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
+                                   snapshot=False)
+        t0 = time.perf_counter()
+        r = training.train(cfg, run, quiet=True)
+        held = characters.generate(args.held_out, characters.CharacterConfig(size=S), seed=424_242 + args.seed)
+        w = metrics.learned_weights(r["rig"], held["bind"])
+        ev = metrics.evaluate_weights(w, held, poses=0)
+        share = training.collapse_metrics(w, held["bind"][:, 3])
+        res.update(streaming_part_miou=round(ev["part_miou"], 4), streaming_grouped=round(ev["grouped_channels"], 3),
+                   streaming_split=round(ev["split_parts"], 3), streaming_largest_share=round(share["collapse"], 4),
+                   streaming_steps=r["step"], streaming_seconds=round(time.perf_counter() - t0, 1))
+        print(f"streaming: {r['step']} steps, held-out part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, "
+              f"largest share {share['collapse']:.3f}", flush=True)
+
+    if "character" in args.regimes:
+        data = work / "character.npz"
+        characters.make_dataset_a(data, args.samples, characters.CharacterConfig(size=S), seed=args.seed + 7, force=True, quiet=True,
+                                  same_character=True)
+        run = work / "character"
+        shutil.rmtree(run, ignore_errors=True)
+        cfg = training.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
+                                   seed=args.seed, snapshot=False)
+        t0 = time.perf_counter()
+        r = training.train(cfg, run, quiet=True)
+        arrays = dataset.load(data)
+        _, test_idx = dataset.split_indices(args.samples, cfg.test_fraction, seed=args.seed)
+        test = dataset.to_tensors(arrays, test_idx)
+        stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
+        with torch.no_grad():
+            out = procedure.procedure_a(r["rig"].net_a, r["rig"].net_b, stack)
+        mse = float(procedure.l2(out.output, test["targets"]))
+        ideal = characters.idealised_weights(test["parts"])
+        ceiling = float(procedure.l2(skinning.render_eq32(test["bind"], ideal, transforms.invert(test["target_transforms"])),
+                                     test["targets"]))
+        ev = metrics.evaluate_weights(out.weights[:1], {k: (v[:1] if torch.is_tensor(v) and v.ndim > 1 else v) for k, v in test.items()},
+                                      poses=0)
+        res.update(character_part_miou=round(ev["part_miou"], 4), character_mse=round(mse, 6), character_ceiling_mse=round(ceiling, 6),
+                   character_mse_ratio=round(mse / ceiling, 2), character_grouped=ev["grouped_channels"], character_steps=r["step"],
+                   character_seconds=round(time.perf_counter() - t0, 1))
+        print(f"per-character: {r['step']} steps, part mIoU {ev['part_miou']:.3f}, held-out MSE {mse:.5f} "
+              f"(ceiling {ceiling:.5f}, ratio {mse / ceiling:.2f})", flush=True)
+    res["seconds"] = round(time.perf_counter() - t_all, 1)
+    if not args.out:
+        shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 06 · Training (§3.4, §4.1-4.2, Fig. 4-1, 4-2, 4-5, 4-6)
+#
+# In this notebook we will:
+# 1. train Network A and Network B together through the Eq. 3.2 renderer with the thesis's
+#    methodology (Adam, learning rate 2.2e-4, batch 8, L2 loss) — the `thesis` recipe;
+# 2. do it twice, side by side: on a fixed set of ~500 samples, as the thesis did, and on a stream of
+#    fresh characters — and measure the overfitting the thesis reports as the train/test gap;
+# 3. look at what the thesis shows: the output images per epoch (Fig. 4-1), the loss curves
+#    (Fig. 4-2), and the weights after one and after many epochs (Fig. 4-5/4-6), with the part
+#    metrics the thesis does not report.
+#
+# The same runs from a shell: `deeprig-lite train --stream --out runs/stream --max-minutes 10`.
+
+# %%
+import json
+from pathlib import Path
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import matplotlib.image as mpimg
+import matplotlib.pyplot as plt
+import torch
+
+from deeprig_lite import characters, metrics, training, viz
+from deeprig_lite.config import SMOKE
+
+# %% [markdown]
+# ## Configuration
+
+# %%
+S = 32 if SMOKE else 64  # image side
+M = 15  # weight channels
+N_FIXED = 24 if SMOKE else 500  # samples in the fixed dataset (the thesis: ~500)
+MINUTES = 0.15 if SMOKE else 8.0  # training budget of each run
+STEPS_PER_EPOCH = 5 if SMOKE else 50  # streaming "epoch"
+OUT = viz.fig_dir() / "06_runs"  # run directories
+SEED = 0
+
+# %% [markdown]
+# ## 1. A fixed dataset, and a stream
+#
+# The fixed run makes epochs over a file of `N_FIXED` samples with a 10 % test split; the
+# streaming run draws fresh characters every batch (an epoch is `STEPS_PER_EPOCH` steps) and tests
+# on characters it never trains on. Both stop cleanly at the time budget with a checkpoint.
+
+# %%
+data_file = OUT / "dataset_a_fixed.npz"
+characters.make_dataset_a(data_file, N_FIXED, characters.CharacterConfig(size=S), seed=SEED, force=True, quiet=True)
+runs = {}
+for name, kw in {"fixed": dict(data=str(data_file)), "stream": dict(steps_per_epoch=STEPS_PER_EPOCH)}.items():
+    cfg = training.TrainConfig(recipe="thesis", size=S, m=M, epochs=100_000, max_minutes=MINUTES, seed=SEED, **kw)
+    run_dir = OUT / name
+    if run_dir.exists():
+        import shutil
+
+        shutil.rmtree(run_dir)
+    runs[name] = training.train(cfg, run_dir, quiet=True)
+    h = runs[name]["history"][-1]
+    print(f"{name:6s}: {runs[name]['step']} steps in {h['seconds']:.0f} s; train {h['train_loss']:.5f}, test {h['test_loss']:.5f} "
+          f"(gap {h['test_loss'] - h['train_loss']:+.5f}); part mIoU {h['part_miou']:.3f}, largest channel {h['collapse']:.2f}")
+
+# %% [markdown]
+# ## 2. Loss curves (Fig. 4-2)
+#
+# Train (blue) and test (orange) loss per epoch. The thesis saw them diverge on its ~500 samples
+# and concluded its networks overfit; with a stream every training batch is new, so the two
+# curves measure the same thing.
+
+# %%
+fig, axs = plt.subplots(1, 2, figsize=(10, 3.2))
+for ax, name in zip(axs, runs):
+    hist = runs[name]["history"]
+    ax.plot([h["epoch"] for h in hist], [h["train_loss"] for h in hist], color="tab:blue", label="train")
+    ax.plot([h["epoch"] for h in hist], [h["test_loss"] for h in hist], color="tab:orange", label="test")
+    ax.set_title(f"{name}: loss per epoch"); ax.set_xlabel("epoch"); ax.set_ylabel("L2"); ax.legend()
+viz.savefig(fig, "06_loss_curves")
+plt.show()
+for name in runs:
+    hist = runs[name]["history"]
+    gap = [h["test_loss"] - h["train_loss"] for h in hist]
+    print(f"{name:6s}: train/test gap at the last epoch {gap[-1]:+.5f}, mean over the last third {sum(gap[-max(1, len(gap) // 3):]) / max(1, len(gap) // 3):+.5f}")
+
+# %% [markdown]
+# ## 3. Output images per epoch (Fig. 4-1)
+#
+# After every epoch the trainer runs Procedure A on a held-out sample and saves bind, targets,
+# output stack and colourised weights to `snapshots/`.
+
+# %%
+snaps = sorted((OUT / "stream" / "snapshots").glob("epoch_*.png"))
+show = [snaps[0], snaps[len(snaps) // 2], snaps[-1]] if len(snaps) >= 3 else snaps
+fig, axs = plt.subplots(len(show), 1, figsize=(9, 3.6 * len(show)))
+for ax, p in zip(list(axs) if len(show) > 1 else [axs], show):
+    ax.imshow(mpimg.imread(p)); ax.set_axis_off(); ax.set_title(p.stem)
+plt.show()
+
+# %% [markdown]
+# ## 4. Weights after one epoch and after many (Fig. 4-5 / 4-6)
+#
+# One epoch in, the weights are near uniform (the thesis raised the exposure to see anything);
+# later, channels take parts. We resume a short run for one epoch to get the "after 1 epoch"
+# weights — resuming from a checkpoint reproduces an uninterrupted run exactly.
+
+# %%
+one = training.train(training.TrainConfig(recipe="thesis", size=S, m=M, epochs=1, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED),
+                     OUT / "one_epoch", quiet=True) if not (OUT / "one_epoch").exists() else {"rig": training.load_run(OUT / "one_epoch")[0]}
+held = characters.generate(4, characters.CharacterConfig(size=S), seed=4242)
+w1 = metrics.learned_weights(one["rig"], held["bind"])
+wn = metrics.learned_weights(runs["stream"]["rig"], held["bind"])
+fig, axs = plt.subplots(2, 4, figsize=(8, 4.2))
+for i in range(4):
+    viz.show(axs[0, i], viz.colorize_weights(w1[i] ** 0.5, held["bind"][i, 3]), "after 1 epoch (exposure up)" if i == 0 else None)
+    viz.show(axs[1, i], viz.colorize_weights(wn[i], held["bind"][i, 3]), "after training" if i == 0 else None)
+viz.savefig(fig, "06_weights_epochs")
+plt.show()
+for label, w in (("after 1 epoch", w1), ("after training", wn)):
+    r = metrics.evaluate_weights(w, held, poses=0)
+    print(f"{label:15s}: part mIoU {r['part_miou']:.3f}, grouped channels {r['grouped_channels']:.1f}, "
+          f"influences per pixel {r['influences']:.1f}")
+
+# %% [markdown]
+# ## 5. What the history holds
+#
+# Every epoch's record in `history.jsonl`: losses, the collapse metric (the largest channel's share
+# of the character's weight mass, and the channels holding ≥ 2 % of it) and the part metrics.
+
+# %%
+print(json.dumps(runs["stream"]["history"][-1], indent=1))
+print("run directory:", sorted(p.name for p in Path(runs["stream"]["run_dir"]).iterdir()))
+
+# %% [markdown]
+# Training on Dataset B (real footage, Fig. 4-3/4-4/4-7) uses the same trainer with a Dataset B
+# file: `deeprig-lite train --data dataset_b.npz --out runs/b --m 10` (notebook 03 makes the file).
+#
+# ## Summary
+# - The `thesis` recipe trains both networks end to end through Eq. 3.2; runs are resumable and
+#   stop cleanly at a budget.
+# - A fixed ~500-sample set shows the train/test gap the thesis reports; a stream of fresh
+#   characters closes it.
+# - Within minutes on a CPU the thesis recipe gives weights that group parts coarsely; the part
+#   mIoU above measures how far that is from isolating body parts (see `results/rig_quality.md`
+#   for what it takes to get further).
+#
+# ## Exercises
+# 1. Train the fixed run for longer: when does the test loss stop falling while the train loss
+#    still does?
+# 2. Compare `--regularizer identity` with the default: does the part mIoU move?
+# 3. Kill a run with Ctrl-C half-way and `--resume` it. Compare `steps.jsonl` with an
+#    uninterrupted run.

@@ -1,0 +1,133 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 07 · Staggered training and the mask collapse (§3.4.2, Fig. 3-15)
+#
+# In this notebook we will:
+# 1. train with masking enabled (§3.3.2: Network A's extra mask head, characters over a background)
+#    with and without locking the mask head for the first k epochs, and follow the **collapse
+#    metric** — the largest channel's share of the character's weight mass (1.0 = one channel
+#    holds everything, the failure of Fig. 3-15) — epoch by epoch;
+# 2. draw the outputs the thesis describes for the collapse: the bind image, barely moved;
+# 3. lock Network B for the first h epochs, as §3.4.2 suggests for low pose variance, and measure
+#    what it changes.
+#
+# The thesis reports the collapse qualitatively; here it is a number, whatever it turns out to be.
+
+# %%
+import shutil
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import matplotlib.pyplot as plt
+import torch
+
+from deeprig_lite import procedure, training, viz
+from deeprig_lite.config import SMOKE
+
+# %% [markdown]
+# ## Configuration
+
+# %%
+S = 32  # image side (small: several runs below)
+M = 13  # weight channels (the thesis's Dataset A setting)
+EPOCHS = 3 if SMOKE else 24  # epochs per run
+STEPS_PER_EPOCH = 3 if SMOKE else 40  # streaming steps per epoch
+LOCK_EPOCHS = 1 if SMOKE else 10  # k and h: the thesis locked the mask head for 10-20 epochs
+BACKGROUND = "noise"  # characters over a background, so the mask has something to do
+OUT = viz.fig_dir() / "07_runs"
+SEED = 0
+
+
+def run(name, **kw):
+    d = OUT / name
+    shutil.rmtree(d, ignore_errors=True)
+    cfg = training.TrainConfig(recipe="thesis", size=S, m=M, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
+                               background=BACKGROUND, snapshot=False, **kw)
+    return training.train(cfg, d, quiet=True)
+
+
+# %% [markdown]
+# ## 1. Masking, with and without locking the mask head
+
+# %%
+runs = {"mask, unlocked": run("mask_free", mask=True),
+        f"mask locked {LOCK_EPOCHS} epochs": run("mask_locked", mask=True, lock_mask_epochs=LOCK_EPOCHS)}
+fig, axs = plt.subplots(1, 2, figsize=(10, 3.2))
+for name, r in runs.items():
+    hist = r["history"]
+    axs[0].plot([h["epoch"] for h in hist], [h["collapse"] for h in hist], marker=".", label=name)
+    axs[1].plot([h["epoch"] for h in hist], [h["test_loss"] for h in hist], marker=".", label=name)
+axs[0].set_title("largest channel's share of the weight mass"); axs[0].set_xlabel("epoch"); axs[0].set_ylim(0, 1.05)
+axs[1].set_title("test loss (L2)"); axs[1].set_xlabel("epoch")
+for ax in axs:
+    ax.legend(fontsize=8)
+viz.savefig(fig, "07_collapse_curves")
+plt.show()
+print(f"{'run':>24} {'final share':>12} {'max share':>10} {'channels >= 2 %':>16} {'test loss':>10} {'part mIoU':>10}")
+for name, r in runs.items():
+    h = r["history"]
+    print(f"{name:>24} {h[-1]['collapse']:12.3f} {max(x['collapse'] for x in h):10.3f} {h[-1]['channels_2pct']:16.1f} "
+          f"{h[-1]['test_loss']:10.5f} {h[-1]['part_miou']:10.3f}")
+
+# %% [markdown]
+# ## 2. What a collapsed rig outputs (Fig. 3-15)
+#
+# When one channel holds the whole character, every output is the bind image moved by that one
+# channel's transform. We draw the held-out outputs of the run with the highest collapse metric.
+
+# %%
+worst = max(runs, key=lambda k: runs[k]["history"][-1]["collapse"])
+rig = runs[worst]["rig"]
+from deeprig_lite import characters  # noqa: E402
+
+test = characters.generate(1, characters.CharacterConfig(size=S, background=BACKGROUND), seed=5)
+stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
+with torch.no_grad():
+    out = procedure.procedure_a(rig.net_a, rig.net_b, stack)
+imgs = [stack[0, 0], viz.colorize_weights(out.weights[0]), out.mask[0]] + [stack[0, k + 1] for k in range(4)] + [out.output[0, k] for k in range(4)]
+titles = ["bind", "weights", "mask"] + [f"target {k + 1}" for k in range(4)] + [f"output {k + 1}" for k in range(4)]
+fig, axs = viz.image_grid(imgs, titles, ncols=4, size=2.0, suptitle=f"{worst}: largest channel share {runs[worst]['history'][-1]['collapse']:.2f}")
+plt.show()
+
+# %% [markdown]
+# ## 3. Locking Network B for the first h epochs
+#
+# §3.4.2: with Network B locked, its random initial transforms stay fixed while Network A learns,
+# which "may force the system to utilize static, non-uniform transforms". Without a background:
+
+# %%
+BACKGROUND = "none"
+runs_b = {"B free": run("b_free"), f"B locked {LOCK_EPOCHS} epochs": run("b_locked", lock_b_epochs=LOCK_EPOCHS)}
+fig, ax = plt.subplots(figsize=(5, 3))
+for name, r in runs_b.items():
+    hist = r["history"]
+    ax.plot([h["epoch"] for h in hist], [h["part_miou"] for h in hist], marker=".", label=name)
+ax.axvline(LOCK_EPOCHS + 0.5, color="k", lw=0.5, ls="--")
+ax.set_xlabel("epoch"); ax.set_ylabel("held-out part mIoU"); ax.legend(fontsize=8)
+plt.show()
+for name, r in runs_b.items():
+    h = r["history"][-1]
+    print(f"{name:>18}: part mIoU {h['part_miou']:.3f}, grouped {h['grouped_channels']:.1f}, largest channel {h['collapse']:.2f}, test loss {h['test_loss']:.5f}")
+
+# %% [markdown]
+# ## Summary
+# - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.
+# - Locking the mask head (and, separately, Network B) are options of the trainer
+#   (`lock_mask_epochs`, `lock_b_epochs`); the tables above say what they did in this budget.
+#
+# ## Exercises
+# 1. Raise `EPOCHS` and watch whether the unlocked run's share climbs towards 1.
+# 2. Try `BACKGROUND = "solid"`: is the mask easier to learn, and does that change the collapse?
+# 3. Lock Network B with `init="identity"` transforms: what does Network A learn while every
+#    channel moves alike?

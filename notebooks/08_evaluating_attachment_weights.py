@@ -1,0 +1,200 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 08 · Evaluating attachment weights: metrics, baselines, rigging (§4.3, Fig. 4-8 to 4-12, Algorithm 3)
+#
+# In this notebook we will:
+# 1. rig a character from a weights block step by step (Fig. 4-8): joints, a hierarchical
+#    skeleton, forward kinematics — and see what Algorithm 3 returns as printed;
+# 2. deform held-out characters with idealised, generated and bone-heat weights (Fig. 4-9 to 4-11);
+# 3. put numbers on it — part mIoU after Hungarian matching, grouped and split parts, disconnected
+#    channels, reconstruction PSNR/SSIM, rig error on novel poses — for the learned weights beside
+#    the classical baselines (bone heat, nearest bone, inverse distance) and their runtimes;
+# 4. write a walking animation and a dissected one (Appendix A-4/A-5).
+
+# %%
+import time
+from pathlib import Path
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from deeprig_lite import baselines, characters, metrics, rigging, training, viz
+from deeprig_lite.config import SMOKE
+
+# %% [markdown]
+# ## Configuration
+
+# %%
+S = 32 if SMOKE else 64  # image side
+RUN = Path("runs/demo/run")  # a trained run to evaluate (the demo's); trained here if missing
+TRAIN_MINUTES = 0.15 if SMOKE else 5.0  # budget when a run has to be trained here
+HELD_OUT = 4 if SMOKE else 16  # held-out characters
+POSES = 2 if SMOKE else 10  # novel poses for the rig error (RigNet protocol: 10)
+SEED = 0
+
+# %%
+if (RUN / "checkpoints" / "last.pt").exists() and training.load_run(RUN)[1].size == S:
+    rig_model, cfg = training.load_run(RUN)
+    print(f"using the trained run in {RUN} (recipe {cfg.recipe!r})")
+else:
+    run_dir = viz.fig_dir() / "08_run"
+    import shutil
+
+    shutil.rmtree(run_dir, ignore_errors=True)
+    res = training.train(training.TrainConfig(recipe=training.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
+                                              seed=SEED, snapshot=False), run_dir, quiet=True)
+    rig_model = res["rig"].eval()
+    print(f"trained {res['step']} steps here ({training.DEFAULT_RECIPE!r} recipe, {TRAIN_MINUTES} min)")
+sample = characters.generate(HELD_OUT, characters.CharacterConfig(size=S), seed=31_337, return_state=True)
+state = sample.pop("state")
+learned = metrics.learned_weights(rig_model, sample["bind"])  # (N, m, S, S)
+ideal = characters.idealised_weights(sample["parts"])
+
+# %% [markdown]
+# ## 1. Rigging a character from its weights (Fig. 4-8)
+#
+# Shape → weights → joints → hierarchy. **Joints**: Algorithm 3 takes each channel's weighted
+# mean position — but as printed it never divides by the channel's total weight (and indexes the
+# broadcast index grid on the wrong axes), so it returns sums, not positions:
+
+# %%
+i = 0
+w_np = ideal[i].permute(2, 1, 0).numpy()  # (width, height, channels), as the pseudo-code has it
+print("Algorithm 3 as written, first 3 channels:\n", rigging.algorithm3_as_written(w_np)[:3].round(1))
+print("corrected (weighted centroid), first 3:\n", rigging.weighted_centroids(ideal[i], sample["bind"][i, 3])[:3].numpy().round(2))
+
+# %% [markdown]
+# A centroid is the middle of a limb, not its joint. For rotating a part we need its **pivot**, which
+# sits on the boundary with its parent; `joints_from_weights` takes the midpoint of that boundary's
+# chord. The **hierarchy**: channels that share a boundary are neighbours; the maximum spanning
+# tree of boundary lengths from a root gives the parents.
+
+# %%
+par = rigging.hierarchy_from_weights(ideal[i], sample["bind"][i, 3], root=0)
+J = rigging.joints_from_weights(ideal[i], par, sample["bind"][i, 3])
+err = (J - sample["joints"][i]).norm(dim=-1)
+print(f"idealised weights: hierarchy equals the true parents: {par.tolist() == characters.PARENTS.tolist()}; "
+      f"pivot error mean {err.mean():.2f} px, max {err.max():.2f} px")
+lab = learned[i].argmax(0)
+lpar = rigging.hierarchy_from_weights(learned[i], sample["bind"][i, 3])
+LJ = rigging.joints_from_weights(learned[i], lpar, sample["bind"][i, 3])
+fig, axs = plt.subplots(1, 4, figsize=(11, 3))
+viz.show(axs[0], sample["bind"][i], "character")
+viz.show(axs[1], viz.colorize_weights(learned[i], sample["bind"][i, 3]), "generated weights")
+viz.show(axs[2], viz.colorize_weights(learned[i], sample["bind"][i, 3]), "joints")
+axs[2].plot(LJ[:, 0], LJ[:, 1], "ko", ms=3)
+viz.show(axs[3], sample["bind"][i], "skeleton from the weights")
+viz.draw_skeleton(axs[3], LJ, lpar)
+viz.savefig(fig, "08_rigging_steps")
+plt.show()
+
+# %% [markdown]
+# ## 2. Deformations with idealised, generated and bone-heat weights (Fig. 4-9 to 4-11)
+#
+# The same novel poses (ground-truth skeleton, forward kinematics), exact LBS with each set of
+# weights; the learned channels move with the ground-truth transform of the part they are matched to.
+
+# %%
+bh = torch.stack([baselines.baseline_weights("bone_heat", sample["joints"][k], sample["parents"], sample["parts"][k],
+                                             sample["bind"][k, 3]) for k in range(HELD_OUT)])
+angles = characters.sample_angles(1, 3, 35.0, 0.0, torch.Generator().manual_seed(1))[0]  # (3 poses, P)
+T = characters.skeleton.forward_kinematics(angles, sample["joints"][i], characters.PARENTS)  # (3, P, 2, 3)
+match = metrics.part_metrics(learned[i], sample["parts"][i], P=15)["assignment"]
+owner = [next((p for p, c in match.items() if c == ch), 0) for ch in range(learned.shape[1])]
+truth, _ = characters.render_views({k: v[i:i + 1] for k, v in state["geom"].items()}, {k: v[i:i + 1] for k, v in state["app"].items()},
+                                   T[None], S)
+rows = {"ground truth": truth[0], "idealised": rigging.Rig(sample["bind"][i], ideal[i], characters.skeleton_of(sample, i)).render(angles),
+        "bone heat": rigging.Rig(sample["bind"][i], bh[i], characters.skeleton_of(sample, i)).render(angles)}
+from deeprig_lite import skinning  # noqa: E402
+
+rows["generated"] = skinning.render_lbs(sample["bind"][i:i + 1], learned[i:i + 1], T[None][:, :, owner])[0]
+fig, axs = plt.subplots(len(rows), 3, figsize=(6.5, 2.2 * len(rows)))
+for r, (name, imgs) in enumerate(rows.items()):
+    for k in range(3):
+        viz.show(axs[r, k], imgs[k], f"{name}" if k == 0 else None)
+viz.savefig(fig, "08_deformations")
+plt.show()
+
+# %% [markdown]
+# ## 3. The numbers
+#
+# On the same held-out characters: learned weights, bone heat, nearest bone, inverse distance, and
+# the idealised weights (the ceiling). `psnr`/`ssim`: reconstruction of the held-out target stacks
+# (Procedure A for the learned weights; Eq. 3.2 with the ground-truth transforms for the others);
+# `rig_psnr`: novel poses by exact LBS against the ground-truth render; `disp_mean`/`disp_max`:
+# how far the character's pixels land from where their part's true motion puts them.
+
+# %%
+t0 = time.perf_counter()
+table = metrics.compare_methods(rig_model, sample, state=state, poses=POSES, methods=("bone_heat", "nearest_bone", "inverse_distance"))
+print(f"(evaluated in {time.perf_counter() - t0:.1f} s)")
+keys = ["part_miou", "grouped_channels", "split_parts", "disconnected_channels", "psnr", "ssim", "rig_psnr", "disp_mean", "disp_max",
+        "pou_error", "influences", "seconds_per_character"]
+print(f"{'':>17}" + "".join(f"{k[:12]:>13}" for k in keys))
+for name, r in table.items():
+    print(f"{name:>17}" + "".join(f"{r[k]:13.4f}" for k in keys))
+
+# %% [markdown]
+# Speed: Network A's inference against bone heat's solve, per character (the goal: Network A at
+# least 100× faster).
+
+# %%
+one = sample["bind"][:1]
+rig_model.eval()
+with torch.inference_mode():
+    rig_model.net_a(one)
+    t0 = time.perf_counter()
+    for _ in range(10):
+        rig_model.net_a(one)
+    t_net = (time.perf_counter() - t0) / 10
+t0 = time.perf_counter()
+baselines.baseline_weights("bone_heat", sample["joints"][0], sample["parents"], sample["parts"][0], sample["bind"][0, 3])
+t_bh = time.perf_counter() - t0
+print(f"{S}²: Network A {1e3 * t_net:.2f} ms, bone heat {1e3 * t_bh:.2f} ms per character -> {t_bh / t_net:.1f}x")
+
+# %% [markdown]
+# ## 4. Animation: a walk, and a dissected walk (Appendix A-4/A-5)
+
+# %%
+char = rigging.Rig.from_weights(sample["bind"][i], learned[i])
+motion = rigging.wave_motion(char.skeleton.P, frames=8 if SMOKE else 24)
+frames = char.render(motion)
+layers = char.render_dissected(motion)  # (k, m, C, S, S)
+gif = rigging.write_animation(torch.cat([frames, layers.sum(1)], -1), viz.fig_dir() / "08_animation.gif")
+print("wrote", gif)
+fig, axs = viz.image_grid([frames[k] for k in range(0, len(frames), max(1, len(frames) // 4))][:4], size=2.0,
+                          suptitle="frames of the animation (rig read off the generated weights)")
+plt.show()
+fig, axs = viz.image_grid([layers[0, j] for j in range(min(8, layers.shape[1]))], [f"layer {j}" for j in range(min(8, layers.shape[1]))],
+                          ncols=8, size=1.4, suptitle="dissected: each channel's layer on its own")
+plt.show()
+
+# %% [markdown]
+# ## Summary
+# - A rig comes out of a weights block: pivots on the channels' shared boundaries, parents from
+#   the maximum spanning tree of boundary lengths; on idealised weights both match the ground truth.
+# - Algorithm 3 as printed returns sums of indices, not positions; divided by the channel's mass it
+#   gives centroids, which are not pivots.
+# - The table compares the learned weights with the classical baselines that are *given* the true
+#   skeleton; Network A needs no skeleton and runs far faster than bone heat's sparse solve.
+#
+# ## Exercises
+# 1. Use the argmax variant of `joints_from_weights` and compare the pivot errors.
+# 2. Override the root of `hierarchy_from_weights` on the generated weights: which choice gives
+#    the most plausible skeleton?
+# 3. Raise `POSES` to 50 and check how stable the rig error is.
+_ = np  # numpy is handy for the exercises
