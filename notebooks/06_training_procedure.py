@@ -32,7 +32,6 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
-import torch
 
 from deeprig_lite import characters, metrics, training, viz
 from deeprig_lite.config import SMOKE
