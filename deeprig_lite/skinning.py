@@ -226,7 +226,8 @@ def max_stretch(pos: torch.Tensor, mask: torch.Tensor | None = None) -> float:
 
 
 def splat(
-    values: torch.Tensor, pos: torch.Tensor, H: int, W: int, priority: torch.Tensor | None = None, eps: float = 1e-6
+    values: torch.Tensor, pos: torch.Tensor, H: int, W: int, priority: torch.Tensor | None = None, eps: float = 1e-6,
+    normalise: bool = True,
 ) -> tuple:
     """Normalised bilinear forward splatting.
 
@@ -235,7 +236,8 @@ def splat(
     its bilinear weight to the coverage, at the 4 pixels around its position; `out = Σ value / Σ weight`
     where the coverage exceeds `eps`, else 0. Samples no more than 1 px apart leave no holes.
     priority `(B, h, w)`: optional per-sample factor on the splat weight (e.g. alpha + ε, so that
-    the transparent canvas around one part never dilutes another part that lands on it)."""
+    the transparent canvas around one part never dilutes another part that lands on it).
+    normalise=False returns the raw sums `(Σ value·weight (B, n, C, H, W), Σ weight (B, n, H, W))`."""
     B, C, h, w = values.shape
     n = pos.shape[1]
     x, y = pos[..., 0], pos[..., 1]  # (B, n, h, w)
@@ -260,6 +262,8 @@ def splat(
     acc = torch.stack(acc, 0).view(C, B, n, H, W).permute(1, 2, 0, 3, 4)  # (B, n, C, H, W)
     cov = cov.view(B, n, H, W).to(values.dtype)
     acc = acc.to(values.dtype)
+    if not normalise:
+        return acc, cov
     out = torch.where(cov[:, :, None] > eps, acc / cov.clamp_min(eps)[:, :, None], torch.zeros_like(acc))
     return out, cov
 
@@ -292,32 +296,41 @@ def render_skinned(
     _check_inputs(bind, weights, T, "T")
     B, C, H, W = bind.shape
     T = T.to(bind.dtype)
-    if supersample == "auto":
-        mask = bind[:, 3] > 0 if C == 4 else None
-        stretch = max_stretch(forward_map(weights, T, method), mask)
-        k = int(min(max(math.ceil(stretch - 1e-3), 1), max_supersample))
-    else:
-        k = int(supersample)
-        if k < 1:
-            raise ValueError(f"supersample must be 'auto' or an integer >= 1, got {supersample!r}")
     # weights that do not sum to one (e.g. zero on the background) would pull pixels towards the
     # origin: normalise them, and drop the pixels that no joint owns
     wsum = weights.sum(1, keepdim=True)
     owned = (wsum > 1e-3).to(bind.dtype)
     weights = weights / wsum.clamp_min(1e-6)
-    if k > 1:
-        owned = F.interpolate(owned, scale_factor=k, mode="bilinear", align_corners=False)
-        src = F.interpolate(bind, scale_factor=k, mode="bilinear", align_corners=False)  # (B, C, kH, kW)
-        w = F.interpolate(weights, scale_factor=k, mode="bilinear", align_corners=False)
-        o = (torch.arange(k * H, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5
-        oy, ox = torch.meshgrid(o, (torch.arange(k * W, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5, indexing="ij")
-        pts = torch.stack([ox, oy], -1)  # (kH, kW, 2) bind-pixel coordinates of the samples
+    pos = forward_map(weights, T, method)  # (B, n, H, W, 2) where every bind pixel goes
+    if supersample == "auto":
+        mask = bind[:, 3] > 0 if C == 4 else None
+        k = int(min(max(math.ceil(max_stretch(pos, mask) - 1e-3), 1), max_supersample))
     else:
-        src, w, pts = bind, weights, None
-    pos = forward_map(w, T, method, pts)  # (B, n, kH, kW, 2)
-    # the bind canvas moves as a rubber sheet, but its transparent part yields to any foreground
-    priority = (src[:, 3] + 1e-3 if C == 4 else torch.ones_like(src[:, 0])) * (owned[:, 0] > 0.999)
-    out, cov = splat(src, pos, H, W, priority)
+        k = int(supersample)
+        if k < 1:
+            raise ValueError(f"supersample must be 'auto' or an integer >= 1, got {supersample!r}")
+    if k > 1:
+        # samples carry their own pixel's colour (nearest) but move with bilinearly interpolated
+        # weights (mesh-like geometry); they are splatted onto a k-times finer grid and averaged
+        # back over k x k blocks, which reproduces the bind image exactly at the identity
+        owned = F.interpolate(owned, scale_factor=k, mode="bilinear", align_corners=False)
+        src = bind.repeat_interleave(k, 2).repeat_interleave(k, 3)  # (B, C, kH, kW)
+        w = F.interpolate(weights, scale_factor=k, mode="bilinear", align_corners=False)
+        oy = (torch.arange(k * H, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5
+        ox = (torch.arange(k * W, dtype=bind.dtype, device=bind.device) + 0.5) / k - 0.5
+        gy, gx = torch.meshgrid(oy, ox, indexing="ij")
+        pos = forward_map(w, T, method, torch.stack([gx, gy], -1))  # (B, n, kH, kW, 2) output pixels
+        pos = (pos + 0.5) * k - 0.5  # on the fine grid
+        priority = (src[:, 3] + 1e-3 if C == 4 else torch.ones_like(src[:, 0])) * (owned[:, 0] > 0.999)
+        acc, cov = splat(src, pos, k * H, k * W, priority, normalise=False)
+        n = T.shape[1]
+        acc = F.avg_pool2d(acc.reshape(B * n, C, k * H, k * W), k).view(B, n, C, H, W)
+        cov = F.avg_pool2d(cov.reshape(B * n, 1, k * H, k * W), k).view(B, n, H, W)
+        out = torch.where(cov[:, :, None] > 1e-6, acc / cov.clamp_min(1e-6)[:, :, None], torch.zeros_like(acc))
+    else:
+        # the bind canvas moves as a rubber sheet, but its transparent part yields to any foreground
+        priority = (bind[:, 3] + 1e-3 if C == 4 else torch.ones_like(bind[:, 0])) * (owned[:, 0] > 0.999)
+        out, cov = splat(bind, pos, H, W, priority)
     return (out, cov) if return_coverage else out
 
 
