@@ -3,6 +3,7 @@
 Subcommands:
   demo            train on streamed characters, evaluate on held-out ones, write figures and an animation
   make-dataset a  write a Dataset A file (procedural characters with ground truth)
+  make-dataset b  write a Dataset B file from real footage (Algorithm 2)
   train           train Network A and Network B (a dataset file, or --stream)
   weights         attachment weights of a trained run for a dataset file or one image
   evaluate        part metrics, baselines and rig error of a trained run on a file with ground truth
@@ -85,6 +86,22 @@ def _cmd_make_dataset(args) -> int:
         try:
             characters.make_dataset_a(args.out, args.samples, cfg, seed=args.seed, force=args.force, quiet=args.quiet,
                                       background_image=bg_image)
+        except (ValueError, FileNotFoundError) as e:
+            raise UserError(str(e)) from e
+        return 0
+    if args.kind == "b":
+        from . import video
+
+        if bool(args.video) == bool(args.frames):
+            raise UserError("give exactly one of --video FILE or --frames DIR")
+        if bool(args.batches) == bool(args.batch):
+            raise UserError("give the frame batches with --batches FILE.json|csv or --batch NEUTRAL PREFIX SUFFIX SAMPLES")
+        settings = video.KeySettings(method=args.method, key_colour=tuple(args.key_colour), components=args.components,
+                                     **({"softness": 10.0} if args.method == "median" else {}))
+        try:
+            video.make_dataset_b(args.video or args.frames, args.batches or [tuple(args.batch)], args.out, size=args.size,
+                                 n=args.n, seed=args.seed, settings=settings, margin=args.margin, max_frames=args.max_frames,
+                                 quiet=args.quiet)
         except (ValueError, FileNotFoundError) as e:
             raise UserError(str(e)) from e
         return 0
@@ -268,6 +285,23 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
     a.set_defaults(func=_cmd_make_dataset)
+    b = kinds.add_parser("b", help="Dataset B: frames of real footage, keyed, cropped, sampled by Algorithm 2")
+    b.add_argument("--video", help="video file (mp4/avi/mov/gif)")
+    b.add_argument("--frames", help="folder of numbered images (RGBA frames: use --method alpha)")
+    b.add_argument("--batches", help="JSON or CSV of frame batches (neutral_frame, prefix, suffix, num_samples)")
+    b.add_argument("--batch", type=int, nargs=4, metavar=("NEUTRAL", "PREFIX", "SUFFIX", "SAMPLES"), help="one batch on the command line")
+    b.add_argument("--out", required=True)
+    b.add_argument("--size", type=int, default=64)
+    b.add_argument("--n", type=int, default=4)
+    b.add_argument("--method", default="chroma", choices=["chroma", "median", "alpha"],
+                   help="green-screen key, median-background subtraction (static camera), or the frames' own alpha")
+    b.add_argument("--key-colour", type=int, nargs=3, default=[0, 177, 64], metavar=("R", "G", "B"))
+    b.add_argument("--components", type=int, default=1, help="keep the N largest connected components")
+    b.add_argument("--margin", type=float, default=0.08)
+    b.add_argument("--max-frames", type=int)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=_cmd_make_dataset)
 
     from .training import DEFAULT_RECIPE, RECIPES
 

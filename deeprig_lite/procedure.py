@@ -101,11 +101,13 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
-                  hints=None, generator=None, blur: float = 0.0) -> tuple:
+                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
     coarse-to-fine loss that still has a gradient when a part landed far from its target.
+    `usage` > 0 adds `usage · Σ_j relu(1/(2m) − share_j)`, share_j being channel j's share of the
+    character's weight mass: a floor that keeps channels from dying (our addition).
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
@@ -138,6 +140,11 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         reg = ((w_moved - warp_image(out.weights, T)).square() * inside).mean()
     if regularizer in ("identity", "equivariance"):
         loss = fit + reg_weight * reg
+    if usage > 0:
+        fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
+        mass = (out.weights * fg).sum((2, 3))  # (B, m)
+        share = mass / mass.sum(1, keepdim=True).clamp_min(1e-6)
+        loss = loss + usage * F.relu(0.5 / out.weights.shape[1] - share).sum(1).mean()
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 

@@ -72,6 +72,7 @@ class TrainConfig:
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
     lock_mask_epochs: int = 0  # staggered training: the mask head frozen for the first k epochs
     coarse_to_fine: float = 0.0  # blur sigma (pixels) of the loss at step 0, annealed to 0 (0 = off)
+    usage: float = 0.0  # weight of the channel-usage floor (procedure.training_loss)
     alpha_warmup: int = 0  # streaming: steps over which the pose range grows from 0 to alpha
     checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
     snapshot: bool = True  # per-epoch snapshot images
@@ -124,9 +125,9 @@ class Rig(nn.Module):
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed)
 
-    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None):
+    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0):
         loss, terms, out = procedure.training_loss(self.net_a, self.net_b, stack, regularizer, reg_weight,
-                                                   generator=generator, blur=blur)
+                                                   generator=generator, blur=blur, usage=usage)
         return loss, terms, out
 
 
@@ -400,7 +401,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         blur = cfg.coarse_to_fine * max(0.0, 1 - step / max(1, 0.7 * total)) if cfg.coarse_to_fine else 0.0
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         model.train()
-        loss, terms, _ = model(stack, cfg.regularizer, cfg.reg_weight, blur, g)
+        loss, terms, _ = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage)
         if not torch.isfinite(loss):
             bar.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "

@@ -1,0 +1,173 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 03 · Dataset B: real footage → keyed frames → Algorithm 2 samples (§3.2, Fig. 3-5)
+#
+# In this notebook we will:
+# 1. make our own green-screen clip (a Dataset A character moving over a noisy green screen),
+#    encode it as an mp4, decode it, and key it — and measure the keying against the true masks;
+# 2. do the same without a green screen, by subtracting the median background of a static camera;
+# 3. crop every frame with one square box and resize, so relative motion is kept;
+# 4. run Algorithm 2 to draw samples (a neutral frame + n frames around it), with a helper that
+#    proposes neutral frames, and write a Dataset B file;
+# 5. run the same pipeline on real footage (the pose2sim clip) when it is installed.
+
+# %%
+import tempfile
+from pathlib import Path
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from deeprig_lite import characters, dataset, video, viz
+from deeprig_lite.config import SMOKE
+
+# %% [markdown]
+# ## Configuration
+
+# %%
+FRAMES = 12 if SMOKE else 40  # frames of the self-made clip
+SIDE = 128  # frame size of the self-made clip
+S = 64  # sample size (the dataset's image side)
+N = 4  # targets per sample
+MAX_REAL_FRAMES = 20 if SMOKE else 100  # frames of the real clip to use
+WORK = Path(tempfile.mkdtemp(prefix="dataset_b_"))
+
+# %% [markdown]
+# ## 1. A green-screen clip of our own, keyed
+#
+# Keying works in CIE Lab: a pixel's distance to the screen colour (its chroma, plus half its
+# lightness difference) ramps the alpha from 0 to 1; green spill on the subject is suppressed
+# (green limited to max(red, blue)); small specks are opened away, pinholes closed, and only the
+# largest connected component(s) kept.
+
+# %%
+d = characters.generate(1, characters.CharacterConfig(size=SIDE - 16, n=FRAMES - 1), seed=1)
+imgs = torch.cat([d["bind"], d["targets"][0]])  # (T, 4, s, s)
+canvas = torch.zeros(FRAMES, 4, SIDE, SIDE)
+canvas[:, :, 8:-8, 8:-8] = imgs
+rng = np.random.default_rng(0)
+screen = torch.as_tensor(np.clip(np.array([0, 177, 64]) / 255 + rng.normal(0, 0.03, (SIDE, SIDE, 3)), 0, 1), dtype=torch.float32)
+rgb = canvas[:, :3] + (1 - canvas[:, 3:]) * screen.permute(2, 0, 1)
+frames = (rgb.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+true_masks = (canvas[:, 3] > 0.5).numpy()
+
+import imageio_ffmpeg  # noqa: E402
+
+clip = WORK / "green.mp4"
+writer = imageio_ffmpeg.write_frames(str(clip), (SIDE, SIDE), fps=12, codec="libx264", quality=9, pix_fmt_out="yuv444p")
+writer.send(None)
+for f in frames:
+    writer.send(np.ascontiguousarray(f))
+writer.close()
+decoded, info = video.read_frames(clip)
+print("decoded:", info)
+rgba, alpha = video.chroma_key(decoded)
+iou = ((alpha > 0.5) & true_masks).sum() / ((alpha > 0.5) | true_masks).sum()
+print(f"keying quality on our green-screen clip: alpha IoU {iou:.3f} against the true masks")
+fig, axs = viz.image_grid([decoded[0], alpha[0], rgba[0].transpose(2, 0, 1) / 255.0],
+                          ["decoded frame", "alpha", "keyed (RGBA)"], size=2.6)
+viz.savefig(fig, "03_keying")
+plt.show()
+
+# %% [markdown]
+# ## 2. No green screen: a static camera and the median background
+
+# %%
+yy, xx = np.mgrid[0:SIDE, 0:2 * SIDE] / SIDE
+bg = np.clip(np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1), 0, 1)
+walk = torch.zeros(FRAMES, 4, SIDE, 2 * SIDE)
+for t in range(FRAMES):
+    x0 = 8 + int(t * (SIDE - 16) / FRAMES)
+    walk[t, :, 8:-8, x0:x0 + SIDE - 16] = imgs[t]
+street = ((walk[:, :3] + (1 - walk[:, 3:]) * torch.as_tensor(bg, dtype=torch.float32).permute(2, 0, 1)).permute(0, 2, 3, 1).numpy() * 255
+          ).round().astype(np.uint8)
+rgba_b, alpha_b = video.subtract_background(street)
+truth_b = (walk[:, 3] > 0.5).numpy()
+iou_b = ((alpha_b > 0.5) & truth_b).sum() / ((alpha_b > 0.5) | truth_b).sum()
+print(f"background subtraction: alpha IoU {iou_b:.3f} (the subject must move on for the median to be background)")
+fig, axs = viz.image_grid([street[FRAMES // 2], video.median_background(street), alpha_b[FRAMES // 2]],
+                          ["frame", "median background", "alpha"], size=2.6)
+plt.show()
+
+# %% [markdown]
+# ## 3. One crop for the whole clip, and 4. Algorithm 2
+#
+# The crop box is the union of the subject's boxes over all frames plus a margin, made square, so a
+# character that walks keeps walking in the samples. Algorithm 2 then draws, per frame batch
+# `(neutral_frame, prefix, suffix, num_samples)`, samples of the neutral frame plus n frames from
+# `[neutral − prefix, neutral + suffix]`. `propose_neutral_frames` suggests bind frames: those whose
+# silhouette is closest to the clip's mean silhouette — a person confirms.
+
+# %%
+box = video.crop_box(alpha)
+small = video.crop_and_resize(rgba, box, S)
+print("crop box (x0, y0, side):", box, "->", small.shape)
+print("neutral frame candidates (frame, IoU with the mean silhouette):", video.propose_neutral_frames(alpha, k=3))
+neutral = video.propose_neutral_frames(alpha, k=1)[0][0]
+half = min(neutral, FRAMES - 1 - neutral, FRAMES // 2)
+batches = [(neutral, half, half, 6)] if half * 2 + 1 >= N else [(0, 0, FRAMES - 1, 6)]
+out = video.make_dataset_b(clip, batches, WORK / "dataset_b.npz", size=S, n=N, seed=0, quiet=True)
+arr = dataset.load(out)
+print("Dataset B file:", {k: v.shape for k, v in arr.items() if k != "meta"}, "\nmeta:", {k: arr["meta"][k] for k in ("generator", "batches", "crop_box")})
+samples = dataset.to_tensors(arr)
+fig, axs = viz.image_grid([samples["bind"][0]] + [samples["targets"][0, k] for k in range(N)], ["bind"] + [f"target {k + 1}" for k in range(N)],
+                          size=1.8, suptitle="a Dataset B sample (cf. Fig. 3-5)")
+viz.savefig(fig, "03_sample")
+plt.show()
+
+# %% [markdown]
+# ## 5. Real footage: the pose2sim clip
+#
+# `pip install --no-deps pose2sim` ships real video of one person moving in a lab (BSD-3-Clause,
+# 100 frames at 60 fps, 1080×1920, a cluttered static background and another person standing still
+# on the left). The recipe: median-background subtraction (the person standing still becomes
+# background), keep the largest moving component, one crop, Algorithm 2 around the middle frame —
+# `python data_scripts/make_dataset_b.py --pose2sim --out data/dataset_b_pose2sim.npz`.
+
+# %%
+import importlib.util  # noqa: E402
+
+spec = importlib.util.find_spec("Pose2Sim")
+real = Path(list(spec.submodule_search_locations)[0]) / "Demo_SinglePerson" / "videos" / "cam01.mp4" if spec else None
+if real is None or not real.exists():
+    print("pose2sim is not installed; `pip install --no-deps pose2sim` to run this section on real footage")
+else:
+    rf, rinfo = video.read_frames(real, max_frames=MAX_REAL_FRAMES)
+    step = max(1, rf.shape[1] // 360)
+    rf = rf[:, ::step, ::step]  # work at a few hundred pixels
+    rrgba, ralpha = video.subtract_background(rf)
+    rbox = video.crop_box(ralpha)
+    rsmall = video.crop_and_resize(rrgba, rbox, S)
+    print(rinfo, "-> working size", rf.shape[1:3], "crop", rbox)
+    fig, axs = viz.image_grid([rf[len(rf) // 2], ralpha[len(rf) // 2], rsmall[len(rf) // 2].transpose(2, 0, 1) / 255.0],
+                              ["real frame", "alpha", f"cropped {S}²"], size=2.8)
+    viz.savefig(fig, "03_real_footage")
+    plt.show()
+
+# %% [markdown]
+# ## Summary
+# - Frames come from a video, a GIF, a folder of images or a sprite sheet; the subject is isolated
+#   by a Lab chroma key or by median-background subtraction, cleaned up, cropped once, resized.
+# - Algorithm 2 turns frame batches into samples; the `.npz` has the same schema as Dataset A, no
+#   ground truth, and a `meta` that records the source, its hash, the batches and the keying.
+# - The keying quality on our own clip is measured above as an IoU against the true masks.
+#
+# ## Exercises
+# 1. Encode the clip with 4:2:0 chroma (drop `pix_fmt_out`): how much IoU does the chroma
+#    subsampling cost at 128²?
+# 2. Make the character stand still in the background-subtraction clip: what happens to the median?
+# 3. Turn a folder of Kenney sprites (`arcade` wheel) into a dataset with `KeySettings(method="alpha")`.
