@@ -32,19 +32,25 @@ import torch.nn as nn
 from . import characters, dataset, networks, procedure
 
 RECIPES = {
-    # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2, random initial transforms
-    "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0),
+    # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2, random initial transforms,
+    # Network B regressing the transforms from the whole stack
+    "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
+                   b_design="regress"),
+    # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
+    # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3
+    "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
+                  b_design="keypoints"),
 }
 
 
-DEFAULT_RECIPE = "thesis"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
+DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
 
 @dataclass
 class TrainConfig:
     """Everything a run needs; saved as `config.json`."""
 
-    recipe: str = "thesis"  # a key of RECIPES: sets the fields below it names
+    recipe: str = DEFAULT_RECIPE  # a key of RECIPES: sets the fields below it names
     data: str | None = None  # dataset .npz; None streams fresh Dataset A characters
     size: int = 64  # image side S (streaming; a file sets its own)
     n: int = 4  # target poses (streaming; a file sets its own)

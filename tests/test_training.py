@@ -36,7 +36,7 @@ def test_run_directory_contents_and_history(tmp_path):
     assert [h["epoch"] for h in hist] == [1, 2] and hist[-1]["step"] == 8 == res["step"]
     for key in ("train_loss", "test_loss", "collapse", "channels_2pct", "seconds", "part_miou"):
         assert key in hist[-1]
-    assert json.loads((run / "config.json").read_text())["recipe"] == "thesis"
+    assert json.loads((run / "config.json").read_text())["recipe"] == training.DEFAULT_RECIPE
     with pytest.raises(training.TrainingError, match="already holds a run"):
         training.train(cfg, run, quiet=True)
 
