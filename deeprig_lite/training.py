@@ -395,7 +395,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
 
     t_start = time.perf_counter()
     seconds_before = history[-1]["seconds"] if history else 0.0
-    bar = tqdm(total=total, initial=step, desc="train", unit="step", disable=quiet or not is_main, dynamic_ncols=True)
+    # a time budget far below the epoch budget: count steps without a misleading total, show the time left
+    time_bound = cfg.max_minutes is not None and cfg.max_steps is None and total > 100_000
+    bar = tqdm(total=None if time_bound else total, initial=step, desc="train", unit="step",
+               disable=quiet or not is_main, dynamic_ncols=True)
     stopped = "done"
     epoch_losses = []
     last_good = step
@@ -424,8 +427,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             with open(out_dir / "steps.jsonl", "a") as f:
                 f.write(json.dumps({"step": step, "loss": float(loss.detach()), **terms}) + "\n")
         bar.update(1)
-        bar.set_postfix(loss=f"{terms['recon']:.4f}", epoch=epoch + 1)
         elapsed = time.perf_counter() - t_start
+        post = {"loss": f"{terms['recon']:.4f}", "epoch": epoch + 1}
+        if cfg.max_minutes is not None:
+            post["left"] = time.strftime("%M:%S", time.gmtime(max(0.0, 60 * cfg.max_minutes - elapsed)))
+        bar.set_postfix(post)
         out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:

@@ -166,3 +166,25 @@ def test_folder_of_rgba_frames_with_alpha(tmp_path):
         out = video.make_dataset_b(tmp_path, [(0, 0, 5, 2)], tmp_path / "s.npz", size=32, n=4,
                                    settings=video.KeySettings(method="alpha"), quiet=True)
     assert dataset.load(out)["bind"].shape == (2, 32, 32, 4)
+
+
+def test_cli_make_dataset_b_from_frames_and_its_errors(tmp_path):
+    import subprocess
+    import sys
+
+    import imageio.v3 as iio
+
+    d = ch.generate(1, ch.CharacterConfig(size=32, n=5), seed=2)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for t, im in enumerate(dataset.to_uint8(torch.cat([d["bind"], d["targets"][0]]))):
+        iio.imwrite(frames / f"{t:03d}.png", im)
+    run = lambda *a: subprocess.run([sys.executable, "-m", "deeprig_lite", "make-dataset", "b", *a], capture_output=True, text=True)
+    r = run("--frames", str(frames), "--batch", "0", "0", "5", "3", "--method", "alpha", "--size", "32", "--out", str(tmp_path / "b.npz"),
+            "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert dataset.load(tmp_path / "b.npz")["targets"].shape == (3, 4, 32, 32, 4)
+    r = run("--frames", str(frames), "--batch", "3", "5", "5", "1", "--method", "alpha", "--out", str(tmp_path / "c.npz"))
+    assert r.returncode == 2 and "reaches frames [-2, 8]" in r.stderr and "Traceback" not in r.stderr
+    r = run("--video", str(tmp_path / "none.mp4"), "--batch", "0", "0", "5", "1", "--out", str(tmp_path / "d.npz"))
+    assert r.returncode == 2 and "no video file" in r.stderr
