@@ -276,13 +276,14 @@ class Rig:
 
 
 def walk_cycle(names, frames: int = 24, amplitude: float = 0.5) -> torch.Tensor:
-    """Local angles `(frames, P)` of a simple walk for a Dataset A skeleton with these part names:
-    thighs and shoulders swing in opposition, knees and elbows bend, the chest sways."""
+    """Local angles `(frames, P)` of a simple in-plane dance for a Dataset A skeleton with these part
+    names: the legs open and close in opposition, the arms swing against them, knees and elbows bend,
+    the chest sways."""
     t = torch.linspace(0, 2 * np.pi, frames + 1)[:-1]
     a = torch.zeros(frames, len(names))
     s = torch.sin(t)
-    swing = {"l_thigh": s, "r_thigh": s, "l_shin": -0.6 * s.clamp_min(0), "r_shin": 0.6 * (-s).clamp_min(0),
-             "l_upper_arm": 0.8 * s, "r_upper_arm": 0.8 * s, "l_forearm": 0.4 * s, "r_forearm": 0.4 * s,
+    swing = {"l_thigh": s, "r_thigh": -s, "l_shin": -0.6 * s.clamp_min(0), "r_shin": 0.6 * s.clamp_min(0),
+             "l_upper_arm": -0.8 * s, "r_upper_arm": 0.8 * s, "l_forearm": -0.4 * s, "r_forearm": 0.4 * s,
              "chest": 0.15 * torch.sin(2 * t), "head": -0.1 * torch.sin(2 * t)}
     for j, name in enumerate(names):
         if name in swing:
