@@ -166,6 +166,16 @@ class NetworkBConfig:
     temperature: float = 0.1  # keypoints: softmax temperature of the heatmaps
 
 
+def _check_stack(stack: torch.Tensor, cfg: "NetworkBConfig") -> tuple:
+    """Network B's input check; returns the stack's shape `(B, n+1, C, H, W)`."""
+    if stack.ndim != 5 or stack.shape[1] != cfg.n + 1 or stack.shape[2] != cfg.in_channels:
+        raise ValueError(f"stack must be (B, n+1={cfg.n + 1}, C={cfg.in_channels}, S, S), got {tuple(stack.shape)}")
+    B, V, C, H, W = stack.shape
+    if min(H, W) < 16:
+        raise ValueError(f"image {H}x{W} is smaller than Network B's receptive field needs (16x16)")
+    return B, V, C, H, W
+
+
 class KeypointNetworkB(nn.Module):
     """Network B, keypoint design (our variant, after FOMM/MRAA): one shared network reads each image
     of the stack on its own and finds, per joint, a keypoint (soft-argmax of a heatmap) and an
@@ -217,11 +227,7 @@ class KeypointNetworkB(nn.Module):
 
     def params(self, stack: torch.Tensor) -> torch.Tensor:
         cfg = self.config
-        if stack.ndim != 5 or stack.shape[1] != cfg.n + 1 or stack.shape[2] != cfg.in_channels:
-            raise ValueError(f"stack must be (B, n+1={cfg.n + 1}, C={cfg.in_channels}, S, S), got {tuple(stack.shape)}")
-        B, V, C, H, W = stack.shape
-        if min(H, W) < 16:
-            raise ValueError(f"image {H}x{W} is smaller than Network B's receptive field needs (16x16)")
+        B, V, C, H, W = _check_stack(stack, cfg)
         kp, ang, _ = self.keypoints(stack.reshape(B * V, C, H, W))
         kp, ang = kp.view(B, V, -1, 2), ang.view(B, V, -1)
         dphi = ang[:, :1] - ang[:, 1:]  # (B, n, m) bind minus target orientation
@@ -287,11 +293,7 @@ class NetworkB(nn.Module):
     def params(self, stack: torch.Tensor) -> torch.Tensor:
         """Raw outputs `(B, n, m, 3)` (θ, Δx, Δy) or `(B, n, m, 6)` (affine offsets from the identity)."""
         cfg = self.config
-        if stack.ndim != 5 or stack.shape[1] != cfg.n + 1 or stack.shape[2] != cfg.in_channels:
-            raise ValueError(f"stack must be (B, n+1={cfg.n + 1}, C={cfg.in_channels}, S, S), got {tuple(stack.shape)}")
-        B, V, C, H, W = stack.shape
-        if min(H, W) < 16:
-            raise ValueError(f"image {H}x{W} is smaller than Network B's receptive field needs (16x16)")
+        B, V, C, H, W = _check_stack(stack, cfg)
         x = stack.reshape(B, V * C, H, W)
         if cfg.coords:
             x = torch.cat([x, coord_channels(B, H, W, x.device, x.dtype)], 1)
