@@ -153,3 +153,21 @@ def test_regularizers_are_zero_exactly_when_the_text_says():
 def test_bad_configuration_is_a_clear_error(make, msg):
     with pytest.raises(ValueError, match=msg):
         make()
+
+
+def test_keypoint_network_b_gives_the_identity_when_nothing_moved_and_has_gradients():
+    b = nw.make_network_b(m=5, n=3, design="keypoints", seed=0)
+    assert isinstance(b, nw.KeypointNetworkB)
+    bind = torch.rand(2, 1, 4, 32, 32)
+    same = bind.expand(2, 4, 4, 32, 32)  # every target is the bind image
+    torch.testing.assert_close(b(same), tf.identity(2, 3, 5), atol=1e-4, rtol=0)
+    stack = torch.rand(2, 4, 4, 32, 32)
+    tinv = b(stack)
+    R = tinv[..., :2]
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(2).expand(2, 3, 5, 2, 2), atol=1e-4, rtol=0)  # rigid
+    tinv.square().sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in b.parameters())
+    with pytest.raises(ValueError, match="rigid transforms only"):
+        nw.make_network_b(m=5, n=3, design="keypoints", transform="affine")
+    with pytest.raises(ValueError, match="design"):
+        nw.make_network_b(design="magic")
