@@ -120,14 +120,16 @@ def main(argv=None):
         for m in args.ms:
             rows[f"m={m}"] = train_and_measure(out / "runs" / f"m_{m}", m=m, alpha=35.0, coupling=0.0, **common)
             r = rows[f"m={m}"]
-            print(f"m = {m:2d}: mIoU {r['part_miou']:.3f}, grouped {r['grouped_channels']:.2f}, carrying mass {r['channels_carrying_mass']:.1f}, "
-                  f"unused {r['unused_channels']:.1f}, recon MSE {r['recon_mse']:.5f}, disconnected {r['disconnected_channels']:.2f}", flush=True)
+            print(f"m = {m:2d}: mIoU {r['part_miou']:.3f}, grouped {r['grouped_channels']:.2f}, "
+                  f"carrying mass {r['channels_carrying_mass']:.1f}, unused {r['unused_channels']:.1f}, "
+                  f"recon MSE {r['recon_mse']:.5f}, disconnected {r['disconnected_channels']:.2f}", flush=True)
         weights_figure(rows, out / "choosing_m_weights.png", "choosing m (cf. Fig. 5-2); m* = 15")
         losses = [rows[f"m={m}"]["recon_mse"] for m in args.ms]
         chosen = choose_m(args.ms, losses, args.elbow)
         carrying = {m: rows[f"m={m}"]["channels_carrying_mass"] for m in args.ms}
         res = {"command": command, "minutes_per_run": args.minutes, "size": args.size, "recipe": args.recipe, "true_m": 15,
-               "rule": f"smallest m after which the next m lowers the held-out reconstruction MSE by < {args.elbow:.0%} of the MSE at m={args.ms[0]}",
+               "rule": (f"smallest m after which the next m lowers the held-out reconstruction MSE by "
+                        f"< {args.elbow:.0%} of the MSE at m={args.ms[0]}"),
                "chosen_m": chosen, "channels_carrying_mass_at_largest_m": carrying[args.ms[-1]],
                "variants": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in rows.items()}}
         (out / "choosing_m.json").write_text(json.dumps(res, indent=2))
@@ -138,7 +140,9 @@ def main(argv=None):
         ax.plot(args.ms, losses, "o-")
         ax.axvline(chosen, color="tab:orange", ls="--", label=f"rule: m = {chosen}")
         ax.axvline(15, color="k", lw=0.6, label="m* = 15")
-        ax.set_xlabel("m"); ax.set_ylabel("held-out reconstruction MSE"); ax.legend(fontsize=8)
+        ax.set_xlabel("m")
+        ax.set_ylabel("held-out reconstruction MSE")
+        ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "choosing_m_loss.png", dpi=100)
         plt.close(fig)

@@ -80,7 +80,7 @@ import run_ablations  # noqa: E402
 run_ablations.main(["--which", "pose", "--minutes", str(LIVE_MINUTES), "--size", "32", "--held-out", "4", "--out", str(LIVE_OUT)])
 live = json.loads((LIVE_OUT / "pose_variance.json").read_text())
 assert set(live["variants"]) == {"low", "moderate", "high"}
-for name, r in live["variants"].items():
+for r in live["variants"].values():
     assert 0.0 <= r["part_miou"] <= 1.0 and r["steps"] > 0
 
 # %% [markdown]
