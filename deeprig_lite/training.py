@@ -433,6 +433,12 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             post["left"] = time.strftime("%M:%S", time.gmtime(max(0.0, 60 * cfg.max_minutes - elapsed)))
         bar.set_postfix(post)
         out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
+        if distributed and cfg.max_minutes is not None:  # every rank stops at the same step
+            import torch.distributed as dist
+
+            flag = torch.tensor([float(out_of_time)], device=device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            out_of_time = bool(flag.item())
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:
             rig.eval()
