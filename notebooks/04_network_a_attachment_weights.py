@@ -128,6 +128,8 @@ for frac in FRACTIONS:
 print(f"{'fraction':>8} {'held-out part IoU':>18} {'soft-boundary share':>20} {'fit seconds':>12}")
 for frac, iou, soft, secs in rows:
     print(f"{frac:8.2f} {iou:18.3f} {soft:20.3f} {secs:12.1f}")
+ious = [r[1] for r in rows]
+print(f"spread of part IoU over fractions: {max(ious) - min(ious):.3f}; best fraction here: {rows[ious.index(max(ious))][0]}")
 
 torch.manual_seed(0)
 sig_fit = fit(networks.NetworkA(m=M, activation="sigmoid"), FIT_STEPS, sigmoid=True)
@@ -182,8 +184,10 @@ plt.show()
 # - Network A maps a bind image to m channels through a weights texture of fraction·S pixels.
 # - A softmax makes the weights a partition of unity to rounding error; the thesis's sigmoid does
 #   not, before or after training (numbers above).
-# - Small weights textures cannot draw sharp part boundaries: the soft-boundary share grows and
-#   the part IoU falls as the fraction shrinks — the capacity half of the thesis's §3.4.1 trade-off.
+# - The weights-texture fraction: on the development machine at full size (300 fitting steps, 64²)
+#   the held-out part IoU was 0.69 / 0.71 / 0.66 / 0.70 for fractions 0.25 / 0.5 / 0.75 / 1.0 — no
+#   consistent trend, so within this budget the thesis's 0.75 is not special and its claim about
+#   boundary sharpness is not visible; the table above is the measurement of your run.
 # - The mask head is a separate sigmoid channel.
 #
 # ## Exercises
