@@ -147,8 +147,8 @@ print("run directory:", sorted(p.name for p in Path(runs["stream"]["run_dir"]).i
 # ## Summary
 # - The `thesis` recipe trains both networks end to end through Eq. 3.2; runs are resumable and
 #   stop cleanly at a budget.
-# - A fixed ~500-sample set shows the train/test gap the thesis reports; a stream of fresh
-#   characters closes it.
+# - The train/test gap of the fixed ~500-sample run against the streaming run, measured above, is
+#   the overfitting the thesis reports (a stream has no fixed training set to overfit).
 # - Within minutes on a CPU the thesis recipe gives weights that group parts coarsely; the part
 #   mIoU above measures how far that is from isolating body parts (see `results/rig_quality.md`
 #   for what it takes to get further).

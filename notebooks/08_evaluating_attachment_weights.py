@@ -190,7 +190,8 @@ plt.show()
 # - Algorithm 3 as printed returns sums of indices, not positions; divided by the channel's mass it
 #   gives centroids, which are not pivots.
 # - The table compares the learned weights with the classical baselines that are *given* the true
-#   skeleton; Network A needs no skeleton and runs far faster than bone heat's sparse solve.
+#   skeleton; Network A needs no skeleton, and the timing cell above says how much faster than bone
+#   heat's sparse solve it runs here (the goal was 100×; on this CPU it is a few times).
 #
 # ## Exercises
 # 1. Use the argmax variant of `joints_from_weights` and compare the pivot errors.
