@@ -3,8 +3,9 @@
     python benchmarks/bench_networks.py [--repeats 5]
 
 A training step = Procedure A (both networks + the Eq. 3.2 renderer), the L2 loss, backward and
-an Adam update. Network A inference is one 128² RGBA image, no grad. Ends with one JSON line holding
-`step_ms_64`, `step_ms_128`, `network_a_infer_ms_128`.
+an Adam update, for both Network B designs (`regress`, the thesis's; `keypoints`, the default recipe's).
+Network A inference is one RGBA character, no grad, beside bone heat's solve for the same character.
+Ends with one JSON line holding `step_ms_64`, `step_ms_128`, `network_a_infer_ms_128`.
 """
 
 import argparse
@@ -37,8 +38,11 @@ def main(argv=None):
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, B={B} n={n} m={m}")
     torch.manual_seed(0)
     net_a, net_b = networks.NetworkA(m=m), networks.NetworkB(m=m, n=n, seed=0)
-    print(f"parameters: Network A {networks.count_parameters(net_a):,}, Network B {networks.count_parameters(net_b):,}")
+    net_k = networks.make_network_b(m=m, n=n, design="keypoints", seed=0)
+    print(f"parameters: Network A {networks.count_parameters(net_a):,}, Network B {networks.count_parameters(net_b):,} "
+          f"(keypoint design {networks.count_parameters(net_k):,})")
     opt = torch.optim.Adam([*net_a.parameters(), *net_b.parameters()], lr=2.2e-4)
+    opt_k = torch.optim.Adam([*net_a.parameters(), *net_k.parameters()], lr=1e-3)
     result = {"threads": torch.get_num_threads()}
     for S in args.sizes:
         stack = torch.rand(B, n + 1, 4, S, S)
@@ -55,17 +59,32 @@ def main(argv=None):
             loss.backward()
             opt.step()
 
+        def train_step_k():
+            opt_k.zero_grad(set_to_none=True)
+            loss, _, _ = procedure.training_loss(net_a, net_k, stack)
+            loss.backward()
+            opt_k.step()
+
         a_ms, b_ms, step = median_ms(a_step, args.repeats), median_ms(b_step, args.repeats), median_ms(train_step, args.repeats)
+        step_k = median_ms(train_step_k, args.repeats)
         print(f"S={S:4d}: Network A fwd+bwd {a_ms:7.1f} ms, Network B fwd+bwd {b_ms:7.1f} ms, training step {step:7.1f} ms "
-              f"({1e3 / step:.1f} steps/s)")
+              f"({1e3 / step:.1f} steps/s); with the keypoint Network B {step_k:7.1f} ms ({1e3 / step_k:.1f} steps/s)")
         result.update({f"network_a_fwdbwd_ms_{S}": round(a_ms, 2), f"network_b_fwdbwd_ms_{S}": round(b_ms, 2),
-                       f"step_ms_{S}": round(step, 2)})
+                       f"step_ms_{S}": round(step, 2), f"step_keypoints_ms_{S}": round(step_k, 2)})
     net_a.eval()
-    one = torch.rand(1, 4, 128, 128)
-    with torch.inference_mode():
-        infer = median_ms(lambda: net_a(one), 5 * args.repeats, warmup=5)
-    print(f"Network A inference, one 128² image: {infer:.2f} ms")
-    result["network_a_infer_ms_128"] = round(infer, 2)
+    from deeprig_lite import baselines, characters
+
+    for S in (64, 128):
+        d = characters.generate(1, characters.CharacterConfig(size=S), seed=0)
+        one = d["bind"]
+        with torch.inference_mode():
+            infer = median_ms(lambda: net_a(one), 5 * args.repeats, warmup=5)
+        heat = median_ms(lambda: baselines.baseline_weights("bone_heat", d["joints"][0], d["parents"], d["parts"][0], d["bind"][0, 3]),
+                         args.repeats, warmup=1)
+        print(f"S={S:4d}: Network A inference, one image {infer:.2f} ms; bone heat (given the skeleton) {heat:.2f} ms "
+              f"-> Network A {heat / infer:.1f}x faster")
+        result[f"network_a_infer_ms_{S}"] = round(infer, 2)
+        result[f"bone_heat_ms_{S}"] = round(heat, 2)
     print(json.dumps(result))
 
 
