@@ -13,9 +13,9 @@ import argparse
 import json
 import time
 
+import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-import deeprig_lite  # noqa: F401  (thread policy before torch)
 from deeprig_lite import skinning, transforms
 
 

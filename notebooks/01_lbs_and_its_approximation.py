@@ -27,11 +27,11 @@
 import math
 import time
 
+import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
 
-import deeprig_lite  # noqa: F401  (sets the thread policy before torch is imported)
 from deeprig_lite import examples, skeleton, skinning, transforms, viz
 from deeprig_lite.config import SMOKE
 

@@ -77,3 +77,15 @@ def test_every_module_opens_with_a_docstring(mod):
 
     m = importlib.import_module(f"deeprig_lite.{mod}")
     assert m.__doc__ and len(m.__doc__.strip()) > 20
+
+
+def test_scripts_and_notebooks_import_deeprig_lite_before_torch():
+    """OMP_WAIT_POLICY only takes effect if deeprig_lite (config) is imported before torch."""
+    import re
+
+    for f in [*ROOT.glob("benchmarks/*.py"), *ROOT.glob("notebooks/[0-9]*.py"), *ROOT.glob("data_scripts/*.py")]:
+        lines = f.read_text().splitlines()
+        torch_at = [i for i, line in enumerate(lines) if re.match(r"^(import torch|from torch)", line)]
+        ours_at = [i for i, line in enumerate(lines) if re.match(r"^(import deeprig_lite|from deeprig_lite)", line)]
+        if torch_at:
+            assert ours_at and ours_at[0] < torch_at[0], f"{f.name}: import deeprig_lite before torch"
