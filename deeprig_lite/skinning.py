@@ -240,6 +240,9 @@ def splat(
     normalise=False returns the raw sums `(Σ value·weight (B, n, C, H, W), Σ weight (B, n, H, W))`."""
     B, C, h, w = values.shape
     n = pos.shape[1]
+    # offsets below 1e-4 px are float noise of the blend Σ w_j T_j: snap them, or a transparent
+    # neighbour would get a sliver of a sample whose priority is 1000x its own
+    pos = torch.where((pos - pos.round()).abs() < 1e-4, pos.round(), pos)
     x, y = pos[..., 0], pos[..., 1]  # (B, n, h, w)
     x0, y0 = torch.floor(x), torch.floor(y)
     fx, fy = x - x0, y - y0

@@ -103,7 +103,7 @@ display(wg.widget)
 print("generated skeleton parents:", gen.skeleton.parents.tolist())
 
 # %%
-torch.testing.assert_close(wg.last_image, d["bind"][0], atol=5e-3, rtol=0)  # soft weights: float error in the blend
+torch.testing.assert_close(wg.last_image, d["bind"][0], atol=2e-3, rtol=0)
 first = list(wg.sliders)[1]
 wg.sliders[first].value = 45
 assert (wg.last_image - d["bind"][0]).abs().max() > 0.05, "moving a generated joint should move something"
