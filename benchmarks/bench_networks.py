@@ -10,23 +10,12 @@ Ends with one JSON line holding `step_ms_64`, `step_ms_128`, `network_a_infer_ms
 
 import argparse
 import json
-import time
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
 from deeprig_lite import networks, procedure
-
-
-def median_ms(fn, repeats, warmup=2):
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * sorted(ts)[len(ts) // 2]
+from timing import median_ms
 
 
 def main(argv=None):

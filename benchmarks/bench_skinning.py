@@ -11,25 +11,12 @@ reported is bound / measured forward time of the default layout. Ends with one J
 
 import argparse
 import json
-import time
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
 from deeprig_lite import skinning, transforms
-
-
-def timeit(fn, repeats: int, warmup: int = 2) -> float:
-    """Median wall time of `fn()` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1e3 * times[len(times) // 2]
+from timing import median_ms as timeit
 
 
 def copy_bandwidth(nbytes: int = 512 * 2**20, repeats: int = 5) -> float:
