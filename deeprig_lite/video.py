@@ -380,10 +380,30 @@ def file_hash(path) -> str:
     return h.hexdigest()
 
 
+def downscale(frames: np.ndarray, max_side: int) -> np.ndarray:
+    """Frames `(T, H, W, C)` shrunk (anti-aliased) so that their longer side is at most `max_side`."""
+    import torch
+    import torch.nn.functional as F
+
+    T, H, W, C = frames.shape
+    f = max_side / max(H, W)
+    if f >= 1:
+        return frames
+    size = (max(1, round(H * f)), max(1, round(W * f)))
+    out = []
+    for k in range(0, T, 16):
+        x = torch.as_tensor(frames[k:k + 16]).permute(0, 3, 1, 2).float()
+        out.append(F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False).round().clamp(0, 255)
+                   .byte().permute(0, 2, 3, 1).numpy())
+    return np.concatenate(out)
+
+
 def make_dataset_b(source, batches, out, size: int = 64, n: int = 4, seed: int = 0, settings: KeySettings | None = None,
-                   margin: float = 0.08, max_frames: int | None = None, quiet: bool = False) -> Path:
+                   margin: float = 0.08, max_frames: int | None = None, quiet: bool = False, work_side: int = 480) -> Path:
     """Frames -> isolated subject -> crop -> Algorithm 2 -> a `.npz` in the shared schema (no ground
-    truth), written atomically. `batches`: a list of tuples or a JSON/CSV file."""
+    truth), written atomically. `batches`: a list of tuples or a JSON/CSV file. Frames are first
+    shrunk so that their longer side is at most `work_side` (keying full-HD frames at full size
+    needed 11 GB for 100 frames, and the samples are only S pixels wide)."""
     from . import __version__, dataset
 
     if size < 16:
@@ -395,13 +415,15 @@ def make_dataset_b(source, batches, out, size: int = 64, n: int = 4, seed: int =
     if not quiet:
         print(f"{info['source']}: {info['frames']} frames, {info['size'][0]}x{info['size'][1]}, fps {info['fps']}")
     idx = algorithm2(info["frames"], batches, n, seed)  # check the batches before the slow keying
+    frames = downscale(frames, max(work_side, 2 * size))
     rgba, alpha = isolate(frames, s, progress=not quiet)
     box = crop_box(alpha, margin)
     small = crop_and_resize(rgba, box, size)  # (T, S, S, 4)
     arrays = {"bind": small[idx[:, 0]], "targets": small[idx[:, 1:]]}
     meta = {"generator": "dataset_b", "source": str(source), "source_sha256": file_hash(source), "frames": info["frames"],
             "fps": info["fps"], "batches": [list(map(int, b)) for b in batches], "n": n, "size": size, "seed": seed,
-            "keying": asdict(s), "crop_box": list(box), "margin": margin, "deeprig_lite": __version__}
+            "keying": asdict(s), "crop_box": list(box), "work_size": list(frames.shape[1:3]), "margin": margin,
+            "deeprig_lite": __version__}
     path = dataset.save(out, arrays, meta)
     if not quiet:
         print(f"wrote {path}: {len(idx)} samples of {n} + 1 frames at {size}x{size}")
