@@ -169,8 +169,6 @@ def _cmd_train(args) -> int:
         raise UserError(f"no dataset file at {args.data}")
     if args.m < 1:
         raise UserError(f"--m must be >= 1, got {args.m}")
-    if args.data:
-        _load_data(args.data)
     fields = dict(recipe=args.recipe, data=args.data, m=args.m, size=args.size, n=args.n, max_minutes=args.max_minutes,
                   max_steps=args.max_steps, seed=args.seed, epochs=args.epochs, mask=args.mask,
                   lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs)

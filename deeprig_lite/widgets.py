@@ -55,6 +55,7 @@ class PoseWidget:
         self.rng = np.random.default_rng(seed)
         self.angles = {}  # degrees by joint name, kept across sources
         self.last_image = None  # (C, H, W) premultiplied render of the last redraw
+        self.last_T = None  # (P, 2, 3) the joints' world transforms of the last render
         self.last_png = b""
         self.redraw_ms = []
         self._suspend = False
@@ -156,11 +157,13 @@ class PoseWidget:
         self.set_angles({n: float(self.rng.uniform(-self.random_angle, self.random_angle)) for n in self.sliders})
 
     def render(self) -> torch.Tensor:
-        """The posed image `(C, H, W)` for the current controls (no autograd)."""
+        """The posed image `(C, H, W)` for the current controls (no autograd); keeps the joints' world
+        transforms in `last_T` for the overlays."""
         rig = self.rig
         S = rig.bind.shape[-1]
         with torch.no_grad():
             T = rig.pose(self.pose_angles(), torch.tensor([self.tx.value * S, self.ty.value * S]))  # (P, 2, 3)
+            self.last_T = T
             method = SKINNING[self.skinning.value]
             b, w = rig.bind[None], rig.weights[None]
             if method == "eq32":
@@ -173,10 +176,9 @@ class PoseWidget:
         self.last_image = img
         rgb = _compose(img)
         rig = self.rig
+        T = self.last_T
         if self.show_weights.value:
-            S = rig.bind.shape[-1]
             with torch.no_grad():
-                T = rig.pose(self.pose_angles(), torch.tensor([self.tx.value * S, self.ty.value * S]))
                 moved = skinning.render_eq32(rig.weights[None], rig.weights[None], transforms.invert(T)[None, None], check=False)[0, 0]
             col = viz.colorize_weights(moved, img[3] if img.shape[0] == 4 else None)
             if self.joint.value in rig.skeleton.names:
@@ -185,11 +187,7 @@ class PoseWidget:
             rgb = (np.clip(col, 0, 1) * 255).astype(np.uint8)
         rgb = np.repeat(np.repeat(rgb, self.scale, 0), self.scale, 1)
         if self.show_skeleton.value:
-            S = rig.bind.shape[-1]
-            with torch.no_grad():
-                T = rig.pose(self.pose_angles(), torch.tensor([self.tx.value * S, self.ty.value * S]))
-                J = rig.skeleton.joints
-                posed = transforms.apply(T, torch.as_tensor(J)[:, None]).squeeze(1).numpy()
+            posed = transforms.apply(T, torch.as_tensor(rig.skeleton.joints)[:, None]).squeeze(1).numpy()
             hl = rig.skeleton.names.index(self.joint.value) if self.joint.value in rig.skeleton.names else None
             _draw_skeleton(rgb, posed, rig.skeleton.parents, self.scale, highlight=hl)
         import imageio.v3 as iio

@@ -103,13 +103,11 @@ def test_staggered_training_locks_network_b_and_the_mask_head(tmp_path):
     before = training.Rig(training.TrainConfig(**{**SMALL, "mask": True, "seed": cfg.seed}).resolved())
     res = training.train(cfg, tmp_path / "s", quiet=True)
     rig = res["rig"]
-    ck1 = None
     b_changed = any(not torch.equal(p, q) for p, q in zip(rig.net_b.parameters(), before.net_b.parameters()))
     assert b_changed  # unlocked in epoch 2
     for p, q in zip(rig.net_a.mask_parameters(), before.net_a.mask_parameters()):
         assert torch.equal(p, q)  # locked for both epochs
     assert any(not torch.equal(p, q) for p, q in zip(rig.net_a.weights_out.parameters(), before.net_a.weights_out.parameters()))
-    del ck1
 
 
 def test_network_b_is_frozen_during_its_locked_epochs(tmp_path):
