@@ -30,7 +30,8 @@ if __name__ == "__main__":
     argv = sys.argv[1:]
     if "--pose2sim" in argv:
         argv.remove("--pose2sim")
-        # 100 frames at 60 fps; a static camera: median-background subtraction, the moving person is
-        # the largest moving component (the person standing still at the left becomes background)
+        # 100 frames at 60 fps; a static camera: subtraction of the motion-aware background plate (the
+        # person's torso stays near the middle for most of the clip, so the plain median would keep it);
+        # the moving person is the largest component (the person standing still at the left becomes background)
         argv = ["--video", str(pose2sim_video()), "--method", "median", "--batch", "50", "45", "45", "200", *argv]
     sys.exit(main(["make-dataset", "b", *argv]))

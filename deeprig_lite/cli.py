@@ -97,6 +97,7 @@ def _cmd_make_dataset(args) -> int:
         if bool(args.batches) == bool(args.batch):
             raise UserError("give the frame batches with --batches FILE.json|csv or --batch NEUTRAL PREFIX SUFFIX SAMPLES")
         settings = video.KeySettings(method=args.method, key_colour=tuple(args.key_colour), components=args.components,
+                                     background=args.background_model,
                                      **({"softness": 10.0} if args.method == "median" else {}))
         try:
             video.make_dataset_b(args.video or args.frames, args.batches or [tuple(args.batch)], args.out, size=args.size,
@@ -292,7 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--size", type=int, default=64)
     b.add_argument("--n", type=int, default=4)
     b.add_argument("--method", default="chroma", choices=["chroma", "median", "alpha"],
-                   help="green-screen key, median-background subtraction (static camera), or the frames' own alpha")
+                   help="green-screen key, background subtraction (static camera), or the frames' own alpha")
+    b.add_argument("--background-model", default="motion", choices=["motion", "median"],
+                   help="--method median: plate from the frames where motion says the subject is away (default), or the plain median")
     b.add_argument("--key-colour", type=int, nargs=3, default=[0, 177, 64], metavar=("R", "G", "B"))
     b.add_argument("--components", type=int, default=1, help="keep the N largest connected components")
     b.add_argument("--margin", type=float, default=0.08)

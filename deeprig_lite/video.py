@@ -3,8 +3,9 @@
 1. frames: a video file (mp4/avi/mov via imageio-ffmpeg, gif), a folder of numbered images, or a
    sprite sheet;
 2. subject isolation into RGBA: green-screen chroma keying in CIE Lab (soft alpha, spill
-   suppression), or, for a static camera without a green screen, subtraction of the median
-   background; both cleaned up morphologically, keeping the largest connected component(s);
+   suppression), or, for a static camera without a green screen, subtraction of a background plate
+   (the per-pixel median over the frames where motion says the subject is away, or the plain
+   median); both cleaned up morphologically, keeping the largest connected component(s);
 3. one square crop box for the whole clip (the union of the subject's boxes plus a margin), so the
    relative motion between frames is kept, resized to S with anti-aliasing;
 4. Algorithm 2: samples of a neutral frame and n frames drawn from [neutral − prefix, neutral + suffix],
@@ -120,7 +121,8 @@ class KeySettings:
     tolerance: float = 12.0  # chroma: Lab distance below which a pixel is screen (fully transparent)
     softness: float = 16.0  # chroma/median: distance range over which alpha ramps from 0 to 1 (alpha 1/2 at tolerance + softness/2)
     luma_weight: float = 0.5  # chroma: weight of the lightness difference (0 = a/b chroma only)
-    threshold: float = 6.0  # median: Lab distance to the median background where alpha starts to rise
+    threshold: float = 6.0  # median: Lab distance to the background where alpha starts to rise
+    background: str = "motion"  # median: "motion" (plate from the frames where motion says the subject is away) or "median" (plain median)
     spill: bool = True  # chroma: suppress green spill on the subject
     open_radius: int = 1  # morphological opening (removes specks), pixels
     close_radius: int = 2  # morphological closing (fills pinholes), pixels
@@ -183,18 +185,104 @@ def chroma_key(frames: np.ndarray, s: KeySettings | None = None, progress: bool 
 
 
 def median_background(frames: np.ndarray) -> np.ndarray:
-    """The per-pixel median over the clip: the static background wherever the subject keeps moving."""
+    """The per-pixel median over the clip: the static background wherever the subject keeps moving
+    (a pixel covered by the subject in more than half of the frames takes the subject's colour)."""
     return np.median(frames[..., :3], axis=0).astype(np.uint8)
+
+
+MOTION_TIERS = (((8, 16, 32), 8), ((8, 16), 8), ((8,), 8), ((8,), 2))  # (gaps, dilate), most generous first
+
+
+def motion_regions(frames: np.ndarray, tiers=MOTION_TIERS, threshold: float = 10.0) -> np.ndarray:
+    """Where the subject may be in each frame, from motion alone, with no background needed: pixels
+    whose Lab colour differs by more than `threshold` from frame t − g or t + g, for g in a tier's
+    gaps (several gaps catch a subject that rests for a while); closed, the convex hull of the large
+    components (it fills a slow-moving torso in), dilated by the tier's `dilate` pixels. Generous on
+    purpose: a region also covers the subject's positions g frames away. Returns
+    `(len(tiers), T, H, W)` bool, one region stack per tier, most generous first."""
+    from scipy import ndimage
+    from skimage import measure, morphology
+
+    T = len(frames)
+    lab = _lab(frames)  # (T, H, W, 3)
+    gaps = sorted({g for gs, _ in tiers for g in gs})
+    region = np.zeros((len(tiers), *frames.shape[:3]), bool)
+    for t in range(T):
+        diff = {}
+        for g in gaps:  # (H, W) the larger colour change to the frames g before and after (or the clip's ends)
+            diff[g] = np.max([np.linalg.norm(lab[t] - lab[s], axis=-1) for s in {max(t - g, 0), min(t + g, T - 1)}], axis=0)
+        for k, (gs, dilate) in enumerate(tiers):
+            m = ndimage.binary_opening(np.max([diff[g] for g in gs], axis=0) > threshold, morphology.disk(1))
+            m = ndimage.binary_closing(m, morphology.disk(6))
+            lb = measure.label(m, connectivity=2)
+            if lb.max() == 0:  # no motion seen: the subject may be anywhere, the frame frees no pixel
+                region[k, t] = True
+                continue
+            sizes = np.bincount(lb.ravel())
+            sizes[0] = 0
+            m = np.isin(lb, np.flatnonzero(sizes >= 0.15 * sizes.max()))
+            hull = morphology.convex_hull_image(m)
+            region[k, t] = ndimage.binary_dilation(hull, iterations=dilate) if dilate else hull
+    return region
+
+
+def plate_background(frames: np.ndarray, regions: np.ndarray | None = None, min_free: int = 3,
+                     fill: str = "auto", max_inpaint: float = 0.05) -> tuple:
+    """A clean background plate for a static camera whose subject does not move on everywhere: each
+    pixel's median over only the frames where the subject is away, by the most generous tier of
+    `regions` (default `motion_regions`; `(K, T, H, W)` or `(T, H, W)`) that leaves the pixel at
+    least `min_free` frames. Pixels that no tier frees are inpainted (biharmonic) from the plate
+    around them (`fill="inpaint"`: right for a subject that never leaves a spot) or take the plain
+    median (`fill="median"`: right where the regions are only too generous, as in a short clip);
+    `"auto"` inpaints when those pixels are at most `max_inpaint` of the frame (measured on the
+    pose2sim clip: 2 % inpainted, subject area std/mean 0.13 vs 0.22 with the median there).
+    Returns `(background (H, W, 3) uint8, unfreed (H, W) bool)`."""
+    from skimage.restoration import inpaint_biharmonic
+
+    if fill not in ("auto", "median", "inpaint"):
+        raise ValueError(f"fill must be 'auto', 'median' or 'inpaint', got {fill!r}")
+    rgb = frames[..., :3]
+    regions = motion_regions(frames) if regions is None else regions
+    regions = regions[None] if regions.ndim == 3 else regions
+    if regions.shape[1:] != rgb.shape[:3]:
+        raise ValueError(f"regions must be (K, T, H, W) with (T, H, W) = {rgb.shape[:3]}, got {regions.shape}")
+    bg = np.full(rgb.shape[1:], np.nan, np.float32)  # (H, W, 3)
+    for region in regions:
+        free = ~region  # (T, H, W)
+        todo = np.isnan(bg[..., 0]) & (free.sum(0) >= min_free)
+        for y in range(0, rgb.shape[1], 32):  # row blocks: the NaN copy stays small for long clips
+            f = rgb[:, y:y + 32].astype(np.float32)
+            f[~free[:, y:y + 32]] = np.nan
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: a later tier or inpainting
+                med = np.nanmedian(f, axis=0)
+            bg[y:y + 32] = np.where(todo[y:y + 32, :, None], med, bg[y:y + 32])
+    hole = np.isnan(bg[..., 0])
+    if fill == "auto":
+        fill = "inpaint" if hole.mean() <= max_inpaint else "median"
+    if hole.any() and fill == "inpaint":
+        if hole.all():
+            raise ValueError("the subject covers every pixel in (nearly) every frame: nothing to inpaint from")
+        bg[hole] = 0
+        bg = inpaint_biharmonic(bg / 255.0, hole, channel_axis=-1) * 255.0
+    elif hole.any():
+        bg[hole] = np.median(rgb[:, hole], axis=0)
+    return np.clip(bg, 0, 255).round().astype(np.uint8), hole
 
 
 def subtract_background(frames: np.ndarray, s: KeySettings | None = None, background: np.ndarray | None = None,
                         progress: bool = False) -> tuple:
-    """Background subtraction against the median background (static camera), in Lab distance;
-    same clean-up as the chroma key. Returns `(rgba, alpha)`."""
+    """Background subtraction (static camera) in Lab distance against `background`, or else the plate
+    chosen by `s.background` ("motion": `plate_background`, "median": `median_background`); same
+    clean-up as the chroma key. Returns `(rgba, alpha)`."""
     from tqdm.auto import tqdm
 
     s = s or KeySettings(method="median", softness=10.0)
-    bg = median_background(frames) if background is None else background
+    if background is None:
+        if s.background not in ("motion", "median"):
+            raise ValueError(f"background must be 'motion' or 'median', got {s.background!r}")
+        background = plate_background(frames)[0] if s.background == "motion" else median_background(frames)
+    bg = background
     bg_lab = _lab(bg[None])[0]
     alpha = np.empty(frames.shape[:3], np.float32)
     for t in tqdm(range(len(frames)), desc="background subtraction", unit="frame", disable=not progress):

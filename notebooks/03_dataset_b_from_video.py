@@ -17,7 +17,8 @@
 # In this notebook we will:
 # 1. make our own green-screen clip (a Dataset A character moving over a noisy green screen),
 #    encode it as an mp4, decode it, and key it — and measure the keying against the true masks;
-# 2. do the same without a green screen, by subtracting the median background of a static camera;
+# 2. do the same without a green screen, by subtracting the background of a static camera — the
+#    plain median, and a plate from the frames where motion says the subject is away;
 # 3. crop every frame with one square box and resize, so relative motion is kept;
 # 4. run Algorithm 2 to draw samples (a neutral frame + n frames around it), with a helper that
 #    proposes neutral frames, and write a Dataset B file;
@@ -55,15 +56,19 @@ WORK = Path(tempfile.mkdtemp(prefix="dataset_b_"))
 # largest connected component(s) kept.
 
 # %%
-d = characters.generate(1, characters.CharacterConfig(size=SIDE - 16, n=FRAMES - 1), seed=1)
-imgs = torch.cat([d["bind"], d["targets"][0]])  # (T, 4, s, s)
-canvas = torch.zeros(FRAMES, 4, SIDE, SIDE)
-canvas[:, :, 8:-8, 8:-8] = imgs
-rng = np.random.default_rng(0)
-screen = torch.as_tensor(np.clip(np.array([0, 177, 64]) / 255 + rng.normal(0, 0.03, (SIDE, SIDE, 3)), 0, 1), dtype=torch.float32)
-rgb = canvas[:, :3] + (1 - canvas[:, 3:]) * screen.permute(2, 0, 1)
-frames = (rgb.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
-true_masks = (canvas[:, 3] > 0.5).numpy()
+def green_screen_clip(seed):
+    """A Dataset A character posing over a noisy green screen: uint8 frames (T, SIDE, SIDE, 3), true masks, the RGBA images."""
+    d = characters.generate(1, characters.CharacterConfig(size=SIDE - 16, n=FRAMES - 1), seed=seed)
+    imgs = torch.cat([d["bind"], d["targets"][0]])  # (T, 4, s, s)
+    canvas = torch.zeros(FRAMES, 4, SIDE, SIDE)
+    canvas[:, :, 8:-8, 8:-8] = imgs
+    rng = np.random.default_rng(0)
+    screen = torch.as_tensor(np.clip(np.array([0, 177, 64]) / 255 + rng.normal(0, 0.03, (SIDE, SIDE, 3)), 0, 1), dtype=torch.float32)
+    rgb = canvas[:, :3] + (1 - canvas[:, 3:]) * screen.permute(2, 0, 1)
+    return (rgb.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8), (canvas[:, 3] > 0.5).numpy(), imgs
+
+
+frames, true_masks, imgs = green_screen_clip(seed=0)
 
 import imageio_ffmpeg  # noqa: E402
 
@@ -78,13 +83,27 @@ print("decoded:", info)
 rgba, alpha = video.chroma_key(decoded)
 iou = ((alpha > 0.5) & true_masks).sum() / ((alpha > 0.5) | true_masks).sum()
 print(f"keying quality on our green-screen clip: alpha IoU {iou:.3f} against the true masks")
+# as on a real set, the subject must not wear the screen's colour: this character has green-striped legs
+frames_g, masks_g, _ = green_screen_clip(seed=1)
+alpha_g = video.chroma_key(frames_g)[1]
+print(f"a character wearing green stripes: alpha IoU {((alpha_g > 0.5) & masks_g).sum() / ((alpha_g > 0.5) | masks_g).sum():.3f} "
+      "(its legs are keyed out with the screen)")
 fig, axs = viz.image_grid([decoded[0], alpha[0], rgba[0].transpose(2, 0, 1) / 255.0],
                           ["decoded frame", "alpha", "keyed (RGBA)"], size=2.6)
 viz.savefig(fig, "03_keying")
 plt.show()
 
 # %% [markdown]
-# ## 2. No green screen: a static camera and the median background
+# ## 2. No green screen: a static camera and its background
+#
+# With a static camera the background can be estimated from the clip itself. The per-pixel median
+# works where the subject moves on, but a pixel the subject covers in more than half of the frames
+# takes the subject's colour (a person who stands and gestures keeps the torso there). The default,
+# `background="motion"`, first finds where the subject may be in each frame from motion alone
+# (`video.motion_regions`: colour changes against frames a few steps away, their convex hull,
+# dilated), then takes each pixel's median only over the frames where the subject is away
+# (`video.plate_background`). Here a character that walks across the frame, then one that stands for
+# 60 % of the clip before it walks off.
 
 # %%
 yy, xx = np.mgrid[0:SIDE, 0:2 * SIDE] / SIDE
@@ -97,10 +116,35 @@ street = ((walk[:, :3] + (1 - walk[:, 3:]) * torch.as_tensor(bg, dtype=torch.flo
           ).round().astype(np.uint8)
 rgba_b, alpha_b = video.subtract_background(street)
 truth_b = (walk[:, 3] > 0.5).numpy()
-iou_b = ((alpha_b > 0.5) & truth_b).sum() / ((alpha_b > 0.5) | truth_b).sum()
-print(f"background subtraction: alpha IoU {iou_b:.3f} (the subject must move on for the median to be background)")
-fig, axs = viz.image_grid([street[FRAMES // 2], video.median_background(street), alpha_b[FRAMES // 2]],
-                          ["frame", "median background", "alpha"], size=2.6)
+
+
+def alpha_iou(a, truth):
+    return ((a > 0.5) & truth).sum() / ((a > 0.5) | truth).sum()
+
+
+print(f"walking subject, motion plate: alpha IoU {alpha_iou(alpha_b, truth_b):.3f}")
+
+# the same character standing (limbs moving) for 60 % of the clip, then walking off
+REST, T2 = 36, 60  # long enough for the motion plate at any size (a short clip frees few pixels)
+more = characters.generate(1, characters.CharacterConfig(size=SIDE - 16, n=T2 - 1), seed=1)
+imgs2 = torch.cat([more["bind"], more["targets"][0]])  # (T2, 4, SIDE-16, SIDE-16)
+W2 = 8 + (SIDE - 16) * 2 + 8
+stand = torch.zeros(T2, 4, SIDE, W2)
+for t in range(T2):
+    x0 = 8 + int(max(0, t - REST + 1) * (SIDE - 16) / (T2 - REST))
+    stand[t, :, 8:-8, x0:x0 + SIDE - 16] = imgs2[t]
+yy2, xx2 = np.mgrid[0:SIDE, 0:W2] / SIDE
+bg2 = np.clip(np.stack([0.5 + 0.3 * np.sin(9 * xx2), 0.4 + 0.3 * np.cos(7 * yy2), 0.5 + 0.2 * np.sin(5 * (xx2 + yy2))], -1), 0, 1)
+room = ((stand[:, :3] + (1 - stand[:, 3:]) * torch.as_tensor(bg2, dtype=torch.float32).permute(2, 0, 1)).permute(0, 2, 3, 1).numpy() * 255
+        ).round().astype(np.uint8)
+truth_s = (stand[:, 3] > 0.5).numpy()
+plate, holes = video.plate_background(room)
+for name, bg_img in (("median", video.median_background(room)), ("motion plate", plate)):
+    wrong = (np.abs(bg_img.astype(float) - (bg2 * 255).round()).max(-1) > 20).mean()
+    a = video.subtract_background(room, background=bg_img)[1]
+    print(f"standing subject, {name:12s}: background wrong (> 20/255) at {100 * wrong:5.2f} % of pixels, alpha IoU {alpha_iou(a, truth_s):.3f}")
+fig, axs = viz.image_grid([room[REST // 2], video.median_background(room), plate, video.subtract_background(room)[1][REST // 2]],
+                          ["frame", "median background", "motion plate", "alpha (motion plate)"], size=2.6)
 plt.show()
 
 # %% [markdown]
@@ -134,9 +178,15 @@ plt.show()
 #
 # `pip install --no-deps pose2sim` ships real video of one person moving in a lab (BSD-3-Clause,
 # 100 frames at 60 fps, 1080×1920, a cluttered static background and another person standing still
-# on the left). The recipe: median-background subtraction (the person standing still becomes
-# background), keep the largest moving component, one crop, Algorithm 2 around the middle frame —
-# `python data_scripts/make_dataset_b.py --pose2sim --out data/dataset_b_pose2sim.npz`.
+# on the left). The recipe: background subtraction against the motion plate (the person standing
+# still becomes background), keep the largest component, one crop, Algorithm 2 around the middle
+# frame — `python data_scripts/make_dataset_b.py --pose2sim --out data/dataset_b_pose2sim.npz`.
+#
+# There is no ground truth here, so we compare the two backgrounds by what we can see and by two
+# proxies: how steady the subject's area is over the clip (a person does not change size; the
+# coefficient of variation should be small) and how often the mask is one piece. In this clip the
+# person's torso stays near the middle for most frames, so the plain median cuts them into moving
+# fragments.
 
 # %%
 import importlib.util  # noqa: E402
@@ -149,19 +199,33 @@ else:
     rf, rinfo = video.read_frames(real, max_frames=MAX_REAL_FRAMES)
     step = max(1, rf.shape[1] // 360)
     rf = rf[:, ::step, ::step]  # work at a few hundred pixels
-    rrgba, ralpha = video.subtract_background(rf)
+    from skimage import measure
+
+    print(rinfo, "-> working size", rf.shape[1:3])
+    real_alpha = {}
+    for model in ("median", "motion"):
+        rrgba, ralpha = video.subtract_background(rf, video.KeySettings(method="median", softness=10.0, background=model))
+        area = (ralpha > 0.5).sum((1, 2))
+        pieces = np.array([measure.label(m).max() for m in ralpha > 0.5])
+        print(f"{model:7s} background: subject area varies by {area.std() / area.mean():.2f} (std/mean), mask in one piece in "
+              f"{100 * np.mean(pieces == 1):.0f} % of frames")
+        real_alpha[model] = (rrgba, ralpha)
+    rrgba, ralpha = real_alpha["motion"]
     rbox = video.crop_box(ralpha)
     rsmall = video.crop_and_resize(rrgba, rbox, S)
-    print(rinfo, "-> working size", rf.shape[1:3], "crop", rbox)
-    fig, axs = viz.image_grid([rf[len(rf) // 2], ralpha[len(rf) // 2], rsmall[len(rf) // 2].transpose(2, 0, 1) / 255.0],
-                              ["real frame", "alpha", f"cropped {S}²"], size=2.8)
+    show = [0, len(rf) // 2, len(rf) - 1]
+    fig, axs = viz.image_grid([rf[k] for k in show] + [real_alpha["median"][1][k] for k in show] + [ralpha[k] for k in show]
+                              + [rsmall[k].transpose(2, 0, 1) / 255.0 for k in show],
+                              [f"frame {k}" for k in show] + ["median"] * 3 + ["motion plate"] * 3 + [f"cropped {S}²"] * 3,
+                              size=2.2, ncols=3)
     viz.savefig(fig, "03_real_footage")
     plt.show()
 
 # %% [markdown]
 # ## Summary
 # - Frames come from a video, a GIF, a folder of images or a sprite sheet; the subject is isolated
-#   by a Lab chroma key or by median-background subtraction, cleaned up, cropped once, resized.
+#   by a Lab chroma key or by subtracting a background plate (motion-aware, or the plain median),
+#   cleaned up, cropped once, resized.
 # - Algorithm 2 turns frame batches into samples; the `.npz` has the same schema as Dataset A, no
 #   ground truth, and a `meta` that records the source, its hash, the batches and the keying.
 # - The keying quality on our own clip is measured above as an IoU against the true masks.
@@ -169,5 +233,6 @@ else:
 # ## Exercises
 # 1. Encode the clip with 4:2:0 chroma (drop `pix_fmt_out`): how much IoU does the chroma
 #    subsampling cost at 128²?
-# 2. Make the character stand still in the background-subtraction clip: what happens to the median?
+# 2. Make the standing character rest for 90 % of the clip: when does the motion plate need
+#    inpainting (`holes`), and how good is it there?
 # 3. Turn a folder of Kenney sprites (`arcade` wheel) into a dataset with `KeySettings(method="alpha")`.

@@ -81,6 +81,38 @@ def test_background_subtraction_over_a_textured_static_background():
     assert _iou(alpha, masks) >= 0.95
 
 
+def test_motion_plate_recovers_the_background_behind_a_subject_that_rests():
+    """The subject stands (only its limbs move) for 30 of 50 frames, then walks off: the plain median
+    keeps its torso in the background; the motion plate takes those pixels from the frames after it left."""
+    rng = np.random.default_rng(1)
+    H, W, S, T, rest, step = 112, 352, 96, 50, 30, 12
+    yy, xx = np.mgrid[0:H, 0:W] / 112.0
+    bg = np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1)
+    bg = np.clip(bg + rng.normal(0, 0.02, bg.shape), 0, 1)
+    d = ch.generate(1, ch.CharacterConfig(size=S, n=T - 1), seed=4)
+    imgs = torch.cat([d["bind"], d["targets"][0]])  # (T, 4, S, S)
+    canvas = torch.zeros(T, 4, H, W)
+    for t in range(T):
+        x0 = 8 + step * max(0, t - rest + 1)
+        canvas[t, :, 8:8 + S, x0:x0 + S] = imgs[t]
+    a = canvas[:, 3:4]
+    frames = (canvas[:, :3] + (1 - a) * torch.as_tensor(bg, dtype=torch.float32).permute(2, 0, 1)[None])
+    frames = (frames.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+    masks = (a[:, 0] > 0.5).numpy()
+
+    truth = (bg * 255).round()
+    plate, hole = video.plate_background(frames)
+    wrong_plate = (np.abs(plate - truth).max(-1) > 20).mean()
+    wrong_median = (np.abs(video.median_background(frames) - truth).max(-1) > 20).mean()
+    assert wrong_plate < 1e-3 and wrong_median > 5e-3, (wrong_plate, wrong_median)
+    assert not hole.any()
+    iou = {m: _iou(video.subtract_background(frames, video.KeySettings(method="median", softness=10.0, background=m))[1], masks)
+           for m in ("motion", "median")}
+    assert iou["motion"] >= 0.92 and iou["motion"] > iou["median"] + 0.05, iou  # measured 0.938 vs 0.843
+    with pytest.raises(ValueError, match="background must be 'motion' or 'median'"):
+        video.subtract_background(frames[:3], video.KeySettings(method="median", background="mode"))
+
+
 def test_crop_box_keeps_relative_motion_and_warns_at_the_border():
     alpha = np.zeros((3, 100, 120), np.float32)
     alpha[0, 20:40, 30:50] = 1
