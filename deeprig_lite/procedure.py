@@ -100,14 +100,23 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     return y.reshape(shape)
 
 
+def weight_entropy(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
+    """Mean per-pixel entropy −Σ_j w_j log w_j of `weights (B, m, S, S)` over the foreground `fg (B, 1, S, S)`:
+    0 where every pixel belongs to one channel, log m where it is shared by all."""
+    h = -(weights * weights.clamp_min(1e-8).log()).sum(1, keepdim=True)  # (B, 1, S, S)
+    return (h * fg).sum() / fg.sum().clamp_min(1.0)
+
+
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
-                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0) -> tuple:
+                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
     coarse-to-fine loss that still has a gradient when a part landed far from its target.
     `usage` > 0 adds `usage · Σ_j relu(1/(2m) − share_j)`, share_j being channel j's share of the
     character's weight mass: a floor that keeps channels from dying (our addition).
+    `sharpen` > 0 adds `sharpen · weight_entropy`: pixels are pushed to belong to one channel, so a
+    smooth blend can no longer stand in for a missing part (our addition).
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
@@ -145,7 +154,10 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         mass = (out.weights * fg).sum((2, 3))  # (B, m)
         share = mass / mass.sum(1, keepdim=True).clamp_min(1e-6)
         loss = loss + usage * F.relu(0.5 / out.weights.shape[1] - share).sum(1).mean()
+    if sharpen > 0:
+        fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
+        loss = loss + sharpen * weight_entropy(out.weights, fg)
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "l2", "ProcedureOutput", "REGULARIZERS"]
+__all__ = ["procedure_a", "training_loss", "weight_entropy", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -12,6 +12,15 @@ stream of fresh Dataset A characters (an "epoch" is `steps_per_epoch` steps) wit
 set of characters the model never trains on. Every batch is a pure function of (seed, rank, step),
 so a run killed at any point and resumed from its last checkpoint reproduces the same losses.
 
+Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead
+channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
+noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
+frees one of two channels that move alike), a size curriculum (`small_size`, `small_until`), an
+entropy term that sharpens the weights (`sharpen`). Schedules (coarse-to-fine blur, sharpening, the
+size curriculum, re-seeding stops at 80 %) follow the run's progress: the larger of steps done /
+step budget and time used / time budget — so a run under a time budget is not bit-reproducible on
+resume, one under a step budget is.
+
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs
 DistributedDataParallel (gloo on CPU, NCCL on GPU), each rank with its own data shard and seed;
 rank 0 writes the files.
@@ -28,20 +37,25 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
-from . import characters, dataset, networks, procedure
+from . import characters, dataset, networks, procedure, transforms
 
 RECIPES = {
     # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2, random initial transforms,
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
-                   b_design="regress"),
+                   b_design="regress", reseed_every=0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
-    # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3
+    # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, and dead
+    # channels are re-seeded every 50 steps as splits of the worst-fitting channel
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
-                  b_design="keypoints"),
+                  b_design="keypoints", reseed_every=50),
 }
 
+
+RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every")
+assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -58,8 +72,8 @@ class TrainConfig:
     alpha: float = 35.0  # streaming pose range (degrees)
     coupling: float = 0.0  # streaming coupling
     background: str = "none"  # streaming background (masking experiments)
-    lr: float = 2.2e-4  # Adam learning rate
-    batch_size: int = 8  # samples per step
+    lr: float | None = None  # Adam learning rate (None: the recipe's)
+    batch_size: int | None = None  # samples per step (None: the recipe's)
     epochs: int = 500  # epochs (fixed data) or epochs of steps_per_epoch steps (streaming)
     steps_per_epoch: int = 50  # streaming: steps per "epoch"
     test_fraction: float = 0.1  # fixed data: held-out share
@@ -67,19 +81,25 @@ class TrainConfig:
     max_steps: int | None = None  # stop after this many steps (a clean stop with a checkpoint)
     max_minutes: float | None = None  # stop after this wall time
     seed: int = 0  # everything random derives from it
-    regularizer: str = "none"  # procedure.REGULARIZERS
+    regularizer: str | None = None  # procedure.REGULARIZERS (None: the recipe's)
     reg_weight: float = 1.0
-    init: str = "random"  # Network B's initial transforms: random (thesis) / identity
+    init: str | None = None  # Network B's initial transforms: random (thesis) / identity (None: the recipe's)
     transform: str = "rigid"  # Network B output: rigid / affine
-    b_design: str = "regress"  # Network B: "regress" (thesis) or "keypoints" (networks.KeypointNetworkB)
+    b_design: str | None = None  # Network B: "regress" (thesis) or "keypoints" (networks.KeypointNetworkB) (None: the recipe's)
     fraction: float = 0.75  # Network A weights-texture size
     activation: str = "softmax"  # Network A: softmax / sigmoid (thesis text)
     mask: bool = False  # Network A mask head (§3.3.2)
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
     lock_mask_epochs: int = 0  # staggered training: the mask head frozen for the first k epochs
-    coarse_to_fine: float = 0.0  # blur sigma (pixels) of the loss at step 0, annealed to 0 (0 = off)
+    coarse_to_fine: float | None = None  # blur sigma (pixels) of the loss at the start, annealed to 0 by 70 % of the run (0 = off)
     usage: float = 0.0  # weight of the channel-usage floor (procedure.training_loss)
-    alpha_warmup: int = 0  # streaming: steps over which the pose range grows from 0 to alpha
+    alpha_warmup: int | None = None  # streaming: steps over which the pose range grows from 0 to alpha (0 = off)
+    sharpen: float = 0.0  # weight of the weights' entropy (procedure.training_loss), ramped in from 20 % to 60 % of the run
+    reseed_every: int | None = None  # steps between re-seeding dead channels as splits of the worst-fitting one (0 = off)
+    reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
+    reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
+    small_size: int = 0  # size curriculum: train at this side (pixels) first ... (0 = off)
+    small_until: float = 0.0  # ... until this fraction of the run (by steps or time); the test set stays full size
     checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
     snapshot: bool = True  # per-epoch snapshot images
     device: str | None = None  # None: CUDA when present
@@ -87,19 +107,21 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)  # free-form notes (e.g. the command line)
 
     def resolved(self) -> "TrainConfig":
-        """A copy with the recipe's settings applied (explicit fields are overridden by the recipe
-        only where they still hold the dataclass default)."""
+        """A copy with the recipe's settings filled in: every field a recipe sets (`RECIPE_FIELDS`) that
+        is None here takes the recipe's value; a value given explicitly (0 included) is kept."""
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose from {sorted(RECIPES)}")
         cfg = TrainConfig(**asdict(self))
-        defaults = TrainConfig()
-        for k, v in RECIPES[self.recipe].items():
-            if getattr(cfg, k) == getattr(defaults, k):
-                setattr(cfg, k, v)
+        for k in RECIPE_FIELDS:
+            if getattr(cfg, k) is None:
+                setattr(cfg, k, RECIPES[self.recipe][k])
         cfg.validate()
         return cfg
 
     def validate(self):
+        unset = [k for k in RECIPE_FIELDS if getattr(self, k) is None]
+        if unset:
+            raise ValueError(f"{unset} are unset: call resolved() to fill them from the recipe")
         if self.m < 1:
             raise ValueError(f"m must be >= 1, got {self.m}")
         if self.batch_size < 1:
@@ -108,6 +130,11 @@ class TrainConfig:
             raise ValueError("epochs and steps_per_epoch must be >= 1")
         if self.regularizer not in procedure.REGULARIZERS:
             raise ValueError(f"regularizer must be one of {procedure.REGULARIZERS}, got {self.regularizer!r}")
+        if self.small_size and (self.small_size < 16 or not 0 < self.small_until <= 1):
+            raise ValueError(f"small_size must be >= 16 and small_until in (0, 1], got {self.small_size}, {self.small_until}")
+        if self.sharpen < 0 or self.reseed_every < 0 or not 0 <= self.reseed_share < 1:
+            raise ValueError(f"sharpen and reseed_every must be >= 0 and reseed_share in [0, 1), got {self.sharpen}, "
+                             f"{self.reseed_every}, {self.reseed_share}")
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
         return self
@@ -131,10 +158,113 @@ class Rig(nn.Module):
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed)
 
-    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0):
+    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0, sharpen=0.0):
         loss, terms, out = procedure.training_loss(self.net_a, self.net_b, stack, regularizer, reg_weight,
-                                                   generator=generator, blur=blur, usage=usage)
+                                                   generator=generator, blur=blur, usage=usage, sharpen=sharpen)
         return loss, terms, out
+
+
+# --------------------------------------------------------------------------------------------------
+# re-seeding dead channels (our addition): a channel that holds no pixels gets no gradient and stays
+# dead; we restart it as a copy of the channel whose pixels fit worst (a k-means "split" move), with a
+# little noise so that the two copies can tell their pixels apart
+
+
+def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor) -> tuple:
+    """Per channel: its share of the characters' weight mass `(m,)`, and the squared reconstruction
+    error its moved layer is responsible for `(m,)` (the error map weighted by the channel's weights
+    warped into each target by its T⁻¹)."""
+    w, tinv = out.weights, out.tinv  # (B, m, S, S), (B, n, m, 2, 3)
+    B, m, H, W = w.shape
+    n = tinv.shape[1]
+    fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])  # (B, 1, S, S)
+    mass = (w * fg).sum((2, 3))  # (B, m)
+    share = (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
+    err = (out.output - stack[:, 1:]).square().sum(2)  # (B, n, S, S)
+    theta = transforms.to_normalized(tinv, H, W).reshape(B * n * m, 2, 3).to(w.dtype)
+    grid = F.affine_grid(theta, [B * n * m, 1, H, W], align_corners=False)
+    layer = (w * fg)[:, None].expand(B, n, m, H, W).reshape(B * n * m, 1, H, W)
+    moved = F.grid_sample(layer, grid, align_corners=False).view(B, n, m, H, W)  # w_j(T_j⁻¹ v)
+    return share, (moved * err[:, :, None]).sum((0, 1, 3, 4))
+
+
+def redundant_channels(out: "procedure.ProcedureOutput", stack: torch.Tensor, tol: float) -> list:
+    """Channels that move like another one: for a pair (j, k), both transforms applied to both
+    channels' weighted centroids land within `tol` pixels of each other on average over the batch's
+    targets, so one of the two holds nothing the other could not. Returns the smaller channel of
+    each such pair (greedy, closest pairs first), each channel at most once."""
+    w, tinv = out.weights, out.tinv  # (B, m, S, S), (B, n, m, 2, 3)
+    B, m, H, W = w.shape
+    fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
+    wm = w * fg
+    mass = wm.sum((2, 3))  # (B, m)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=w.dtype, device=w.device), torch.arange(W, dtype=w.dtype, device=w.device),
+                            indexing="ij")
+    c = torch.stack([(wm * xs).sum((2, 3)), (wm * ys).sum((2, 3))], -1) / mass.clamp_min(1e-6)[..., None]  # (B, m, 2) centroids
+    ch = torch.cat([c, torch.ones_like(c[..., :1])], -1)  # (B, m, 3)
+    P = torch.einsum("btjrc,bkc->btjkr", tinv.to(w.dtype), ch)  # (B, n, m, m, 2): transform j at centroid k
+    own = torch.diagonal(P, dim1=2, dim2=3).permute(0, 1, 3, 2)  # (B, n, m, 2): transform k at centroid k
+    d = (P - own[:, :, None]).norm(dim=-1)  # (B, n, j, k): |T_j c_k - T_k c_k|
+    d = torch.maximum(d, d.transpose(2, 3))
+    wt = (mass[:, :, None] * mass[:, None, :]).sqrt()  # (B, j, k): samples where both channels hold pixels count
+    dist = (d.mean(1) * wt).sum(0) / wt.sum(0).clamp_min(1e-9)  # (m, m)
+    share = mass.sum(0) / mass.sum().clamp_min(1e-9)
+    pairs = [(float(dist[j, k]), j, k) for j in range(m) for k in range(j + 1, m) if dist[j, k] < tol]
+    free, used = [], set()
+    for _, j, k in sorted(pairs):
+        if j in used or k in used:
+            continue
+        used |= {j, k}
+        free.append(j if share[j] < share[k] else k)
+    return free
+
+
+def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, generator) -> None:
+    """param[dst] = param[src] (+ noise · std of the row), the optimiser's moments likewise."""
+    with torch.no_grad():
+        rows = param[src].clone()
+        if noise > 0 and rows.ndim > 1:
+            std = rows.flatten(1).std(1).clamp_min(1e-6).view(-1, *[1] * (rows.ndim - 1))
+            rows = rows + noise * std * torch.randn(rows.shape, generator=generator).to(rows)
+        param[dst] = rows
+        state = opt.state.get(param, {}) if opt is not None else {}
+        for key in ("exp_avg", "exp_avg_sq"):
+            if key in state:
+                state[key][dst] = state[key][src].clone()
+
+
+def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tensor, min_share: float = 0.01,
+                         max_new: int = 2, noise: float = 0.05, seed: int = 0, redundant: list = ()) -> list:
+    """Restart up to `max_new` dead channels (share < `min_share`, then the `redundant` ones) as noisy
+    copies of the channels with the largest blamed error (see `channel_fit`), in Network A's output
+    layer and Network B's per-joint outputs. Returns the `(dead, source)` pairs."""
+    m = share.numel()
+    dead = [int(j) for j in torch.argsort(share) if share[j] < min_share]
+    dead = (dead + [int(j) for j in redundant if int(j) not in dead])[:max_new]
+    alive = [int(j) for j in torch.argsort(blame, descending=True) if share[j] >= min_share and int(j) not in dead]
+    pairs = list(zip(dead, alive))
+    if not pairs:
+        return []
+    g = torch.Generator().manual_seed(seed)
+    dst, src = [d for d, _ in pairs], [k for _, k in pairs]
+    a = rig.net_a.weights_out
+    _copy_rows(a.weight, opt, dst, src, noise, g)
+    _copy_rows(a.bias, opt, dst, src, 0.0, g)
+    b = rig.net_b
+    if isinstance(b, networks.KeypointNetworkB):
+        rows_d = [r * m + d for r in range(3) for d in dst]
+        rows_s = [r * m + k for r in range(3) for k in src]
+        _copy_rows(b.out.weight, opt, rows_d, rows_s, noise, g)
+        _copy_rows(b.out.bias, opt, rows_d, rows_s, 0.0, g)
+        with torch.no_grad():
+            b.prior_centres[dst] = b.prior_centres[src] + 0.05 * torch.randn(len(dst), 2, generator=g)
+    else:
+        last, k3, n = b.fc[-1], b.k, b.config.n
+        rows_d = [(t * m + d) * k3 + p for t in range(n) for d in dst for p in range(k3)]
+        rows_s = [(t * m + k) * k3 + p for t in range(n) for k in src for p in range(k3)]
+        _copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
+        _copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
+    return pairs
 
 
 # --------------------------------------------------------------------------------------------------
@@ -184,17 +314,27 @@ class _Data:
             self.has_gt = True
             self.meta = {"generator": "dataset_a (streaming)", "params": self.char_cfg.to_dict()}
 
-    def batch(self, step: int) -> dict:
-        """The batch of global step `step` (0-based) for this rank."""
+    def batch(self, step: int, progress: float = 1.0) -> dict:
+        """The batch of global step `step` (0-based) for this rank; `progress` (0-1) drives the size curriculum."""
         cfg = self.cfg
+        small = cfg.small_size if cfg.small_size and progress < cfg.small_until else 0
         if cfg.data:
             epoch, k = divmod(step, self.steps_per_epoch)
             perm = np.random.default_rng([cfg.seed, self.rank, epoch]).permutation(len(self.train))
             idx = self.train[perm[k * cfg.batch_size:(k + 1) * cfg.batch_size]]
-            return {key: self.tensors[key][idx] for key in ("bind", "targets")}
-        if cfg.alpha_warmup and step < cfg.alpha_warmup:  # pose curriculum: α grows from 0
-            c = characters.CharacterConfig(**{**self.char_cfg.to_dict(), "alpha": cfg.alpha * (step + 1) / cfg.alpha_warmup})
-            return characters.generate(cfg.batch_size, c, seed=self.stream.batch_seed(step))
+            b = {key: self.tensors[key][idx] for key in ("bind", "targets")}
+            if small:
+                shrink = lambda x: F.interpolate(x.flatten(0, -4), size=(small, small), mode="bilinear", antialias=True,
+                                                 align_corners=False).view(*x.shape[:-2], small, small)
+                b = {key: shrink(v) for key, v in b.items()}
+            return b
+        if small or (cfg.alpha_warmup and step < cfg.alpha_warmup):
+            c = self.char_cfg.to_dict()
+            if cfg.alpha_warmup and step < cfg.alpha_warmup:  # pose curriculum: α grows from 0
+                c["alpha"] = cfg.alpha * (step + 1) / cfg.alpha_warmup
+            if small:
+                c["size"] = small
+            return characters.generate(cfg.batch_size, characters.CharacterConfig(**c), seed=self.stream.batch_seed(step))
         return self.stream.batch(step)
 
 
@@ -405,12 +545,17 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     while step < total:
         epoch = step // spe
         locked = set_locks(epoch)
-        batch = data.batch(step)
+        # how far the run is, by steps or by the time budget, whichever is further (schedules use it)
+        progress = step / total
+        if cfg.max_minutes is not None:
+            progress = max(progress, (seconds_before + time.perf_counter() - t_start) / (60 * cfg.max_minutes))
+        batch = data.batch(step, progress)
         stack = stack_of(batch).to(device)
-        blur = cfg.coarse_to_fine * max(0.0, 1 - step / max(1, 0.7 * total)) if cfg.coarse_to_fine else 0.0
+        blur = cfg.coarse_to_fine * max(0.0, 1 - progress / 0.7) if cfg.coarse_to_fine else 0.0
+        sharpen = cfg.sharpen * min(1.0, max(0.0, (progress - 0.2) / 0.4))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         model.train()
-        loss, terms, _ = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage)
+        loss, terms, train_out = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage, sharpen)
         if not torch.isfinite(loss):
             bar.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "
@@ -422,6 +567,25 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         opt.step()
         sched.step()
         step += 1
+        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < 0.8:
+            with torch.no_grad():
+                share, blame = channel_fit(train_out, stack)
+                if distributed:  # every rank re-seeds the same channels
+                    import torch.distributed as dist
+
+                    both = torch.cat([share, blame])
+                    dist.all_reduce(both)
+                    share, blame = both[:cfg.m] / world, both[cfg.m:]
+                # (redundant pairs are judged on rank 0's batch only: broadcast keeps the ranks in step)
+                redundant = redundant_channels(train_out, stack, cfg.reseed_redundant * data.size / 64) if cfg.reseed_redundant else []
+                if distributed and cfg.reseed_redundant:
+                    box = [redundant]
+                    dist.broadcast_object_list(box, src=0)
+                    redundant = box[0]
+                pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
+                                             redundant=redundant)
+            if pairs:
+                terms["reseeded"] = pairs
         epoch_losses.append(terms["recon"])
         if is_main:
             with open(out_dir / "steps.jsonl", "a") as f:

@@ -21,18 +21,21 @@
 #    holds everything, the failure of Fig. 3-15) — epoch by epoch;
 # 2. draw the outputs the thesis describes for the collapse: the bind image, barely moved;
 # 3. lock Network B for the first h epochs, as §3.4.2 suggests for low pose variance, and measure
-#    what it changes.
+#    what it changes;
+# 4. meet the other collapse, of single channels: a channel that holds no pixels gets no gradient and
+#    stays dead — and restart dead channels as splits of the worst-fitting one (our addition).
 #
 # The thesis reports the collapse qualitatively; here it is a number, whatever it turns out to be.
 
 # %%
 import shutil
+from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.pyplot as plt
 import torch
 
-from deeprig_lite import procedure, training, viz
+from deeprig_lite import characters, metrics, procedure, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -89,7 +92,6 @@ for name, r in runs.items():
 # %%
 worst = max(runs, key=lambda k: runs[k]["history"][-1]["collapse"])
 rig = runs[worst]["rig"]
-from deeprig_lite import characters  # noqa: E402
 
 test = characters.generate(1, characters.CharacterConfig(size=S, background=BACKGROUND), seed=5)
 stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
@@ -121,10 +123,53 @@ for name, r in runs_b.items():
     print(f"{name:>18}: part mIoU {h['part_miou']:.3f}, grouped {h['grouped_channels']:.1f}, largest channel {h['collapse']:.2f}, test loss {h['test_loss']:.5f}")
 
 # %% [markdown]
+# ## 4. Dead channels, and re-seeding them
+#
+# Softmax channels compete for pixels. A channel that loses all of them gets no gradient from the
+# reconstruction (nothing it moves is visible), so it stays dead, and the parts it could have held
+# stay grouped with their neighbours. `reseed_every` restarts dead channels every so many steps as
+# a noisy copy of the channel whose pixels fit worst (`training.channel_fit` blames each channel for
+# the reconstruction error its moved layer covers): the two copies share that channel's pixels, and
+# the noise lets each drift to the pixels its transform fits — the "split" move of k-means. Two runs
+# of the `parts` recipe (keypoint Network B), without and with it:
+
+# %%
+RESEED = 3 if SMOKE else 50  # steps between re-seedings
+
+
+def run_parts(name, **kw):
+    d = OUT / name
+    shutil.rmtree(d, ignore_errors=True)
+    cfg = training.TrainConfig(recipe="parts", size=S, m=15, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
+                               snapshot=False, **kw)
+    return training.train(cfg, d, quiet=True)
+
+
+runs_r = {"no re-seeding": run_parts("parts_plain", reseed_every=0), f"re-seed every {RESEED} steps": run_parts("parts_reseed", reseed_every=RESEED)}
+held = characters.generate(16, characters.CharacterConfig(size=S), seed=4242)
+fig, ax = plt.subplots(figsize=(5, 3))
+for name, r in runs_r.items():
+    hist = r["history"]
+    ax.plot([h["epoch"] for h in hist], [h["channels_2pct"] for h in hist], marker=".", label=name)
+    w = metrics.learned_weights(r["rig"], held["bind"])
+    ev = metrics.evaluate_weights(w, held, poses=0)
+    events = sum(1 for line in (Path(r["run_dir"]) / "steps.jsonl").read_text().splitlines() if "reseeded" in line)
+    print(f"{name:>24}: held-out part mIoU {ev['part_miou']:.3f}, unused channels {ev['unused_channels']:.1f} of 15, "
+          f"grouped {ev['grouped_channels']:.1f}, re-seeding events {events}")
+ax.set_xlabel("epoch"); ax.set_ylabel("channels holding >= 2 %"); ax.legend(fontsize=8)
+viz.savefig(fig, "07_reseeding")
+plt.show()
+
+# %% [markdown]
+# In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
+# mIoU from 0.33 to about 0.45 and left no channel unused; it is part of the default `parts` recipe.
+#
 # ## Summary
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.
 # - Locking the mask head (and, separately, Network B) are options of the trainer
 #   (`lock_mask_epochs`, `lock_b_epochs`); the tables above say what they did in this budget.
+# - Single channels die too; re-seeding them as splits of the worst-fitting channel keeps all of
+#   them in use (`reseed_every`).
 #
 # ## Exercises
 # 1. Raise `EPOCHS` and watch whether the unlocked run's share climbs towards 1.

@@ -160,3 +160,110 @@ torch.save(flat, sys.argv[1] + f"/params_{{rank}}.pt")
     p0, p1 = torch.load(out / "params_0.pt"), torch.load(out / "params_1.pt")
     assert torch.equal(p0, p1)
     assert json.loads((out / "config.json").read_text())["world_size"] == 2
+
+
+def test_weight_entropy_is_zero_for_hard_weights_and_log_m_for_uniform_ones():
+    from deeprig_lite import procedure
+
+    fg = torch.ones(2, 1, 8, 8)
+    hard = torch.nn.functional.one_hot(torch.randint(0, 5, (2, 8, 8)), 5).permute(0, 3, 1, 2).float()
+    assert procedure.weight_entropy(hard, fg).item() == pytest.approx(0.0, abs=1e-6)
+    assert procedure.weight_entropy(torch.full((2, 5, 8, 8), 0.2), fg).item() == pytest.approx(torch.log(torch.tensor(5.0)).item())
+    fg[:, :, :4] = 0  # only the foreground counts
+    half = torch.full((2, 5, 8, 8), 0.2)
+    half[:, :, 4:] = hard[:, :, 4:]
+    assert procedure.weight_entropy(half, fg).item() == pytest.approx(0.0, abs=1e-6)
+
+
+def _rig(design):
+    cfg = training.TrainConfig(**{**SMALL, "m": 5, "b_design": design}).resolved()
+    return training.Rig(cfg, in_channels=4), cfg
+
+
+@pytest.mark.parametrize("design", ["keypoints", "regress"])
+def test_reseeding_restarts_a_dead_channel_as_a_noisy_copy_of_the_worst_fitting_one(design):
+    from deeprig_lite import characters
+
+    torch.manual_seed(0)
+    rig, cfg = _rig(design)
+    with torch.no_grad():
+        rig.net_a.weights_out.bias[3] = -50.0  # channel 3 holds no pixels: dead
+    opt = torch.optim.Adam(rig.parameters(), lr=1e-3)
+    d = characters.generate(4, characters.CharacterConfig(size=16, n=2), seed=1)
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    loss, _, out = rig(stack)
+    loss.backward()
+    opt.step()
+    share, blame = training.channel_fit(out, stack)
+    assert share.shape == blame.shape == (5,) and share.sum().item() == pytest.approx(1.0, abs=1e-5)
+    assert share[3] < 1e-6 and blame[3] < 1e-6 * blame.sum()  # a dead channel is blamed for nothing
+    src = int(torch.argmax(torch.where(share >= 0.01, blame, torch.zeros(5))))
+    pairs = training.reseed_dead_channels(rig, opt, share, blame, min_share=0.01, seed=0)
+    assert pairs == [(3, src)]
+    a = rig.net_a.weights_out
+    assert a.bias[3] == a.bias[src]
+    diff = (a.weight[3] - a.weight[src]).abs().max()
+    assert 0 < diff < 0.5 * a.weight[src].abs().max()  # a copy, with a little noise to break the tie
+    assert torch.equal(opt.state[a.weight]["exp_avg"][3], opt.state[a.weight]["exp_avg"][src])
+    with torch.no_grad():
+        new = rig.net_a(stack[:, 0])
+        before = out.weights
+    # the two copies now share what the source held
+    share_new = (new * stack[:, 0, 3:4]).sum((0, 2, 3)) / (stack[:, 0, 3:4].sum() + 1e-9)
+    share_old = (before * stack[:, 0, 3:4]).sum((0, 2, 3)) / (stack[:, 0, 3:4].sum() + 1e-9)
+    assert share_new[3] > 0.2 * share_old[src] and share_new[src] < 0.8 * share_old[src]
+    with torch.no_grad():
+        p = rig.net_b.params(stack)  # (B, n, m, 3): the copy moves like its source, up to the noise
+    assert (p[:, :, 3] - p[:, :, src]).abs().max() < 0.5 * p[:, :, src].abs().max() + 0.05
+    # nothing dead: nothing changes
+    assert training.reseed_dead_channels(rig, opt, torch.full((5,), 0.2), blame) == []
+
+
+def test_a_training_run_reseeds_dead_channels_and_logs_it(tmp_path):
+    cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.1, **{**SMALL, "m": 8})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    events = [e for e in _losses(tmp_path / "run") if "reseeded" in e]
+    assert events and all(len(pair) == 2 for e in events for pair in e["reseeded"])
+
+
+def test_channels_that_move_alike_are_found_redundant():
+    from deeprig_lite import characters, procedure, transforms
+
+    torch.manual_seed(0)
+    d = characters.generate(4, characters.CharacterConfig(size=32, n=2), seed=1)
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    w = torch.softmax(3 * torch.randn(4, 5, 32, 32), 1)
+    tinv = transforms.to_pixel(transforms.rigid(0.5 * torch.randn(4, 2, 5), 0.2 * torch.randn(4, 2, 5), 0.2 * torch.randn(4, 2, 5)), 32, 32)
+    assert training.redundant_channels(procedure.ProcedureOutput(stack[:, 1:], w, tinv), stack, tol=0.5) == []
+    tinv[:, :, 2] = tinv[:, :, 4]  # channel 2 moves exactly like channel 4
+    w[:, 2] *= 0.5  # and holds less
+    w = w / w.sum(1, keepdim=True)
+    assert training.redundant_channels(procedure.ProcedureOutput(stack[:, 1:], w, tinv), stack, tol=0.5) == [2]
+
+
+def test_recipes_fill_only_what_was_not_given():
+    assert training.TrainConfig(recipe="parts").resolved().reseed_every == 50
+    assert training.TrainConfig(recipe="parts", reseed_every=0).resolved().reseed_every == 0  # an explicit 0 is kept
+    thesis = training.TrainConfig(recipe="thesis").resolved()
+    assert (thesis.lr, thesis.b_design, thesis.reseed_every) == (2.2e-4, "regress", 0)
+    assert training.TrainConfig(recipe="thesis", lr=1e-3).resolved().lr == 1e-3
+    with pytest.raises(ValueError, match="call resolved"):
+        training.TrainConfig().validate()
+
+
+def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
+    from deeprig_lite import characters
+
+    cfg = training.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
+    data = training._Data(cfg)
+    assert data.batch(0, progress=0.2)["bind"].shape[-1] == 16 and data.batch(0, progress=0.6)["bind"].shape[-1] == 32
+    assert data.test["bind"].shape[-1] == 32
+    f = tmp_path / "a.npz"
+    characters.make_dataset_a(f, 10, characters.CharacterConfig(size=32, n=2), seed=0, quiet=True)
+    data = training._Data(training.TrainConfig(**{**SMALL, "data": str(f), "small_size": 16, "small_until": 0.5}).resolved())
+    small, full = data.batch(0, progress=0.2), data.batch(0, progress=0.6)
+    assert small["targets"].shape[-3:] == (4, 16, 16) and full["targets"].shape[-3:] == (4, 32, 32)
+    # the shrunk images are the full ones, anti-aliased: their mean colour agrees
+    torch.testing.assert_close(small["bind"].mean((2, 3)), full["bind"].mean((2, 3)), atol=0.02, rtol=0)
+    with pytest.raises(ValueError, match="small_size must be >= 16"):
+        training.TrainConfig(**{**SMALL, "small_size": 8, "small_until": 0.5}).resolved()
