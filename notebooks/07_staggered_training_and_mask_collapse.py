@@ -162,7 +162,8 @@ plt.show()
 
 # %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
-# mIoU from 0.33 to about 0.45 and left no channel unused; it is part of the default `parts` recipe.
+# mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
+# part of the default `parts` recipe.
 #
 # ## Summary
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.
