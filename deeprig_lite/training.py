@@ -16,10 +16,10 @@ Our additions for part discovery (results/rig_quality.md has the measurements): 
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
 frees one of two channels that move alike), a size curriculum (`small_size`, `small_until`), an
-entropy term that sharpens the weights (`sharpen`). Schedules (coarse-to-fine blur, sharpening, the
-size curriculum, re-seeding stops at 80 %) follow the run's progress: the larger of steps done /
-step budget and time used / time budget — so a run under a time budget is not bit-reproducible on
-resume, one under a step budget is.
+entropy term that sharpens the weights (`sharpen`), a falling learning rate (`lr_final`). Schedules
+(coarse-to-fine blur, sharpening, the size curriculum, the learning rate, re-seeding stops at 80 %)
+follow the run's progress: the larger of steps done / step budget and time used / time budget — so
+a run under a time budget is not bit-reproducible on resume, one under a step budget is.
 
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs
 DistributedDataParallel (gloo on CPU, NCCL on GPU), each rank with its own data shard and seed;
@@ -98,6 +98,7 @@ class TrainConfig:
     reseed_every: int | None = None  # steps between re-seeding dead channels as splits of the worst-fitting one (0 = off)
     reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
+    lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final over the last 30 % of the run (1 = constant)
     small_size: int = 0  # size curriculum: train at this side (pixels) first ... (0 = off)
     small_until: float = 0.0  # ... until this fraction of the run (by steps or time); the test set stays full size
     checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
@@ -130,6 +131,8 @@ class TrainConfig:
             raise ValueError("epochs and steps_per_epoch must be >= 1")
         if self.regularizer not in procedure.REGULARIZERS:
             raise ValueError(f"regularizer must be one of {procedure.REGULARIZERS}, got {self.regularizer!r}")
+        if not 0 < self.lr_final <= 1:
+            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final}")
         if self.small_size and (self.small_size < 16 or not 0 < self.small_until <= 1):
             raise ValueError(f"small_size must be >= 16 and small_until in (0, 1], got {self.small_size}, {self.small_until}")
         if self.sharpen < 0 or self.reseed_every < 0 or not 0 <= self.reseed_share < 1:
@@ -489,7 +492,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     in_ch = data.test["bind"].shape[1]
     rig = Rig(cfg, in_channels=in_ch).to(device)
     opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    lr_factor = [1.0]  # set from the run's progress every step (`lr_final`)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor[0])
     step, history = 0, []
     if resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, cfg)
@@ -553,6 +557,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         stack = stack_of(batch).to(device)
         blur = cfg.coarse_to_fine * max(0.0, 1 - progress / 0.7) if cfg.coarse_to_fine else 0.0
         sharpen = cfg.sharpen * min(1.0, max(0.0, (progress - 0.2) / 0.4))
+        lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - 0.7) / 0.3))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         model.train()
         loss, terms, train_out = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage, sharpen)

@@ -267,3 +267,12 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     torch.testing.assert_close(small["bind"].mean((2, 3)), full["bind"].mean((2, 3)), atol=0.02, rtol=0)
     with pytest.raises(ValueError, match="small_size must be >= 16"):
         training.TrainConfig(**{**SMALL, "small_size": 8, "small_until": 0.5}).resolved()
+
+
+def test_learning_rate_falls_over_the_last_30_percent_when_asked(tmp_path):
+    res = training.train(training.TrainConfig(epochs=6, lr=1e-3, lr_final=0.1, **SMALL), tmp_path / "run", quiet=True)
+    lrs = [h["lr"] for h in res["history"]]
+    assert lrs[0] == pytest.approx(1e-3)  # constant for the first 70 % of the steps
+    assert lrs[-1] < 0.3e-3 and lrs == sorted(lrs, reverse=True)
+    with pytest.raises(ValueError, match="lr_final"):
+        training.TrainConfig(lr_final=0.0, **SMALL).resolved()
