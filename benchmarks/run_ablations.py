@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
-import numpy as np
 import torch
 
 from deeprig_lite import characters, metrics, procedure, training, viz
@@ -50,14 +49,11 @@ def train_and_measure(out_dir: Path, m: int, size: int, minutes: float, alpha: f
     ev = metrics.evaluate_weights(out.weights, held, poses=0)
     rec = metrics.reconstruction(out.output, held["targets"])
     share = training.collapse_metrics(out.weights, held["bind"][:, 3])
-    fg = held["bind"][:, 3:4] > 0.5
-    mass = (out.weights * fg).sum((2, 3))
-    carrying = float(((mass / mass.sum(1, keepdim=True)) >= 0.02).sum(1).float().mean())
     return {"m": m, "alpha": alpha, "coupling": coupling, "steps": r["step"], "train_seconds": round(secs, 1),
             "part_miou": ev["part_miou"], "grouped_channels": ev["grouped_channels"], "split_parts": ev["split_parts"],
             "disconnected_channels": ev["disconnected_channels"], "unused_channels": ev["unused_channels"],
-            "channels_carrying_mass": carrying, "largest_share": share["collapse"], "recon_mse": rec["mse"], "recon_psnr": rec["psnr"],
-            "recon_ssim": rec["ssim"], "_weights": out.weights[:4], "_bind": held["bind"][:4]}
+            "channels_carrying_mass": share["channels_2pct"], "largest_share": share["collapse"], "recon_mse": rec["mse"],
+            "recon_psnr": rec["psnr"], "recon_ssim": rec["ssim"], "_weights": out.weights[:4], "_bind": held["bind"][:4]}
 
 
 def weights_figure(rows: dict, path: Path, title: str):
@@ -151,7 +147,6 @@ def main(argv=None):
     (out / "README.md").write_text(f"Produced by `{command}` in {wall / 60:.1f} min on this machine "
                                    f"({torch.get_num_threads()} threads); see pose_variance.json and choosing_m.json.\n")
     print(json.dumps({"wall_minutes": round(wall / 60, 1), **{k: v.get("chosen_m", None) for k, v in summary.items()}}))
-    _ = np
 
 
 if __name__ == "__main__":

@@ -100,6 +100,11 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     return y.reshape(shape)
 
 
+def bind_foreground(stack: torch.Tensor) -> torch.Tensor:
+    """The bind image's coverage `(B, 1, S, S)`: its alpha for RGBA stacks, ones for opaque ones."""
+    return stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
+
+
 def weight_entropy(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
     """Mean per-pixel entropy −Σ_j w_j log w_j of `weights (B, m, S, S)` over the foreground `fg (B, 1, S, S)`:
     0 where every pixel belongs to one channel, log m where it is shared by all."""
@@ -149,15 +154,14 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         reg = ((w_moved - warp_image(out.weights, T)).square() * inside).mean()
     if regularizer in ("identity", "equivariance"):
         loss = fit + reg_weight * reg
+    fg = bind_foreground(stack)
     if usage > 0:
-        fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
         mass = (out.weights * fg).sum((2, 3))  # (B, m)
         share = mass / mass.sum(1, keepdim=True).clamp_min(1e-6)
         loss = loss + usage * F.relu(0.5 / out.weights.shape[1] - share).sum(1).mean()
     if sharpen > 0:
-        fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
         loss = loss + sharpen * weight_entropy(out.weights, fg)
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "weight_entropy", "l2", "ProcedureOutput", "REGULARIZERS"]
+__all__ = ["procedure_a", "training_loss", "bind_foreground", "weight_entropy", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -180,7 +180,7 @@ def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor) -> tuple:
     w, tinv = out.weights, out.tinv  # (B, m, S, S), (B, n, m, 2, 3)
     B, m, H, W = w.shape
     n = tinv.shape[1]
-    fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])  # (B, 1, S, S)
+    fg = procedure.bind_foreground(stack)  # (B, 1, S, S)
     mass = (w * fg).sum((2, 3))  # (B, m)
     share = (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
     err = (out.output - stack[:, 1:]).square().sum(2)  # (B, n, S, S)
@@ -198,7 +198,7 @@ def redundant_channels(out: "procedure.ProcedureOutput", stack: torch.Tensor, to
     each such pair (greedy, closest pairs first), each channel at most once."""
     w, tinv = out.weights, out.tinv  # (B, m, S, S), (B, n, m, 2, 3)
     B, m, H, W = w.shape
-    fg = stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
+    fg = procedure.bind_foreground(stack)
     wm = w * fg
     mass = wm.sum((2, 3))  # (B, m)
     ys, xs = torch.meshgrid(torch.arange(H, dtype=w.dtype, device=w.device), torch.arange(W, dtype=w.dtype, device=w.device),
@@ -576,8 +576,6 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             with torch.no_grad():
                 share, blame = channel_fit(train_out, stack)
                 if distributed:  # every rank re-seeds the same channels
-                    import torch.distributed as dist
-
                     both = torch.cat([share, blame])
                     dist.all_reduce(both)
                     share, blame = both[:cfg.m] / world, both[cfg.m:]
@@ -603,8 +601,6 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         bar.set_postfix(post)
         out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
         if distributed and cfg.max_minutes is not None:  # every rank stops at the same step
-            import torch.distributed as dist
-
             flag = torch.tensor([float(out_of_time)], device=device)
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             out_of_time = bool(flag.item())
@@ -641,7 +637,5 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         stopped = f"max_steps={cfg.max_steps} reached"
     save(step)
     if distributed:
-        import torch.distributed as dist
-
         dist.barrier()
     return {"history": history, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": rig}

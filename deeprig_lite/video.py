@@ -251,6 +251,8 @@ def plate_background(frames: np.ndarray, regions: np.ndarray | None = None, min_
         free = ~region  # (T, H, W)
         todo = np.isnan(bg[..., 0]) & (free.sum(0) >= min_free)
         for y in range(0, rgb.shape[1], 32):  # row blocks: the NaN copy stays small for long clips
+            if not todo[y:y + 32].any():  # later tiers only fill the few pixels earlier ones left
+                continue
             f = rgb[:, y:y + 32].astype(np.float32)
             f[~free[:, y:y + 32]] = np.nan
             with warnings.catch_warnings():

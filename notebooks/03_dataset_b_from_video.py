@@ -56,6 +56,11 @@ WORK = Path(tempfile.mkdtemp(prefix="dataset_b_"))
 # largest connected component(s) kept.
 
 # %%
+def alpha_iou(alpha, truth):
+    """IoU of the keyed subject (alpha > 0.5) and the true masks."""
+    return ((alpha > 0.5) & truth).sum() / ((alpha > 0.5) | truth).sum()
+
+
 def green_screen_clip(seed):
     """A Dataset A character posing over a noisy green screen: uint8 frames (T, SIDE, SIDE, 3), true masks, the RGBA images."""
     d = characters.generate(1, characters.CharacterConfig(size=SIDE - 16, n=FRAMES - 1), seed=seed)
@@ -81,13 +86,11 @@ writer.close()
 decoded, info = video.read_frames(clip)
 print("decoded:", info)
 rgba, alpha = video.chroma_key(decoded)
-iou = ((alpha > 0.5) & true_masks).sum() / ((alpha > 0.5) | true_masks).sum()
-print(f"keying quality on our green-screen clip: alpha IoU {iou:.3f} against the true masks")
+print(f"keying quality on our green-screen clip: alpha IoU {alpha_iou(alpha, true_masks):.3f} against the true masks")
 # as on a real set, the subject must not wear the screen's colour: this character has green-striped legs
 frames_g, masks_g, _ = green_screen_clip(seed=1)
 alpha_g = video.chroma_key(frames_g)[1]
-print(f"a character wearing green stripes: alpha IoU {((alpha_g > 0.5) & masks_g).sum() / ((alpha_g > 0.5) | masks_g).sum():.3f} "
-      "(its legs are keyed out with the screen)")
+print(f"a character wearing green stripes: alpha IoU {alpha_iou(alpha_g, masks_g):.3f} (its legs are keyed out with the screen)")
 fig, axs = viz.image_grid([decoded[0], alpha[0], rgba[0].transpose(2, 0, 1) / 255.0],
                           ["decoded frame", "alpha", "keyed (RGBA)"], size=2.6)
 viz.savefig(fig, "03_keying")
@@ -106,44 +109,38 @@ plt.show()
 # 60 % of the clip before it walks off.
 
 # %%
-yy, xx = np.mgrid[0:SIDE, 0:2 * SIDE] / SIDE
-bg = np.clip(np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1), 0, 1)
-walk = torch.zeros(FRAMES, 4, SIDE, 2 * SIDE)
-for t in range(FRAMES):
-    x0 = 8 + int(t * (SIDE - 16) / FRAMES)
-    walk[t, :, 8:-8, x0:x0 + SIDE - 16] = imgs[t]
-street = ((walk[:, :3] + (1 - walk[:, 3:]) * torch.as_tensor(bg, dtype=torch.float32).permute(2, 0, 1)).permute(0, 2, 3, 1).numpy() * 255
-          ).round().astype(np.uint8)
+def static_camera_clip(images, x0s, width):
+    """`images (T, 4, s, s)` placed at columns `x0s` over a textured static background `width` wide:
+    uint8 frames (T, SIDE, width, 3), the true masks, and the background (SIDE, width, 3) in [0, 1]."""
+    yy, xx = np.mgrid[0:SIDE, 0:width] / SIDE
+    bg = np.clip(np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1), 0, 1)
+    s = images.shape[-1]
+    canvas = torch.zeros(len(images), 4, SIDE, width)
+    for t, x0 in enumerate(x0s):
+        canvas[t, :, 8:8 + s, x0:x0 + s] = images[t]
+    rgb = canvas[:, :3] + (1 - canvas[:, 3:]) * torch.as_tensor(bg, dtype=torch.float32).permute(2, 0, 1)
+    return (rgb.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8), (canvas[:, 3] > 0.5).numpy(), bg
+
+
+street, truth_b, _ = static_camera_clip(imgs, [8 + int(t * (SIDE - 16) / FRAMES) for t in range(FRAMES)], 2 * SIDE)
 rgba_b, alpha_b = video.subtract_background(street)
-truth_b = (walk[:, 3] > 0.5).numpy()
-
-
-def alpha_iou(a, truth):
-    return ((a > 0.5) & truth).sum() / ((a > 0.5) | truth).sum()
-
-
 print(f"walking subject, motion plate: alpha IoU {alpha_iou(alpha_b, truth_b):.3f}")
 
 # the same character standing (limbs moving) for 60 % of the clip, then walking off
 REST, T2 = 36, 60  # long enough for the motion plate at any size (a short clip frees few pixels)
 more = characters.generate(1, characters.CharacterConfig(size=SIDE - 16, n=T2 - 1), seed=1)
 imgs2 = torch.cat([more["bind"], more["targets"][0]])  # (T2, 4, SIDE-16, SIDE-16)
-W2 = 8 + (SIDE - 16) * 2 + 8
-stand = torch.zeros(T2, 4, SIDE, W2)
-for t in range(T2):
-    x0 = 8 + int(max(0, t - REST + 1) * (SIDE - 16) / (T2 - REST))
-    stand[t, :, 8:-8, x0:x0 + SIDE - 16] = imgs2[t]
-yy2, xx2 = np.mgrid[0:SIDE, 0:W2] / SIDE
-bg2 = np.clip(np.stack([0.5 + 0.3 * np.sin(9 * xx2), 0.4 + 0.3 * np.cos(7 * yy2), 0.5 + 0.2 * np.sin(5 * (xx2 + yy2))], -1), 0, 1)
-room = ((stand[:, :3] + (1 - stand[:, 3:]) * torch.as_tensor(bg2, dtype=torch.float32).permute(2, 0, 1)).permute(0, 2, 3, 1).numpy() * 255
-        ).round().astype(np.uint8)
-truth_s = (stand[:, 3] > 0.5).numpy()
+room, truth_s, bg2 = static_camera_clip(imgs2, [8 + int(max(0, t - REST + 1) * (SIDE - 16) / (T2 - REST)) for t in range(T2)],
+                                        8 + (SIDE - 16) * 2 + 8)
 plate, holes = video.plate_background(room)
-for name, bg_img in (("median", video.median_background(room)), ("motion plate", plate)):
+backgrounds = {"median": video.median_background(room), "motion plate": plate}
+room_alpha = {}
+for name, bg_img in backgrounds.items():
     wrong = (np.abs(bg_img.astype(float) - (bg2 * 255).round()).max(-1) > 20).mean()
-    a = video.subtract_background(room, background=bg_img)[1]
-    print(f"standing subject, {name:12s}: background wrong (> 20/255) at {100 * wrong:5.2f} % of pixels, alpha IoU {alpha_iou(a, truth_s):.3f}")
-fig, axs = viz.image_grid([room[REST // 2], video.median_background(room), plate, video.subtract_background(room)[1][REST // 2]],
+    room_alpha[name] = video.subtract_background(room, background=bg_img)[1]
+    print(f"standing subject, {name:12s}: background wrong (> 20/255) at {100 * wrong:5.2f} % of pixels, "
+          f"alpha IoU {alpha_iou(room_alpha[name], truth_s):.3f}")
+fig, axs = viz.image_grid([room[REST // 2], backgrounds["median"], plate, room_alpha["motion plate"][REST // 2]],
                           ["frame", "median background", "motion plate", "alpha (motion plate)"], size=2.6)
 plt.show()
 

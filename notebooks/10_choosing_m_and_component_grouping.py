@@ -31,7 +31,6 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
-import torch
 
 from deeprig_lite import characters, metrics, viz
 from deeprig_lite.config import SMOKE
@@ -98,7 +97,6 @@ run_ablations.main(["--which", "m", "--ms", *map(str, LIVE_MS), "--minutes", str
 live = json.loads((LIVE_OUT / "choosing_m.json").read_text())
 assert live["chosen_m"] in LIVE_MS
 assert run_ablations.choose_m([5, 10, 15, 20], [1.0, 0.5, 0.3, 0.29]) == 15  # the rule on a clear elbow
-_ = torch
 
 # %% [markdown]
 # ## Summary

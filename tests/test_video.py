@@ -9,17 +9,25 @@ from deeprig_lite import characters as ch
 from deeprig_lite import dataset, video
 
 
-def _clip(background, T=12, seed=0, walk=0):
-    """A Dataset A character moving over `background (H, W, 3)` floats, crossing it by `walk` pixels
-    per frame: uint8 frames `(T, H, W, 3)` and the true masks `(T, H, W)`."""
+def _textured(H, W, seed=1):
+    """A busy static background `(H, W, 3)` in [0, 1]: stripes and noise."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W] / 112.0
+    bg = np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1)
+    return np.clip(bg + rng.normal(0, 0.02, bg.shape), 0, 1)
+
+
+def _clip(background, T=12, seed=0, x0=None):
+    """A Dataset A character posing over `background (H, W, 3)` floats, at column `x0[t]` in frame t
+    (default: centred, still): uint8 frames `(T, H, W, 3)` and the true masks `(T, H, W)`."""
     H, W = background.shape[:2]
-    S = min(H, W) - 16 if not walk else H - 16
+    S = min(H, W) - 16 if x0 is None else H - 16
     d = ch.generate(1, ch.CharacterConfig(size=S, n=T - 1), seed=seed)
     imgs = torch.cat([d["bind"], d["targets"][0]])  # (T, 4, S, S) premultiplied
     canvas = torch.zeros(T, 4, H, W)
     for t in range(T):
-        x0 = 8 + walk * t if walk else (W - S) // 2
-        canvas[t, :, 8:8 + S, x0:x0 + S] = imgs[t]
+        c = (W - S) // 2 if x0 is None else x0[t]
+        canvas[t, :, 8:8 + S, c:c + S] = imgs[t]
     a = canvas[:, 3:4]
     bg = torch.as_tensor(background, dtype=torch.float32).permute(2, 0, 1)[None]
     rgb = canvas[:, :3] + (1 - a) * bg
@@ -70,13 +78,9 @@ def test_green_screen_clip_keys_to_the_true_masks(green_clip):
 
 
 def test_background_subtraction_over_a_textured_static_background():
-    rng = np.random.default_rng(1)
-    yy, xx = np.mgrid[0:112, 0:256] / 112.0
-    bg = np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1)
-    bg = np.clip(bg + rng.normal(0, 0.02, bg.shape), 0, 1)
     # the median background needs a subject that moves on; over this busy background random part
     # colours sometimes match it: IoU 0.945-0.953 over seeds 3-5, this is seed 4
-    frames, masks = _clip(bg, T=24, seed=4, walk=6)
+    frames, masks = _clip(_textured(112, 256), T=24, seed=4, x0=[8 + 6 * t for t in range(24)])
     rgba, alpha = video.subtract_background(frames)
     assert _iou(alpha, masks) >= 0.95
 
@@ -84,21 +88,9 @@ def test_background_subtraction_over_a_textured_static_background():
 def test_motion_plate_recovers_the_background_behind_a_subject_that_rests():
     """The subject stands (only its limbs move) for 30 of 50 frames, then walks off: the plain median
     keeps its torso in the background; the motion plate takes those pixels from the frames after it left."""
-    rng = np.random.default_rng(1)
-    H, W, S, T, rest, step = 112, 352, 96, 50, 30, 12
-    yy, xx = np.mgrid[0:H, 0:W] / 112.0
-    bg = np.stack([0.5 + 0.3 * np.sin(9 * xx), 0.4 + 0.3 * np.cos(7 * yy), 0.5 + 0.2 * np.sin(5 * (xx + yy))], -1)
-    bg = np.clip(bg + rng.normal(0, 0.02, bg.shape), 0, 1)
-    d = ch.generate(1, ch.CharacterConfig(size=S, n=T - 1), seed=4)
-    imgs = torch.cat([d["bind"], d["targets"][0]])  # (T, 4, S, S)
-    canvas = torch.zeros(T, 4, H, W)
-    for t in range(T):
-        x0 = 8 + step * max(0, t - rest + 1)
-        canvas[t, :, 8:8 + S, x0:x0 + S] = imgs[t]
-    a = canvas[:, 3:4]
-    frames = (canvas[:, :3] + (1 - a) * torch.as_tensor(bg, dtype=torch.float32).permute(2, 0, 1)[None])
-    frames = (frames.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
-    masks = (a[:, 0] > 0.5).numpy()
+    T, rest, step = 50, 30, 12
+    bg = _textured(112, 352)
+    frames, masks = _clip(bg, T=T, seed=4, x0=[8 + step * max(0, t - rest + 1) for t in range(T)])
 
     truth = (bg * 255).round()
     plate, hole = video.plate_background(frames)
