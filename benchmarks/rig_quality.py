@@ -1,13 +1,14 @@
 """Rig quality (issue: make the learned weights isolate body parts): both regimes within their budgets.
 
     python benchmarks/rig_quality.py [--recipe NAME] [--minutes 10]      # full size (default)
+    python benchmarks/rig_quality.py --set composite=normalized          # a recipe with TrainConfig fields changed
     DEEPRIG_SMOKE=1 python benchmarks/rig_quality.py                      # a quick check of the code path
 
 1. Streaming Dataset A at 64², m = 15, for `--minutes` on this machine: held-out part mIoU (characters
    never seen in training), grouped channels per character, largest-channel share.
 2. Per-character: one Dataset A character, 300 samples of it (10 % held out), for `--minutes`:
    part mIoU of its weights, and the reconstruction MSE of its held-out poses against the
-   true-parts ceiling (idealised weights and ground-truth transforms through the same Eq. 3.2).
+   true-parts ceiling (idealised weights and ground-truth transforms through the same renderer as the rig).
 Ends with one JSON line: `streaming_part_miou`, `streaming_grouped`, `character_part_miou`,
 `character_mse`, `seconds` (and more).
 """
@@ -17,6 +18,7 @@ import json
 import shutil
 import tempfile
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
@@ -24,6 +26,22 @@ import torch
 
 from deeprig_lite import characters, dataset, metrics, procedure, skinning, training, transforms
 from deeprig_lite.config import SMOKE
+
+
+def parse_overrides(items: list) -> dict:
+    """`["composite=normalized", "reseed_every=0"]` -> TrainConfig keyword arguments (values read as
+    JSON where they parse, else as strings); an unknown field is a clear error."""
+    names = {f.name for f in fields(training.TrainConfig)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise SystemExit(f"--set takes FIELD=VALUE with a TrainConfig field, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 def main(argv=None):
@@ -36,17 +54,21 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", help="keep the runs here (default: a temporary folder)")
     ap.add_argument("--regimes", nargs="+", default=["streaming", "character"])
+    ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                    help="override TrainConfig fields (JSON values: reseed_every=0 composite=normalized)")
     args = ap.parse_args(argv)
+    overrides = parse_overrides(args.set)
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rig_quality_"))
     t_all = time.perf_counter()
-    res = {"recipe": args.recipe, "size": args.size, "minutes": args.minutes, "threads": torch.get_num_threads()}
+    res = {"recipe": args.recipe, **({"set": overrides} if overrides else {}), "size": args.size, "minutes": args.minutes,
+           "threads": torch.get_num_threads()}
     S = args.size
 
     if "streaming" in args.regimes:
         run = work / "streaming"
         shutil.rmtree(run, ignore_errors=True)
         cfg = training.TrainConfig(recipe=args.recipe, size=S, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
-                                   snapshot=False)
+                                   snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
         held = characters.generate(args.held_out, characters.CharacterConfig(size=S), seed=424_242 + args.seed)
@@ -66,7 +88,7 @@ def main(argv=None):
         run = work / "character"
         shutil.rmtree(run, ignore_errors=True)
         cfg = training.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
-                                   seed=args.seed, snapshot=False)
+                                   seed=args.seed, snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
         arrays = dataset.load(data)
@@ -74,11 +96,12 @@ def main(argv=None):
         test = dataset.to_tensors(arrays, test_idx)
         stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
         with torch.no_grad():
-            out = procedure.procedure_a(r["rig"].net_a, r["rig"].net_b, stack)
+            out = r["rig"].procedure(stack)
         mse = float(procedure.l2(out.output, test["targets"]))
         ideal = characters.idealised_weights(test["parts"])
-        ceiling = float(procedure.l2(skinning.render_eq32(test["bind"], ideal, transforms.invert(test["target_transforms"])),
-                                     test["targets"]))
+        # the ceiling goes through the same renderer as the rig (Eq. 3.2's sum, or the normalized composite)
+        ceiling = float(procedure.l2(skinning.render_eq32(test["bind"], ideal, transforms.invert(test["target_transforms"]),
+                                                          composite=r["rig"].composite), test["targets"]))
         ev = metrics.evaluate_weights(out.weights[:1], {k: (v[:1] if torch.is_tensor(v) and v.ndim > 1 else v) for k, v in test.items()},
                                       poses=0)
         res.update(character_part_miou=round(ev["part_miou"], 4), character_mse=round(mse, 6), character_ceiling_mse=round(ceiling, 6),

@@ -25,7 +25,7 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import characters, metrics, procedure, training, viz
+from deeprig_lite import characters, metrics, training, viz
 from deeprig_lite.config import SMOKE
 
 POSE_VARIANTS = {"low": dict(alpha=35.0, coupling=1.0), "moderate": dict(alpha=35.0, coupling=0.0), "high": dict(alpha=90.0, coupling=0.0)}
@@ -45,7 +45,7 @@ def train_and_measure(out_dir: Path, m: int, size: int, minutes: float, alpha: f
     stack = torch.cat([held["bind"][:, None], held["targets"]], 1)
     rig = r["rig"].eval()
     with torch.no_grad():
-        out = procedure.procedure_a(rig.net_a, rig.net_b, stack)
+        out = rig.procedure(stack)
     ev = metrics.evaluate_weights(out.weights, held, poses=0)
     rec = metrics.reconstruction(out.output, held["targets"])
     share = training.collapse_metrics(out.weights, held["bind"][:, 3])

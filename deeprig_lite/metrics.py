@@ -207,7 +207,7 @@ def compare_methods(rig, sample: dict, state=None, poses: int = 10, seed: int = 
     idealised and baseline weights (which have no Network B). Also `seconds_per_character`."""
     import time
 
-    from . import baselines, procedure
+    from . import baselines
 
     stack = torch.cat([sample["bind"][:, None], sample["targets"]], 1)
     res = {}
@@ -216,7 +216,7 @@ def compare_methods(rig, sample: dict, state=None, poses: int = 10, seed: int = 
     t_learned = (time.perf_counter() - t0) / len(w)
     dev = next(rig.parameters()).device
     with torch.no_grad():
-        outs = [procedure.procedure_a(rig.net_a, rig.net_b, stack[k:k + 32].to(dev)).output.cpu() for k in range(0, len(stack), 32)]
+        outs = [rig.procedure(stack[k:k + 32].to(dev)).output.cpu() for k in range(0, len(stack), 32)]
     res["learned"] = {**evaluate_weights(w, sample, poses, seed, state), **reconstruction(torch.cat(outs), sample["targets"]),
                       "seconds_per_character": t_learned}
     tinv = transforms.invert(sample["target_transforms"])

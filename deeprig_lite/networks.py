@@ -217,6 +217,9 @@ class KeypointNetworkB(nn.Module):
         z = self.out(d)  # (N, 3m, S/2, S/2)
         m = self.config.m
         h, w = z.shape[-2:]
+        # keypoints are read on a [-1, 1] grid of the heatmap's cells, wider by 1 / (1 - 1/h) than the
+        # renderer's normalised units (align_corners=False); the network learns around it, and the
+        # consistent grid measured worse part mIoU (results/rig_quality.md, round 4)
         grid = coord_channels(1, h, w, z.device, z.dtype)[0]  # (2, h, w)
         prior = -(grid[None] - self.prior_centres[:, :, None, None]).square().sum(1) / (2 * 0.35**2)  # (m, h, w)
         logits = (z[:, :m] + prior[None]) / self.config.temperature

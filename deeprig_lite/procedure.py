@@ -45,19 +45,26 @@ def _check_stack(stack: torch.Tensor) -> None:
         raise ValueError("input stack contains non-finite values")
 
 
-def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop") -> ProcedureOutput:
+def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop",
+                composite: str = "sum", hard: bool = False) -> ProcedureOutput:
     """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
-    output stack `(B, n, C, S, S)`, weights `(B, m, S, S)`, tinv, and the mask if any."""
+    output stack `(B, n, C, S, S)`, weights `(B, m, S, S)`, tinv, and the mask if any.
+    composite: how the moved layers combine (`skinning.render_eq32`: "sum" is Eq. 3.2).
+    hard: render with each pixel wholly in its largest channel (one-hot argmax), with the soft
+    weights' gradient (straight-through estimator); the returned weights stay soft (our addition)."""
     _check_stack(stack)
     bind = stack[:, 0]  # (B, C, S, S)
     a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
     weights, mask = a if isinstance(a, tuple) else (a, None)
     tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
+    w = weights
+    if hard:
+        w = F.one_hot(weights.argmax(1), weights.shape[1]).permute(0, 3, 1, 2).to(weights.dtype) + weights - weights.detach()
     if mask is None:
-        output = skinning.render_eq32(bind, weights, tinv, layout=layout, check=False)  # Eq. 3.2
+        output = skinning.render_eq32(bind, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
     else:
         layer = torch.cat([bind[:, :3] * mask, mask], 1)  # the character: colour and coverage
-        moved = skinning.render_eq32(layer, weights, tinv, layout=layout, check=False)  # (B, n, 4, S, S)
+        moved = skinning.render_eq32(layer, w, tinv, layout=layout, check=False, composite=composite)  # (B, n, 4, S, S)
         background = stack.median(dim=1).values[:, None]  # (B, 1, C, S, S) static-background estimate
         colour = moved[:, :, :3] + (1 - moved[:, :, 3:4]) * background[:, :, :3]
         output = torch.cat([colour, background[:, :, 3:].expand_as(moved[:, :, 3:])], 2) if stack.shape[2] == 4 else colour
@@ -112,8 +119,45 @@ def weight_entropy(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
     return (h * fg).sum() / fg.sum().clamp_min(1.0)
 
 
+def edge_aware_smoothness(weights: torch.Tensor, image: torch.Tensor, sigma: float = 0.1) -> torch.Tensor:
+    """Σ over neighbouring pixel pairs p, q inside the character of exp(−|I_p − I_q|² / 2σ²) · |w_p − w_q|²,
+    per character pixel: the weights may change where the bind image changes (a part's edge) and
+    are pushed to stay constant where it does not (the pairwise term of CRF losses for weakly
+    supervised segmentation, Tang et al. 2018; our addition). weights `(B, m, S, S)`, image
+    `(B, C, S, S)` (RGBA premultiplied: coverage is part of the colour distance)."""
+    fg = bind_foreground(image[:, None])[:, 0] > 0.5  # (B, S, S)
+    total = weights.new_zeros(())
+    for dy, dx in ((0, 1), (1, 0)):
+        H, W = image.shape[-2] - dy, image.shape[-1] - dx
+        d_img = (image[..., dy:, dx:] - image[..., :H, :W]).square().sum(1)  # (B, H, W)
+        d_w = (weights[..., dy:, dx:] - weights[..., :H, :W]).square().sum(1)
+        both = fg[..., dy:, dx:] & fg[..., :H, :W]
+        total = total + (torch.exp(-d_img / (2 * sigma**2)) * d_w * both).sum()
+    return total / fg.sum().clamp_min(1)
+
+
+def keypoint_equivariance(net_b, images: torch.Tensor, generator=None) -> torch.Tensor:
+    """FOMM's equivariance constraint for the keypoint design of Network B (our addition): move each
+    image by a small random rigid motion T; its keypoints must move by T and its orientations turn
+    by T's angle. images `(N, C, S, S)` -> `mean |kp(T·I) − T(kp(I))|² + mean (1 − cos(φ(T·I) − φ(I) − θ_T))`
+    (keypoints in normalised units; Network B's keypoint grid is wider than them by 1 / (1 − 1/h), so
+    the constraint holds up to that scale)."""
+    if not hasattr(net_b, "keypoints"):
+        raise ValueError("keypoint equivariance needs the keypoint design of Network B (b_design='keypoints')")
+    N, C, H, W = images.shape
+    T = random_small_motion(N, H, generator=generator, device=images.device)  # (N, 2, 3) pixels
+    kp, ang, _ = net_b.keypoints(images)  # (N, m, 2), (N, m)
+    kp_m, ang_m, _ = net_b.keypoints(warp_image(images, T))
+    Tn = transforms.to_normalized(T, H, W).to(images.dtype)  # (N, 2, 3)
+    moved = torch.einsum("nij,nmj->nmi", Tn[:, :, :2], kp) + Tn[:, None, :, 2]  # (N, m, 2) where the keypoints went
+    theta = torch.atan2(T[:, 1, 0], T[:, 0, 0]).to(images.dtype)[:, None]  # (N, 1)
+    return (kp_m - moved).square().sum(-1).mean() + (1 - torch.cos(ang_m - ang - theta)).mean()
+
+
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
-                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0) -> tuple:
+                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0,
+                  composite: str = "sum", hard: bool = False, edge_smooth: float = 0.0, edge_sigma: float = 0.1,
+                  b_equivariance: float = 0.0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
@@ -127,7 +171,7 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
     if regularizer not in REGULARIZERS:
         raise ValueError(f"regularizer must be one of {REGULARIZERS}, got {regularizer!r}")
-    out = procedure_a(net_a, net_b, stack, hints)
+    out = procedure_a(net_a, net_b, stack, hints, composite=composite, hard=hard)
     targets = stack[:, 1:]
     recon = l2(out.output, targets)
     fit = l2(gaussian_blur(out.output, blur), gaussian_blur(targets, blur)) if blur > 0.3 else recon
@@ -135,14 +179,14 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     loss = fit
     if regularizer == "thesis":
         copies = stack[:, :1].expand_as(stack)  # n+1 copies of the bind image
-        out_b = procedure_a(net_a, net_b, copies, hints)
+        out_b = procedure_a(net_a, net_b, copies, hints, composite=composite, hard=hard)
         reg = l2(out.weights, out_b.weights)  # Weights A against Weights B
         # Stack A ⊕ Weights A against the reference stack ⊕ Weights B, one L2, as Fig. 3-13 draws it
         loss = l2(torch.cat([out.output.flatten(1), out.weights.flatten(1)], 1),
                   torch.cat([targets.flatten(1), out_b.weights.flatten(1)], 1))
     elif regularizer == "identity":
         copies = stack[:, :1].expand_as(stack)
-        out_b = procedure_a(net_a, net_b, copies, hints)
+        out_b = procedure_a(net_a, net_b, copies, hints, composite=composite, hard=hard)
         reg = l2(out_b.output, copies[:, 1:])
     elif regularizer == "equivariance":
         S = stack.shape[-1]
@@ -161,7 +205,12 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         loss = loss + usage * F.relu(0.5 / out.weights.shape[1] - share).sum(1).mean()
     if sharpen > 0:
         loss = loss + sharpen * weight_entropy(out.weights, fg)
+    if edge_smooth > 0:
+        loss = loss + edge_smooth * edge_aware_smoothness(out.weights, stack[:, 0], edge_sigma)
+    if b_equivariance > 0:
+        loss = loss + b_equivariance * keypoint_equivariance(net_b, stack.flatten(0, 1), generator)
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "bind_foreground", "weight_entropy", "l2", "ProcedureOutput", "REGULARIZERS"]
+__all__ = ["procedure_a", "training_loss", "bind_foreground", "weight_entropy", "edge_aware_smoothness", "keypoint_equivariance",
+           "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -112,6 +112,7 @@ def dqs_points(points: torch.Tensor, weights: torch.Tensor, T: torch.Tensor) -> 
 # --------------------------------------------------------------------------------------------------
 # Eq. 3.2: the differentiable approximation used for training (Fig. 3-11)
 
+COMPOSITES = ("sum", "normalized")
 EQ32_LAYOUTS = ("loop", "stacked", "replicated")
 
 
@@ -122,6 +123,7 @@ def render_eq32(
     layout: str = "loop",
     weights_at: str = "source",
     check: bool = True,
+    composite: str = "sum",
 ) -> torch.Tensor:
     """Eq. 3.2 as the pipeline of Fig. 3-11 computes it: mask the bind image by each weight channel,
     warp each masked layer by `T_j⁻¹` with `grid_sample` (bilinear, zero outside), sum the layers.
@@ -141,6 +143,14 @@ def render_eq32(
                    weight channel moves with its part;
       "target"     Eq. 3.2 read literally, `Σ_j A(T_j⁻¹ v) · w_j(v)`: the weights stay at the output
                    pixel. Kept as the thesis variant; it blends parts with weights of the wrong place.
+    composite:
+      "sum"        (default) Eq. 3.2: the moved layers add up, so where two parts overlap after the
+                   move their colours and coverages add (coverage 2, colour too bright);
+      "normalized" (our variant, RGBA premultiplied input only) where the moved layers' coverages add
+                   up to more than 1 the sum is divided by it: overlapping parts average instead of
+                   adding, as a renderer that does not know their depth order best can. Elsewhere
+                   it is the sum. See results/rig_quality.md: it makes the true parts a clearly
+                   better fit than a wrong partition.
     """
     if check:
         _check_inputs(bind, weights, tinv, "tinv")
@@ -148,6 +158,17 @@ def render_eq32(
         raise ValueError(f"layout must be one of {EQ32_LAYOUTS}, got {layout!r}")
     if weights_at not in ("source", "target"):
         raise ValueError(f"weights_at must be 'source' or 'target', got {weights_at!r}")
+    if composite not in COMPOSITES:
+        raise ValueError(f"composite must be one of {COMPOSITES}, got {composite!r}")
+    if composite == "normalized" and bind.shape[1] != 4:
+        raise ValueError(f"composite='normalized' needs premultiplied RGBA images (4 channels), got {bind.shape[1]}")
+    out = _eq32_sum(bind, weights, tinv, layout, weights_at)  # (B, n, C, H, W)
+    if composite == "normalized":
+        out = out / out[:, :, 3:4].clamp_min(1.0)
+    return out
+
+
+def _eq32_sum(bind, weights, tinv, layout, weights_at):
     B, C, H, W = bind.shape
     n, m = tinv.shape[1], tinv.shape[2]
     theta = transforms.to_normalized(tinv.to(bind.dtype), H, W)  # (B, n, m, 2, 3)

@@ -15,9 +15,13 @@ so a run killed at any point and resumed from its last checkpoint reproduces the
 Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
-frees one of two channels that move alike), a size curriculum (`small_size`, `small_until`), an
-entropy term that sharpens the weights (`sharpen`), a falling learning rate (`lr_final`). Schedules
-(coarse-to-fine blur, sharpening, the size curriculum, the learning rate, re-seeding stops at 80 %)
+frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least,
+`reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far
+half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
+sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
+the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`), and an
+edge-aware smoothness of the weights (`edge_smooth`). Schedules (coarse-to-fine blur, sharpening,
+the size curriculum, the learning rate, hard weights, re-seeding stops at `reseed_until`)
 follow the run's progress: the larger of steps done / step budget and time used / time budget — so
 a run under a time budget is not bit-reproducible on resume, one under a step budget is.
 
@@ -31,6 +35,7 @@ import math
 import os
 import random
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -39,22 +44,23 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import characters, dataset, networks, procedure, transforms
+from . import characters, dataset, networks, procedure, skinning, transforms
 
 RECIPES = {
     # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2, random initial transforms,
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
-                   b_design="regress", reseed_every=0),
+                   b_design="regress", reseed_every=0, composite="sum"),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
-    # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, and dead
-    # channels are re-seeded every 50 steps as splits of the worst-fitting channel
+    # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
+    # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
+    # moved layers average instead of adding (skinning.render_eq32's normalized composite)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
-                  b_design="keypoints", reseed_every=50),
+                  b_design="keypoints", reseed_every=50, composite="normalized"),
 }
 
 
-RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every")
+RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -97,7 +103,16 @@ class TrainConfig:
     sharpen: float = 0.0  # weight of the weights' entropy (procedure.training_loss), ramped in from 20 % to 60 % of the run
     reseed_every: int | None = None  # steps between re-seeding dead channels as splits of the worst-fitting one (0 = off)
     reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
+    reseed_won: bool = False  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
+    reseed_until: float = 0.8  # re-seeding stops at this fraction of the run
+    reseed_teach: int = 0  # steps of Network A that start each re-seeded copy on the far half of its source's region (0 = off)
+    reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs less than this share of the loss (0 = off)
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
+    composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
+    edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
+    edge_sigma: float = 0.1  # its colour scale
+    b_equivariance: float = 0.0  # weight of the keypoints' equivariance under random rigid motions (procedure.keypoint_equivariance)
+    hard_from: float = 1.0  # from this fraction of the run on, render with hard (argmax) weights, straight-through (1 = never)
     lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final over the last 30 % of the run (1 = constant)
     small_size: int = 0  # size curriculum: train at this side (pixels) first ... (0 = off)
     small_until: float = 0.0  # ... until this fraction of the run (by steps or time); the test set stays full size
@@ -138,6 +153,15 @@ class TrainConfig:
         if self.sharpen < 0 or self.reseed_every < 0 or not 0 <= self.reseed_share < 1:
             raise ValueError(f"sharpen and reseed_every must be >= 0 and reseed_share in [0, 1), got {self.sharpen}, "
                              f"{self.reseed_every}, {self.reseed_share}")
+        if self.b_equivariance and self.b_design != "keypoints":
+            raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
+        if self.edge_smooth < 0 or self.edge_sigma <= 0 or self.reseed_weakest < 0 or self.reseed_teach < 0:
+            raise ValueError(f"edge_smooth, reseed_weakest and reseed_teach must be >= 0 and edge_sigma > 0, got {self.edge_smooth}, "
+                             f"{self.reseed_weakest}, {self.reseed_teach}, {self.edge_sigma}")
+        if not 0 < self.hard_from <= 1 or not 0 < self.reseed_until <= 1:
+            raise ValueError(f"hard_from and reseed_until must be in (0, 1], got {self.hard_from}, {self.reseed_until}")
+        if self.composite not in skinning.COMPOSITES:
+            raise ValueError(f"composite must be one of {skinning.COMPOSITES}, got {self.composite!r}")
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
         return self
@@ -160,10 +184,21 @@ class Rig(nn.Module):
                                        activation=cfg.activation, mask=cfg.mask)
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed)
+        self.composite = cfg.composite or "sum"  # runs saved before the option existed used Eq. 3.2's sum
+        if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
+            warnings.warn("opaque (3-channel) images carry no coverage to normalise by: using Eq. 3.2's sum", stacklevel=2)
+            self.composite = "sum"
 
-    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0, sharpen=0.0):
+    def procedure(self, stack, hints=None) -> "procedure.ProcedureOutput":
+        """Procedure A with this rig's networks and compositing."""
+        return procedure.procedure_a(self.net_a, self.net_b, stack, hints, composite=self.composite)
+
+    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0, sharpen=0.0, hard=False,
+                edge_smooth=0.0, edge_sigma=0.1, b_equivariance=0.0):
         loss, terms, out = procedure.training_loss(self.net_a, self.net_b, stack, regularizer, reg_weight,
-                                                   generator=generator, blur=blur, usage=usage, sharpen=sharpen)
+                                                   generator=generator, blur=blur, usage=usage, sharpen=sharpen,
+                                                   composite=self.composite, hard=hard, edge_smooth=edge_smooth,
+                                                   edge_sigma=edge_sigma, b_equivariance=b_equivariance)
         return loss, terms, out
 
 
@@ -173,15 +208,17 @@ class Rig(nn.Module):
 # little noise so that the two copies can tell their pixels apart
 
 
-def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor) -> tuple:
-    """Per channel: its share of the characters' weight mass `(m,)`, and the squared reconstruction
-    error its moved layer is responsible for `(m,)` (the error map weighted by the channel's weights
-    warped into each target by its T⁻¹)."""
+def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor, won: bool = False) -> tuple:
+    """Per channel: its share of the characters' weight mass `(m,)` — with `won`, its share of the
+    character's pixels where it is the largest channel (a channel can hold a thin spread of mass
+    and win no pixel) — and the squared reconstruction error its moved layer is responsible for
+    `(m,)` (the error map weighted by the channel's weights warped into each target by its T⁻¹)."""
     w, tinv = out.weights, out.tinv  # (B, m, S, S), (B, n, m, 2, 3)
     B, m, H, W = w.shape
     n = tinv.shape[1]
     fg = procedure.bind_foreground(stack)  # (B, 1, S, S)
-    mass = (w * fg).sum((2, 3))  # (B, m)
+    held = F.one_hot(w.argmax(1), m).permute(0, 3, 1, 2).to(w.dtype) if won else w  # (B, m, S, S)
+    mass = (held * fg).sum((2, 3))  # (B, m)
     share = (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
     err = (out.output - stack[:, 1:]).square().sum(2)  # (B, n, S, S)
     theta = transforms.to_normalized(tinv, H, W).reshape(B * n * m, 2, 3).to(w.dtype)
@@ -220,6 +257,23 @@ def redundant_channels(out: "procedure.ProcedureOutput", stack: torch.Tensor, to
         used |= {j, k}
         free.append(j if share[j] < share[k] else k)
     return free
+
+
+def removal_costs(out: "procedure.ProcedureOutput", stack: torch.Tensor, composite: str = "sum") -> torch.Tensor:
+    """Per channel `(m,)`: how much the batch's reconstruction loss rises when that channel is taken
+    away and, at every pixel, its weight goes to the largest of the other channels there (the
+    transforms stay) — the "merge" cost of split-and-merge EM (Ueda et al. 2000). A channel whose removal
+    costs almost nothing holds nothing another channel could not."""
+    w, tinv = out.weights.detach(), out.tinv.detach()  # (B, m, S, S), (B, n, m, 2, 3)
+    bind, targets = stack[:, 0], stack[:, 1:]
+    base = procedure.l2(out.output.detach(), targets)
+    costs = []
+    for j in range(w.shape[1]):  # m renders of the batch: a short loop over joints
+        rest = w.clone()
+        rest[:, j] = 0
+        rest.scatter_add_(1, rest.argmax(1, keepdim=True), w[:, j:j + 1])  # each pixel's share goes to its next channel
+        costs.append(procedure.l2(skinning.render_eq32(bind, rest, tinv, check=False, composite=composite), targets) - base)
+    return torch.stack(costs)
 
 
 def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, generator) -> None:
@@ -268,6 +322,51 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
         _copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
         _copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
     return pairs
+
+
+def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list) -> tuple:
+    """Where each re-seeded pair `(new, source)` should start: the source's pixels (its argmax region,
+    inside the character) cut across their principal axis at their centroid, the half farther from
+    the character's centre going to the new channel — a limb's region splits at its middle, between
+    its proximal and distal parts (principal-direction divisive partitioning, Boley 1998).
+    weights `(B, m, S, S)`, fg `(B, 1, S, S)` -> target labels `(B, S, S)` and the mask of the pixels
+    they constrain `(B, S, S)`."""
+    B, m, H, W = weights.shape
+    lab = weights.argmax(1)  # (B, S, S)
+    inside = fg[:, 0] > 0.5
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=weights.dtype, device=weights.device),
+                            torch.arange(W, dtype=weights.dtype, device=weights.device), indexing="ij")
+    xy = torch.stack([xs, ys], -1)  # (S, S, 2)
+    body = (inside[..., None] * xy).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)[:, None]  # (B, 2) the character's centre
+    target, mask = lab.clone(), torch.zeros_like(inside)
+    for new, src in pairs:  # a short loop over the (at most a few) re-seeded channels
+        sel = (lab == src) & inside  # (B, S, S)
+        cnt = sel.sum((1, 2)).clamp_min(1)[:, None]  # (B, 1)
+        c = (sel[..., None] * xy).sum((1, 2)) / cnt  # (B, 2) the region's centroid
+        d = (xy[None] - c[:, None, None]) * sel[..., None]  # (B, S, S, 2)
+        cov = torch.einsum("bhwi,bhwj->bij", d, d) / cnt[..., None] + 1e-3 * torch.eye(2, dtype=d.dtype, device=d.device)
+        axis = torch.linalg.eigh(cov)[1][..., -1]  # (B, 2) the principal direction
+        axis = axis * torch.where(((c - body) * axis).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # pointing away from the centre
+        far = ((xy[None] - c[:, None, None]) * axis[:, None, None]).sum(-1) > 0  # (B, S, S)
+        target[sel & far] = new
+        mask |= sel
+    return target, mask
+
+
+def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, steps: int = 10, lr: float = 1e-3) -> float:
+    """A few Adam steps of Network A alone (its own optimiser) towards `target` labels on `mask`
+    (cross-entropy): the re-seeded copies start on different pixels instead of sharing them.
+    Returns the last cross-entropy."""
+    opt = torch.optim.Adam(net_a.parameters(), lr=lr)
+    ce = torch.zeros(())
+    m = net_a.config.m
+    for _ in range(steps):
+        ce = F.cross_entropy(net_a.logits(bind)[:, :m], target, reduction="none")[mask].mean()
+        opt.zero_grad(set_to_none=True)
+        ce.backward()
+        opt.step()
+    opt.zero_grad(set_to_none=True)
+    return float(ce.detach())
 
 
 # --------------------------------------------------------------------------------------------------
@@ -466,6 +565,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         evaluate_fn = part_quality
     rank, world = _dist_info()
     distributed = world > 1
+    if distributed and cfg.reseed_teach:
+        raise ValueError("reseed_teach trains Network A on one rank's batch: it is not supported with several processes")
     if cfg.threads:
         runtime.setup_torch(cfg.threads)
     device = runtime.device(cfg.device)
@@ -560,7 +661,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - 0.7) / 0.3))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         model.train()
-        loss, terms, train_out = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage, sharpen)
+        loss, terms, train_out = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage, sharpen, progress >= cfg.hard_from,
+                                       cfg.edge_smooth, cfg.edge_sigma, cfg.b_equivariance)
         if not torch.isfinite(loss):
             bar.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "
@@ -572,9 +674,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         opt.step()
         sched.step()
         step += 1
-        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < 0.8:
+        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until:
             with torch.no_grad():
-                share, blame = channel_fit(train_out, stack)
+                share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
                 if distributed:  # every rank re-seeds the same channels
                     both = torch.cat([share, blame])
                     dist.all_reduce(both)
@@ -585,8 +687,22 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     box = [redundant]
                     dist.broadcast_object_list(box, src=0)
                     redundant = box[0]
+                if cfg.reseed_weakest and not (share < cfg.reseed_share).any():
+                    costs = removal_costs(train_out, stack, cfg.composite)
+                    if distributed:
+                        dist.all_reduce(costs)
+                        costs = costs / world
+                    weakest = int(costs.argmin())
+                    if costs[weakest] < cfg.reseed_weakest * terms["recon"]:
+                        redundant = [weakest] + [j for j in redundant if j != weakest]
                 pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
                                              redundant=redundant)
+            if pairs and cfg.reseed_teach:
+                with torch.no_grad():
+                    target, where = split_targets(rig.net_a(stack[:, 0]) if not cfg.mask else rig.net_a(stack[:, 0])[0],
+                                                  procedure.bind_foreground(stack), pairs)
+                with torch.enable_grad():
+                    teach_split(rig.net_a, stack[:, 0], target, where, cfg.reseed_teach)
             if pairs:
                 terms["reseeded"] = pairs
         epoch_losses.append(terms["recon"])
@@ -608,7 +724,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         if end_of_epoch:
             rig.eval()
             with torch.no_grad():
-                out = procedure.procedure_a(rig.net_a, rig.net_b, test_stack)
+                out = rig.procedure(test_stack)
                 test_loss = float(procedure.l2(out.output, test_stack[:, 1:]))
                 alpha = test_stack[:, 0, 3] if in_ch == 4 and cfg.background == "none" else (
                     out.mask[:, 0] if out.mask is not None else torch.ones_like(test_stack[:, 0, 0]))

@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
 
-from deeprig_lite import examples, skeleton, skinning, transforms, viz
+from deeprig_lite import characters, examples, procedure, skeleton, skinning, transforms, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -45,6 +45,7 @@ M_JOINTS = 15  # joints for the timings (Dataset A has 15 bones)
 N_TARGETS = 4  # target poses per sample (the thesis used n = 4)
 REPEATS = 2 if SMOKE else 10  # timing repetitions (median reported)
 NAIVE_PIXELS = 64 if SMOKE else 512  # pixels timed for the per-pixel Eq. 2.1 baseline
+N_CHARS = 8 if SMOKE else 64  # Dataset A characters for the overlap measurement (64² each)
 print(f"SMOKE={SMOKE}: S={S}, B={B}, m={M_JOINTS}, n={N_TARGETS}, threads={torch.get_num_threads()}")
 
 # %% [markdown]
@@ -136,6 +137,47 @@ d_lit = (exact - literal).abs().amax(2)[0, 0]
 print(f"mean |exact - Eq.3.2| inside the silhouette: Fig. 3-11 {diff_s[sil].mean():.4f}, literal text {d_lit[sil].mean():.4f}")
 fig, axs = viz.image_grid([approx[0, 0], literal[0, 0]], ["Fig. 3-11 (mask, then warp)", "Eq. 3.2 read literally"], size=2.6)
 plt.show()
+
+# %% [markdown]
+# ### Where moved parts overlap: the sum of Eq. 3.2, and a normalized composite
+#
+# Eq. 3.2 *adds* the moved layers. Where two parts overlap after the move (an arm swung in front of
+# the chest, a thigh across the other), their coverages add up to 2 and their colours add: no target
+# image looks like that, so the loss is large there whatever the weights are. A loss that is large
+# for every partition is one that hardly tells the right partition from a wrong one.
+# `composite="normalized"` (our variant) divides the sum by its coverage where that exceeds 1, so
+# overlapping parts average; everywhere else it is the sum. We measure both on Dataset A characters
+# with their true parts and true transforms, and how much each loss rises when the hands are handed
+# to the forearms — the grouping the trained networks make most often (results/rig_quality.md):
+
+# %%
+chars = characters.generate(N_CHARS, characters.CharacterConfig(size=64), seed=11)
+ideal = characters.idealised_weights(chars["parts"])  # (N, 15, 64, 64) the true parts
+grouped = ideal.clone()
+for hand, forearm in ((5, 4), (8, 7)):  # the hands go with the forearms (and move as they do)
+    grouped[:, forearm] += grouped[:, hand]
+    grouped[:, hand] = 0
+tinv_true = transforms.invert(chars["target_transforms"])  # (N, n, 15, 2, 3)
+renders = {}
+for comp in skinning.COMPOSITES:
+    renders[comp] = skinning.render_eq32(chars["bind"], ideal, tinv_true, composite=comp)
+    mse_true = procedure.l2(renders[comp], chars["targets"]).item()
+    mse_grouped = procedure.l2(skinning.render_eq32(chars["bind"], grouped, tinv_true, composite=comp), chars["targets"]).item()
+    print(f"{comp:>10}: MSE true parts {mse_true:.5f}, hands grouped with forearms {mse_grouped:.5f} "
+          f"(+{mse_grouped - mse_true:.5f}, +{100 * (mse_grouped / mse_true - 1):.0f} %)")
+cover = renders["sum"][:, :, 3]  # (N, n, 64, 64)
+i, k = divmod(int((cover > 1.2).flatten(2).sum(-1).flatten().argmax()), cover.shape[1])  # the target with most overlap
+fig, axs = viz.image_grid([chars["targets"][i, k], renders["sum"][i, k].clamp(0, 1), renders["normalized"][i, k]],
+                          ["target", "sum (Eq. 3.2), clipped to 1", "normalized"], size=2.6)
+plt.show()
+
+# %% [markdown]
+# Both composites agree where parts do not overlap; where they do, the sum is too bright and too
+# opaque. The normalized composite removes about a third of the true parts' error — error that no
+# partition could fix — while the wrong grouping adds about as much error as before: it becomes a
+# larger share of the loss, so less of the gradient goes to what cannot be fixed. It is the
+# `composite` option of `training.TrainConfig`; results/rig_quality.md measures what it does to
+# part discovery.
 
 # %% [markdown]
 # ## 3. The runtime argument, measured
@@ -237,6 +279,8 @@ plt.show()
 # - Eq. 3.2 (mask by each weight channel, warp each layer, sum) equals LBS where the weights are
 #   hard and differs at soft seams, where it cross-fades two moved copies; it is the
 #   differentiable renderer the networks are trained through.
+# - Where moved parts overlap, Eq. 3.2's sum is too bright and too opaque for every partition;
+#   normalizing the overlap lowers the true parts' error and makes a wrong grouping stand out more.
 # - Per-pixel spatial transformers are hopeless, as the thesis says; but on this CPU exact LBS by
 #   splatting is about as cheap as Eq. 3.2's forward pass — Eq. 3.2's real advantage is its gradient.
 # - LBS collapses a joint bent by θ to cos(θ/2) of its width; dual-quaternion skinning does not.

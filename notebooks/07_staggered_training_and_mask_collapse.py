@@ -35,7 +35,7 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.pyplot as plt
 import torch
 
-from deeprig_lite import characters, metrics, procedure, training, viz
+from deeprig_lite import characters, metrics, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -96,7 +96,7 @@ rig = runs[worst]["rig"]
 test = characters.generate(1, characters.CharacterConfig(size=S, background=BACKGROUND), seed=5)
 stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
 with torch.no_grad():
-    out = procedure.procedure_a(rig.net_a, rig.net_b, stack)
+    out = rig.procedure(stack)
 imgs = [stack[0, 0], viz.colorize_weights(out.weights[0]), out.mask[0]] + [stack[0, k + 1] for k in range(4)] + [out.output[0, k] for k in range(4)]
 titles = ["bind", "weights", "mask"] + [f"target {k + 1}" for k in range(4)] + [f"output {k + 1}" for k in range(4)]
 fig, axs = viz.image_grid(imgs, titles, ncols=4, size=2.0, suptitle=f"{worst}: largest channel share {runs[worst]['history'][-1]['collapse']:.2f}")
@@ -163,7 +163,8 @@ plt.show()
 # %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
-# part of the default `parts` recipe.
+# part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
+# of adding them (notebook 01, section 2), which raised the benchmark's figures to 0.44 and 0.59.
 #
 # ## Summary
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.

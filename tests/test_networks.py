@@ -171,3 +171,65 @@ def test_keypoint_network_b_gives_the_identity_when_nothing_moved_and_has_gradie
         nw.make_network_b(m=5, n=3, design="keypoints", transform="affine")
     with pytest.raises(ValueError, match="design"):
         nw.make_network_b(design="magic")
+
+
+def test_edge_aware_smoothness_prefers_boundaries_on_the_parts_edges():
+    d = ch.generate(4, ch.CharacterConfig(size=48), seed=2)
+    ideal = ch.idealised_weights(d["parts"])  # boundaries exactly where one part's colour meets the next
+    shifted = torch.roll(ideal, 2, -1)  # the same partition, 2 px off the edges
+    constant = torch.zeros_like(ideal)
+    constant[:, 0] = 1
+    e = lambda w: pr.edge_aware_smoothness(w, d["bind"], sigma=0.05).item()
+    assert e(constant) == 0.0
+    assert e(shifted) > 5 * e(ideal) > 0
+    w = ideal.clone().requires_grad_(True)
+    pr.edge_aware_smoothness(torch.softmax(3 * w, 1), d["bind"]).backward()
+    assert torch.isfinite(w.grad).all() and w.grad.abs().sum() > 0
+    # and it enters the training loss with its weight
+    net_a, net_b = nw.NetworkA(m=15), nw.make_network_b(m=15, n=4, design="keypoints")
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    torch.manual_seed(0)
+    plain, _, out = pr.training_loss(net_a, net_b, stack)
+    smooth, _, _ = pr.training_loss(net_a, net_b, stack, edge_smooth=0.5, edge_sigma=0.05)
+    torch.testing.assert_close(smooth - plain, 0.5 * pr.edge_aware_smoothness(out.weights, stack[:, 0], 0.05))
+
+
+def _cell_centres(H, W):
+    """`(2, H, W)` pixel centres in affine_grid's normalised units (align_corners=False): (2x + 1) / W - 1."""
+    ys, xs = (2 * torch.arange(H) + 1.0) / H - 1, (2 * torch.arange(W) + 1.0) / W - 1
+    return torch.stack(torch.meshgrid(ys, xs, indexing="ij")[::-1])
+
+
+class _CentroidKeypoints:
+    """A stand-in for Network B's keypoints: the coverage centroid, and the direction to the red centroid."""
+
+    def keypoints(self, images):
+        N, C, H, W = images.shape
+        grid = _cell_centres(H, W)  # (2, H, W)
+        a = images[:, 3]
+        r = images[:, 0]
+        c = torch.einsum("nhw,chw->nc", a, grid) / a.sum((1, 2))[:, None]
+        cr = torch.einsum("nhw,chw->nc", r, grid) / r.sum((1, 2))[:, None]
+        d = cr - c
+        return c[:, None], torch.atan2(d[:, 1], d[:, 0])[:, None], None
+
+
+class _FixedKeypoints:
+    def keypoints(self, images):
+        N = images.shape[0]
+        return torch.full((N, 1, 2), 0.3), torch.zeros(N, 1), None
+
+
+def test_keypoint_equivariance_is_small_for_equivariant_keypoints_and_not_for_fixed_ones():
+    d = ch.generate(4, ch.CharacterConfig(size=48), seed=4)
+    imgs = d["bind"]
+    g = lambda: torch.Generator().manual_seed(0)
+    eq = pr.keypoint_equivariance(_CentroidKeypoints(), imgs, g()).item()
+    fixed = pr.keypoint_equivariance(_FixedKeypoints(), imgs, g()).item()
+    assert eq < 0.05 * fixed and fixed > 1e-3
+    net_b = nw.make_network_b(m=5, n=2, design="keypoints", seed=0)
+    loss = pr.keypoint_equivariance(net_b, imgs, g())
+    loss.backward()
+    assert torch.isfinite(loss) and net_b.out.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoint design"):
+        pr.keypoint_equivariance(nw.make_network_b(m=5, n=2), imgs, g())

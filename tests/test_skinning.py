@@ -178,3 +178,25 @@ def test_bad_input_names_the_shape_or_value(fn):
         fn(bind, bad, T)
     with pytest.raises(ValueError, match=r"\(B, n, m, 2, 3\)"):
         fn(bind, weights, T[:, 0])
+
+
+def test_normalized_composite_averages_overlaps_and_is_the_sum_elsewhere():
+    # the two halves of the bar slide onto each other: where they overlap the sum doubles the
+    # coverage and brightens the colour, the normalized composite averages the two colours
+    S = 32
+    bind, weights = two_part_bar(S)
+    tinv = tf.invert(torch.stack([tf.rigid(torch.zeros(()), torch.tensor(3.0), torch.zeros(())),
+                                  tf.rigid(torch.zeros(()), torch.tensor(-3.0), torch.zeros(()))])[None, None])  # (1, 1, 2, 2, 3)
+    summed = sk.render_eq32(bind, weights, tinv)
+    norm = sk.render_eq32(bind, weights, tinv, composite="normalized")
+    cover = summed[0, 0, 3]
+    over = cover > 1.5
+    assert over.sum() >= 5 * 8  # a band of >= 5 columns overlaps
+    torch.testing.assert_close(norm[0, 0, 3][over], torch.ones(int(over.sum())))
+    torch.testing.assert_close(norm[0, 0, :3, over], summed[0, 0, :3, over] / cover[over])
+    single = cover <= 1
+    torch.testing.assert_close(norm[0, 0][:, single], summed[0, 0][:, single])
+    with pytest.raises(ValueError, match="RGBA"):
+        sk.render_eq32(bind[:, :3], weights, tinv, composite="normalized")
+    with pytest.raises(ValueError, match="composite must be one of"):
+        sk.render_eq32(bind, weights, tinv, composite="over")

@@ -276,3 +276,110 @@ def test_learning_rate_falls_over_the_last_30_percent_when_asked(tmp_path):
     assert lrs[-1] < 0.3e-3 and lrs == sorted(lrs, reverse=True)
     with pytest.raises(ValueError, match="lr_final"):
         training.TrainConfig(lr_final=0.0, **SMALL).resolved()
+
+
+def test_hard_rendering_uses_argmax_weights_with_the_soft_gradient():
+    from deeprig_lite import networks, procedure, skinning
+
+    torch.manual_seed(0)
+    net_a, net_b = networks.NetworkA(m=3), networks.make_network_b(m=3, n=2, design="keypoints", seed=0)
+    stack = torch.rand(2, 3, 4, 32, 32)
+    soft = procedure.procedure_a(net_a, net_b, stack)
+    hard = procedure.procedure_a(net_a, net_b, stack, hard=True)
+    torch.testing.assert_close(hard.weights, soft.weights)  # the returned weights stay soft
+    onehot = torch.nn.functional.one_hot(soft.weights.argmax(1), 3).permute(0, 3, 1, 2).float()
+    ref = skinning.render_eq32(stack[:, 0], onehot, hard.tinv)
+    torch.testing.assert_close(hard.output, ref)
+    assert (hard.output - soft.output).abs().max() > 1e-3
+    procedure.l2(hard.output, stack[:, 1:]).backward()
+    g = net_a.weights_out.weight.grad
+    assert g is not None and g.abs().sum() > 0  # the gradient reaches Network A through the soft weights
+
+
+def test_removal_cost_is_zero_for_a_channel_that_moves_like_its_neighbour():
+    from deeprig_lite import characters, procedure, skinning, transforms
+
+    torch.manual_seed(0)
+    d = characters.generate(2, characters.CharacterConfig(size=32, n=2), seed=3)
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    w = torch.softmax(10 * torch.randn(2, 5, 32, 32), 1)  # nearly one-hot
+    tinv = transforms.to_pixel(transforms.rigid(0.5 * torch.randn(2, 2, 5), 0.2 * torch.randn(2, 2, 5), 0.2 * torch.randn(2, 2, 5)), 32, 32)
+    tinv[:, :, 2] = tinv[:, :, 4]  # channel 2 moves exactly like channel 4 ...
+    w[:, 0] += w[:, 2]  # ... and shares channel 4's pixels, half and half
+    w[:, 2] = w[:, 4] / 2
+    w[:, 4] = w[:, 2]
+    for comp in skinning.COMPOSITES:
+        out = procedure.ProcedureOutput(skinning.render_eq32(stack[:, 0], w, tinv, composite=comp), w, tinv)
+        fitted = torch.cat([stack[:, :1], out.output], 1)  # targets these weights and moves fit exactly
+        costs = training.removal_costs(out, fitted, comp)
+        assert costs.shape == (5,)
+        # either copy can go: the other takes its pixels and moves them the same way
+        assert costs[[2, 4]].abs().max() < 0.02 * costs[[0, 1, 3]].min(), costs
+        assert costs[[0, 1, 3]].min() > 1e-4  # the others move differently: taking them away costs
+
+
+def test_channel_fit_counts_won_pixels_when_asked():
+    from deeprig_lite import procedure, transforms
+
+    stack = torch.rand(2, 3, 4, 16, 16)
+    stack[:, :, 3] = 1.0
+    logits = torch.zeros(2, 4, 16, 16)
+    logits[:, 0] = 0.1  # channel 0 wins every pixel by a hair; all four hold about the same mass
+    w = torch.softmax(logits, 1)
+    out = procedure.ProcedureOutput(stack[:, 1:], w, transforms.identity(2, 2, 4))
+    soft, _ = training.channel_fit(out, stack)
+    won, _ = training.channel_fit(out, stack, won=True)
+    assert soft.min() > 0.2
+    torch.testing.assert_close(won, torch.tensor([1.0, 0.0, 0.0, 0.0]))
+
+
+def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
+    from deeprig_lite import networks
+
+    S = 32
+    fg = torch.zeros(1, 1, S, S)
+    fg[0, 0, 8:24, 4:12] = 1  # the body: a block on the left
+    fg[0, 0, 14:18, 12:30] = 1  # an arm reaching right from it
+    w = torch.zeros(1, 3, S, S)
+    w[0, 0] = 1
+    w[0, 0, 14:18, 12:30] = 0
+    w[0, 1, 14:18, 12:30] = 1  # channel 1 holds the arm, channel 2 is dead
+    target, where = training.split_targets(w, fg, [(2, 1)])
+    assert torch.equal(where[0], w[0, 1] > 0)
+    arm = target[0, 14:18, 12:30]
+    assert (arm[:, -6:] == 2).all() and (arm[:, :6] == 1).all()  # the hand end goes to the new channel
+    assert (target[0][w[0, 0] > 0] == 0).all()  # other pixels keep their labels
+    torch.manual_seed(0)
+    net = networks.NetworkA(m=3)
+    bind = torch.rand(1, 4, S, S) * fg
+    before = torch.nn.functional.cross_entropy(net.logits(bind), target, reduction="none")[where].mean().item()
+    after = training.teach_split(net, bind, target, where, steps=30, lr=3e-3)
+    assert after < 0.5 * before
+    with torch.no_grad():
+        lab = net(bind).argmax(1)[0]
+    assert (lab[14:18, 26:30] == 2).float().mean() > 0.9 and (lab[14:18, 12:16] == 1).float().mean() > 0.9
+
+
+@pytest.mark.parametrize("field, value, msg", [
+    ("composite", "over", "composite must be one of"),
+    ("hard_from", 0.0, "hard_from and reseed_until"),
+    ("reseed_until", 1.5, "hard_from and reseed_until"),
+    ("edge_sigma", 0.0, "edge_sigma > 0"),
+    ("reseed_teach", -1, "reseed_teach must be >= 0"),
+])
+def test_part_discovery_options_are_checked(field, value, msg):
+    with pytest.raises(ValueError, match=msg):
+        training.TrainConfig(**{field: value}).resolved()
+
+
+def test_the_parts_recipe_normalizes_overlaps_and_opaque_images_fall_back_to_the_sum():
+    assert training.TrainConfig(recipe="parts").resolved().composite == "normalized"
+    assert training.TrainConfig(recipe="thesis").resolved().composite == "sum"
+    cfg = training.TrainConfig(recipe="parts").resolved()
+    assert training.Rig(cfg, in_channels=4).composite == "normalized"
+    with pytest.warns(UserWarning, match="opaque"):
+        rig = training.Rig(cfg, in_channels=3)
+    assert rig.composite == "sum"
+    stack = torch.rand(1, 5, 3, 32, 32)
+    with torch.no_grad():
+        assert rig.procedure(stack).output.shape == (1, 4, 3, 32, 32)
