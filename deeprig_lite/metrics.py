@@ -204,7 +204,8 @@ def compare_methods(rig, sample: dict, state=None, poses: int = 10, seed: int = 
 
     `psnr`/`ssim`: reconstruction of the sample's target stacks — by Procedure A (the model's own
     Network B) for the learned weights, and by Eq. 3.2 with the ground-truth transforms for the
-    idealised and baseline weights (which have no Network B). Also `seconds_per_character`."""
+    idealised and baseline weights (which have no Network B), composited as the rig composites
+    (`Rig.composite`). Also `seconds_per_character`."""
     import time
 
     from . import baselines
@@ -227,6 +228,7 @@ def compare_methods(rig, sample: dict, state=None, poses: int = 10, seed: int = 
                                                      sample["bind"][i, 3]) for i in range(len(w))])
         others[method] = (wb, (time.perf_counter() - t0) / len(w))
     for name, (wb, secs) in others.items():
-        rec = reconstruction(skinning.render_eq32(sample["bind"], wb, tinv), sample["targets"])
+        rec = reconstruction(skinning.render_eq32(sample["bind"], wb, tinv, composite=getattr(rig, "composite", "sum")),
+                             sample["targets"])
         res[name] = {**evaluate_weights(wb, sample, poses, seed, state), **rec, "seconds_per_character": secs}
     return res
