@@ -228,7 +228,6 @@ def compare_methods(rig, sample: dict, state=None, poses: int = 10, seed: int = 
                                                      sample["bind"][i, 3]) for i in range(len(w))])
         others[method] = (wb, (time.perf_counter() - t0) / len(w))
     for name, (wb, secs) in others.items():
-        rec = reconstruction(skinning.render_eq32(sample["bind"], wb, tinv, composite=getattr(rig, "composite", "sum")),
-                             sample["targets"])
+        rec = reconstruction(skinning.render_eq32(sample["bind"], wb, tinv, composite=rig.composite), sample["targets"])
         res[name] = {**evaluate_weights(wb, sample, poses, seed, state), **rec, "seconds_per_character": secs}
     return res

@@ -45,6 +45,11 @@ def _check_stack(stack: torch.Tensor) -> None:
         raise ValueError("input stack contains non-finite values")
 
 
+def hard_weights(weights: torch.Tensor) -> torch.Tensor:
+    """One-hot of each pixel's largest channel: `(B, m, S, S)` -> `(B, m, S, S)` of 0 and 1."""
+    return F.one_hot(weights.argmax(1), weights.shape[1]).permute(0, 3, 1, 2).to(weights.dtype)
+
+
 def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop",
                 composite: str = "sum", hard: bool = False) -> ProcedureOutput:
     """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
@@ -57,9 +62,7 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
     a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
     weights, mask = a if isinstance(a, tuple) else (a, None)
     tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
-    w = weights
-    if hard:
-        w = F.one_hot(weights.argmax(1), weights.shape[1]).permute(0, 3, 1, 2).to(weights.dtype) + weights - weights.detach()
+    w = hard_weights(weights) + weights - weights.detach() if hard else weights  # straight-through
     if mask is None:
         output = skinning.render_eq32(bind, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
     else:
@@ -212,5 +215,5 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "bind_foreground", "weight_entropy", "edge_aware_smoothness", "keypoint_equivariance",
-           "l2", "ProcedureOutput", "REGULARIZERS"]
+__all__ = ["procedure_a", "training_loss", "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
+           "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -217,7 +217,7 @@ def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor, won: bool
     B, m, H, W = w.shape
     n = tinv.shape[1]
     fg = procedure.bind_foreground(stack)  # (B, 1, S, S)
-    held = F.one_hot(w.argmax(1), m).permute(0, 3, 1, 2).to(w.dtype) if won else w  # (B, m, S, S)
+    held = procedure.hard_weights(w) if won else w  # (B, m, S, S)
     mass = (held * fg).sum((2, 3))  # (B, m)
     share = (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
     err = (out.output - stack[:, 1:]).square().sum(2)  # (B, n, S, S)
@@ -238,9 +238,8 @@ def redundant_channels(out: "procedure.ProcedureOutput", stack: torch.Tensor, to
     fg = procedure.bind_foreground(stack)
     wm = w * fg
     mass = wm.sum((2, 3))  # (B, m)
-    ys, xs = torch.meshgrid(torch.arange(H, dtype=w.dtype, device=w.device), torch.arange(W, dtype=w.dtype, device=w.device),
-                            indexing="ij")
-    c = torch.stack([(wm * xs).sum((2, 3)), (wm * ys).sum((2, 3))], -1) / mass.clamp_min(1e-6)[..., None]  # (B, m, 2) centroids
+    xy = transforms.pixel_grid(H, W, w.dtype, w.device)  # (S, S, 2)
+    c = torch.einsum("bmhw,hwc->bmc", wm, xy) / mass.clamp_min(1e-6)[..., None]  # (B, m, 2) centroids
     ch = torch.cat([c, torch.ones_like(c[..., :1])], -1)  # (B, m, 3)
     P = torch.einsum("btjrc,bkc->btjkr", tinv.to(w.dtype), ch)  # (B, n, m, m, 2): transform j at centroid k
     own = torch.diagonal(P, dim1=2, dim2=3).permute(0, 1, 3, 2)  # (B, n, m, 2): transform k at centroid k
@@ -334,9 +333,7 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list) -> tuple
     B, m, H, W = weights.shape
     lab = weights.argmax(1)  # (B, S, S)
     inside = fg[:, 0] > 0.5
-    ys, xs = torch.meshgrid(torch.arange(H, dtype=weights.dtype, device=weights.device),
-                            torch.arange(W, dtype=weights.dtype, device=weights.device), indexing="ij")
-    xy = torch.stack([xs, ys], -1)  # (S, S, 2)
+    xy = transforms.pixel_grid(H, W, weights.dtype, weights.device)  # (S, S, 2)
     body = (inside[..., None] * xy).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)[:, None]  # (B, 2) the character's centre
     target, mask = lab.clone(), torch.zeros_like(inside)
     for new, src in pairs:  # a short loop over the (at most a few) re-seeded channels
@@ -688,7 +685,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     dist.broadcast_object_list(box, src=0)
                     redundant = box[0]
                 if cfg.reseed_weakest and not (share < cfg.reseed_share).any():
-                    costs = removal_costs(train_out, stack, cfg.composite)
+                    costs = removal_costs(train_out, stack, rig.composite)
                     if distributed:
                         dist.all_reduce(costs)
                         costs = costs / world
@@ -699,8 +696,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                                              redundant=redundant)
             if pairs and cfg.reseed_teach:
                 with torch.no_grad():
-                    target, where = split_targets(rig.net_a(stack[:, 0]) if not cfg.mask else rig.net_a(stack[:, 0])[0],
-                                                  procedure.bind_foreground(stack), pairs)
+                    a = rig.net_a(stack[:, 0])  # the weights after re-seeding
+                    target, where = split_targets(a[0] if isinstance(a, tuple) else a, procedure.bind_foreground(stack), pairs)
                 with torch.enable_grad():
                     teach_split(rig.net_a, stack[:, 0], target, where, cfg.reseed_teach)
             if pairs:
