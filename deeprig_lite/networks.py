@@ -96,6 +96,12 @@ class NetworkA(nn.Module):
         self.head = nn.Sequential(nn.Conv2d(2 * c1 + (2 if cfg.coords else 0), c2, 1), nn.ReLU(inplace=True))  # at w2
         self.weights_out = nn.Conv2d(c2, cfg.m, 1)
         self.mask_out = nn.Conv2d(c2, 1, 1) if cfg.mask else None  # the mask head (§3.3.2), its own sigmoid
+        # channels in use: the others get weight 0 (training's growing schedule switches them on one by one)
+        self.register_buffer("active", torch.ones(cfg.m, dtype=torch.bool))
+        self._register_load_state_dict_pre_hook(self._default_active)
+
+    def _default_active(self, state_dict, prefix, *args):
+        state_dict.setdefault(prefix + "active", torch.ones(self.config.m, dtype=torch.bool))  # runs saved before it existed
 
     @property
     def min_size(self) -> int:
@@ -138,6 +144,8 @@ class NetworkA(nn.Module):
         z = self.logits(bind, hints)
         m = self.config.m
         wz = z[:, :m]
+        if not self.active.all():
+            wz = wz.masked_fill(~self.active[None, :, None, None], float("-inf"))
         weights = torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
         if self.config.mask:
             return weights, torch.sigmoid(z[:, m:])
@@ -164,6 +172,7 @@ class NetworkBConfig:
     norm: bool = False  # GroupNorm after every convolution
     design: str = "regress"  # "regress" (the thesis: the whole stack -> numbers) or "keypoints" (see KeypointNetworkB)
     temperature: float = 0.1  # keypoints: softmax temperature of the heatmaps
+    read_size: int = 0  # keypoints: read larger images average-pooled to this side (0 = as they are; keypoints stay normalised)
 
 
 def _check_stack(stack: torch.Tensor, cfg: "NetworkBConfig") -> tuple:
@@ -182,13 +191,18 @@ class KeypointNetworkB(nn.Module):
     orientation (heatmap-pooled cos/sin). The transform of joint j into target t is the rigid map
     that takes the target's keypoint and orientation to the bind image's:
     T⁻¹_norm(x) = R(φ_bind − φ_t) (x − p_t) + p_bind. Same inputs and outputs as `NetworkB`;
-    the joints' identities are shared across images, which the regressing design must learn."""
+    the joints' identities are shared across images, which the regressing design must learn.
+    With `read_size` larger images are average-pooled to that side first: the keypoints are in
+    normalised units, so nothing downstream changes (at 64² read at 32²: a quarter of the arithmetic,
+    no loss of part quality measured, results/rig_quality.md round 5)."""
 
     def __init__(self, cfg: "NetworkBConfig", seed: int | None = None):
         super().__init__()
         self.config = cfg
         if cfg.transform != "rigid":
             raise ValueError("the keypoint design of Network B predicts rigid transforms only")
+        if cfg.read_size and cfg.read_size < 16:
+            raise ValueError(f"read_size {cfg.read_size} is smaller than Network B's receptive field needs (16)")
         w = max(4, cfg.width // 2)  # it runs on every image of the stack: kept light
         cin = cfg.in_channels + (2 if cfg.coords else 0)
         self.e1, self.e2, self.e3 = _conv(cin, w, norm=cfg.norm), _conv(w, 2 * w, norm=cfg.norm), _conv(2 * w, 2 * w, norm=cfg.norm)
@@ -206,6 +220,9 @@ class KeypointNetworkB(nn.Module):
 
     def keypoints(self, images: torch.Tensor):
         """images `(N, C, S, S)` -> keypoints `(N, m, 2)` normalised (x, y), angles `(N, m)`, heatmaps."""
+        r = self.config.read_size
+        if r and max(images.shape[-2:]) > r:
+            images = F.adaptive_avg_pool2d(images, r)
         N, C, H, W = images.shape
         x = images
         if self.config.coords:

@@ -36,6 +36,7 @@ class ProcedureOutput:
     weights: torch.Tensor  # (B, m, S, S) attachment weights
     tinv: torch.Tensor  # (B, n, m, 2, 3) inverse transforms (pixels)
     mask: torch.Tensor | None = None  # (B, 1, S, S) when Network A has a mask head
+    tinv_net: torch.Tensor | None = None  # (B, n, m, 2, 3) Network B's own transforms when `tinv` was refined
 
 
 def _check_stack(stack: torch.Tensor) -> None:
@@ -50,19 +51,67 @@ def hard_weights(weights: torch.Tensor) -> torch.Tensor:
     return F.one_hot(weights.argmax(1), weights.shape[1]).permute(0, 3, 1, 2).to(weights.dtype)
 
 
+def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, steps: int,
+                      lr: float = 0.02, composite: str = "sum") -> torch.Tensor:
+    """Analysis by synthesis (our addition): correct Network B's inverse transforms per sample by
+    `steps` Adam steps on the reconstruction error, the weights held fixed.
+
+    Each joint's correction is a small rigid motion in the bind image, a turn δθ about the centre of
+    the channel's weights and a shift δt (normalised units, so `lr` is in radians and half-images):
+    `T⁻¹_ref = C(δ) ∘ T⁻¹`. bind `(B, C, S, S)`, weights `(B, m, S, S)`, tinv `(B, n, m, 2, 3)`,
+    targets `(B, n, C, S, S)` -> `(B, n, m, 2, 3)`: the correction carries no gradient, `tinv`'s
+    own gradient passes through (the loss at the refined transforms trains both networks)."""
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    if steps == 0:
+        return tinv
+    B, m, H, W = weights.shape
+    w, t0 = weights.detach(), tinv.detach()
+    grid = transforms.pixel_grid(H, W, dtype=w.dtype, device=w.device)  # (S, S, 2)
+    centre = torch.einsum("bmhw,hwc->bmc", w, grid) / w.sum((2, 3))[..., None].clamp_min(1e-6)  # (B, m, 2)
+    centre = centre[:, None].expand(*tinv.shape[:3], 2)  # (B, n, m, 2)
+    half = torch.tensor([W / 2, H / 2], dtype=w.dtype, device=w.device)
+
+    def correction(d):  # d (B, n, m, 3) -> (B, n, m, 2, 3) pixels
+        shift = d[..., 1:] * half
+        return transforms.compose(transforms.rigid(torch.zeros_like(d[..., 0]), shift[..., 0], shift[..., 1]),
+                                  transforms.rotation_about(d[..., 0], centre))
+
+    delta = torch.zeros(*tinv.shape[:3], 3, dtype=w.dtype, device=w.device, requires_grad=True)
+    opt = torch.optim.Adam([delta], lr=lr)
+    with torch.enable_grad():
+        for _ in range(steps):
+            out = skinning.render_eq32(bind.detach(), w, transforms.compose(correction(delta), t0), check=False, composite=composite)
+            err = (out - targets).square().sum() / B  # a sum, so that Adam's epsilon stays far below the gradients
+            opt.zero_grad()
+            err.backward()
+            opt.step()
+    return transforms.compose(correction(delta.detach()), tinv)
+
+
 def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop",
-                composite: str = "sum", hard: bool = False) -> ProcedureOutput:
+                composite: str = "sum", hard: bool = False, refine: int = 0, refine_lr: float = 0.02,
+                refine_detach: bool = False) -> ProcedureOutput:
     """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
     output stack `(B, n, C, S, S)`, weights `(B, m, S, S)`, tinv, and the mask if any.
     composite: how the moved layers combine (`skinning.render_eq32`: "sum" is Eq. 3.2).
     hard: render with each pixel wholly in its largest channel (one-hot argmax), with the soft
-    weights' gradient (straight-through estimator); the returned weights stay soft (our addition)."""
+    weights' gradient (straight-through estimator); the returned weights stay soft (our addition).
+    refine: correct Network B's transforms by that many steps through the renderer first
+    (`refine_transforms`; the returned tinv is the corrected one, `tinv_net` Network B's own; with
+    `refine_detach` the output carries no gradient to Network B; our addition)."""
     _check_stack(stack)
     bind = stack[:, 0]  # (B, C, S, S)
     a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
     weights, mask = a if isinstance(a, tuple) else (a, None)
     tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
     w = hard_weights(weights) + weights - weights.detach() if hard else weights  # straight-through
+    if refine:
+        if mask is not None:
+            raise ValueError("refine does not support Network A's mask head")
+        tinv_net, tinv = tinv, refine_transforms(bind, w, tinv, stack[:, 1:], refine, refine_lr, composite)
+        if refine_detach:
+            tinv = tinv.detach()
     if mask is None:
         output = skinning.render_eq32(bind, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
     else:
@@ -71,7 +120,7 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
         background = stack.median(dim=1).values[:, None]  # (B, 1, C, S, S) static-background estimate
         colour = moved[:, :, :3] + (1 - moved[:, :, 3:4]) * background[:, :, :3]
         output = torch.cat([colour, background[:, :, 3:].expand_as(moved[:, :, 3:])], 2) if stack.shape[2] == 4 else colour
-    return ProcedureOutput(output, weights, tinv, mask)
+    return ProcedureOutput(output, weights, tinv, mask, tinv_net if refine else None)
 
 
 def l2(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -157,10 +206,31 @@ def keypoint_equivariance(net_b, images: torch.Tensor, generator=None) -> torch.
     return (kp_m - moved).square().sum(-1).mean() + (1 - torch.cos(ang_m - ang - theta)).mean()
 
 
+def keypoint_pivot_tie(net_b, bind: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Keypoints on their channels (our addition, after motion co-segmentation, Siarohin et al. 2020,
+    where a part moves about its segment's centre): the mean squared distance, in normalised units,
+    between each joint's keypoint in the bind image `(B, C, S, S)` and the centre of its channel of
+    `weights (B, m, S, S)` (detached: only Network B is pulled), weighted by the channels' shares.
+    The keypoint design turns each part about its keypoint, so a keypoint off its part turns the
+    part's pixels through a longer arm: an angle error costs more."""
+    if not hasattr(net_b, "keypoints"):
+        raise ValueError("the keypoint-pivot tie needs the keypoint design of Network B (b_design='keypoints')")
+    w = weights.detach() * bind_foreground(bind[:, None])  # (B, m, S, S)
+    B, m, H, W = w.shape
+    kp, _, _ = net_b.keypoints(bind)  # (B, m, 2)
+    grid = transforms.pixel_grid(H, W, dtype=w.dtype, device=w.device)  # (S, S, 2) pixels
+    grid = (2 * grid + 1) / torch.tensor([W, H], dtype=w.dtype, device=w.device) - 1  # normalised (align_corners=False)
+    mass = w.sum((2, 3))  # (B, m)
+    centre = torch.einsum("bmhw,hwc->bmc", w, grid) / mass[..., None].clamp_min(1e-6)  # (B, m, 2)
+    share = mass / mass.sum(1, keepdim=True).clamp_min(1e-6)
+    return ((kp - centre).square().sum(-1) * share).sum(1).mean()
+
+
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
                   hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0,
                   composite: str = "sum", hard: bool = False, edge_smooth: float = 0.0, edge_sigma: float = 0.1,
-                  b_equivariance: float = 0.0) -> tuple:
+                  b_equivariance: float = 0.0, refine: int = 0, refine_lr: float = 0.02, distill: float = 0.0,
+                  refine_b: str = "refined", b_pivot: float = 0.0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
@@ -169,15 +239,27 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     character's weight mass: a floor that keeps channels from dying (our addition).
     `sharpen` > 0 adds `sharpen · weight_entropy`: pixels are pushed to belong to one channel, so a
     smooth blend can no longer stand in for a missing part (our addition).
+    `refine` > 0 renders with Network B's transforms corrected per sample by that many steps
+    through the renderer (`refine_transforms`), and `distill` > 0 adds `distill · |T⁻¹_B − T⁻¹_ref|²`
+    (normalised units, the refined side detached), so Network B learns to predict what refinement
+    finds (analysis by synthesis; our addition). `refine_b` says what trains Network B then:
+    "refined" (the loss at the refined transforms, through the correction) or "own" (Network A
+    learns from the refined render, Network B from a second render with its own transforms and the
+    weights detached). `b_pivot` > 0 adds `b_pivot · keypoint_pivot_tie`.
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
     if regularizer not in REGULARIZERS:
         raise ValueError(f"regularizer must be one of {REGULARIZERS}, got {regularizer!r}")
-    out = procedure_a(net_a, net_b, stack, hints, composite=composite, hard=hard)
+    if refine_b not in ("refined", "own"):
+        raise ValueError(f"refine_b must be 'refined' or 'own', got {refine_b!r}")
+    own = bool(refine) and refine_b == "own"
+    out = procedure_a(net_a, net_b, stack, hints, composite=composite, hard=hard, refine=refine, refine_lr=refine_lr, refine_detach=own)
     targets = stack[:, 1:]
     recon = l2(out.output, targets)
     fit = l2(gaussian_blur(out.output, blur), gaussian_blur(targets, blur)) if blur > 0.3 else recon
+    if own:  # Network B's term: its own transforms, the weights fixed
+        fit = fit + l2(skinning.render_eq32(stack[:, 0], out.weights.detach(), out.tinv_net, check=False, composite=composite), targets)
     reg = torch.zeros((), device=stack.device)
     loss = fit
     if regularizer == "thesis":
@@ -212,8 +294,15 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         loss = loss + edge_smooth * edge_aware_smoothness(out.weights, stack[:, 0], edge_sigma)
     if b_equivariance > 0:
         loss = loss + b_equivariance * keypoint_equivariance(net_b, stack.flatten(0, 1), generator)
+    if b_pivot > 0:
+        loss = loss + b_pivot * keypoint_pivot_tie(net_b, stack[:, 0], out.weights)
+    if distill > 0 and out.tinv_net is not None:
+        H, W = stack.shape[-2:]
+        gap = transforms.to_normalized(out.tinv_net, H, W) - transforms.to_normalized(out.tinv.detach(), H, W)  # (B, n, m, 2, 3)
+        loss = loss + distill * gap.square().sum((-2, -1)).mean()
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
+__all__ = ["procedure_a", "training_loss", "refine_transforms", "keypoint_pivot_tie",
+           "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
            "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

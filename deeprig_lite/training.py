@@ -19,8 +19,12 @@ frees one of two channels that move alike, `reseed_weakest` the channel whose re
 `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far
 half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
 sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
-the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`), and an
-edge-aware smoothness of the weights (`edge_smooth`). Schedules (coarse-to-fine blur, sharpening,
+the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`), an
+edge-aware smoothness of the weights (`edge_smooth`), Network B reading pooled images
+(`b_read_size`), analysis by synthesis (`refine`, `refine_b`, `distill`: Network B's transforms
+corrected per sample through the renderer), keypoints tied to their channels (`b_pivot`), growing
+the channels one split at a time (`grow_from`, `grow_until`), and Network A's own width and
+learning rate (`a_width`, `a_lr`). Schedules (coarse-to-fine blur, sharpening,
 the size curriculum, the learning rate, hard weights, re-seeding stops at `reseed_until`)
 follow the run's progress: the larger of steps done / step budget and time used / time budget — so
 a run under a time budget is not bit-reproducible on resume, one under a step budget is.
@@ -50,18 +54,26 @@ RECIPES = {
     # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2, random initial transforms,
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
-                   b_design="regress", reseed_every=0, composite="sum"),
+                   b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
+                   small_size=0, small_until=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
-    # moved layers average instead of adding (skinning.render_eq32's normalized composite)
+    # moved layers average instead of adding (skinning.render_eq32's normalized composite), and Network B
+    # reads larger images pooled to 32² (at 64², 1.6x the steps in the same time); streamed characters
+    # larger than 32² train at 32² for the first half of the run (a size curriculum; see STREAM_ONLY)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
-                  b_design="keypoints", reseed_every=50, composite="normalized"),
+                  b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
+                  small_size=32, small_until=0.5),
 }
 
 
-RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite")
+RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
+                 "b_read_size", "small_size", "small_until")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
+# recipe fields that apply to the stream of fresh characters only: on one character's dataset file the
+# size curriculum lowered part mIoU (0.58 -> 0.51 in the 10-minute benchmark, results/rig_quality.md round 5)
+STREAM_ONLY = ("small_size", "small_until")
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -80,6 +92,7 @@ class TrainConfig:
     background: str = "none"  # streaming background (masking experiments)
     lr: float | None = None  # Adam learning rate (None: the recipe's)
     batch_size: int | None = None  # samples per step (None: the recipe's)
+    a_lr: float = 1.0  # Network A's learning rate, as a multiple of lr
     epochs: int = 500  # epochs (fixed data) or epochs of steps_per_epoch steps (streaming)
     steps_per_epoch: int = 50  # streaming: steps per "epoch"
     test_fraction: float = 0.1  # fixed data: held-out share
@@ -92,7 +105,10 @@ class TrainConfig:
     init: str | None = None  # Network B's initial transforms: random (thesis) / identity (None: the recipe's)
     transform: str = "rigid"  # Network B output: rigid / affine
     b_design: str | None = None  # Network B: "regress" (thesis) or "keypoints" (networks.KeypointNetworkB) (None: the recipe's)
+    b_read_size: int | None = None  # the keypoint design of Network B reads larger images average-pooled to this side (0 = as they are;
+    # the regressing design ignores it) (None: the recipe's)
     fraction: float = 0.75  # Network A weights-texture size
+    a_width: int = 16  # Network A's first-layer channels (networks.NetworkAConfig.width)
     activation: str = "softmax"  # Network A: softmax / sigmoid (thesis text)
     mask: bool = False  # Network A mask head (§3.3.2)
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
@@ -106,16 +122,23 @@ class TrainConfig:
     reseed_won: bool = False  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
     reseed_until: float = 0.8  # re-seeding stops at this fraction of the run
     reseed_teach: int = 0  # steps of Network A that start each re-seeded copy on the far half of its source's region (0 = off)
+    grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
+    grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
     reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs less than this share of the loss (0 = off)
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
     edge_sigma: float = 0.1  # its colour scale
     b_equivariance: float = 0.0  # weight of the keypoints' equivariance under random rigid motions (procedure.keypoint_equivariance)
+    refine: int = 0  # steps of per-sample transform refinement through the renderer before each loss (procedure.refine_transforms; 0 = off)
+    refine_lr: float = 0.02  # its Adam step (radians, half-images)
+    distill: float = 0.0  # weight pulling Network B's transforms to the refined ones (procedure.training_loss)
+    b_pivot: float = 0.0  # weight of the tie of each keypoint to its channel's centre (procedure.keypoint_pivot_tie; 0 = off)
+    refine_b: str = "refined"  # what trains Network B under refinement: "refined" or "own" transforms (procedure.training_loss)
     hard_from: float = 1.0  # from this fraction of the run on, render with hard (argmax) weights, straight-through (1 = never)
     lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final over the last 30 % of the run (1 = constant)
-    small_size: int = 0  # size curriculum: train at this side (pixels) first ... (0 = off)
-    small_until: float = 0.0  # ... until this fraction of the run (by steps or time); the test set stays full size
+    small_size: int | None = None  # size curriculum: images larger than this side (pixels) train at it first ... (0 = off)
+    small_until: float | None = None  # ... until this fraction of the run (by steps or time); the test set stays full size
     checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
     snapshot: bool = True  # per-epoch snapshot images
     device: str | None = None  # None: CUDA when present
@@ -124,13 +147,14 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the recipe's settings filled in: every field a recipe sets (`RECIPE_FIELDS`) that
-        is None here takes the recipe's value; a value given explicitly (0 included) is kept."""
+        is None here takes the recipe's value; a value given explicitly (0 included) is kept. A recipe's
+        size curriculum is for the stream only (`STREAM_ONLY`): with a dataset file it is off unless given."""
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose from {sorted(RECIPES)}")
         cfg = TrainConfig(**asdict(self))
         for k in RECIPE_FIELDS:
             if getattr(cfg, k) is None:
-                setattr(cfg, k, RECIPES[self.recipe][k])
+                setattr(cfg, k, 0 if cfg.data and k in STREAM_ONLY else RECIPES[self.recipe][k])
         cfg.validate()
         return cfg
 
@@ -153,15 +177,32 @@ class TrainConfig:
         if self.sharpen < 0 or self.reseed_every < 0 or not 0 <= self.reseed_share < 1:
             raise ValueError(f"sharpen and reseed_every must be >= 0 and reseed_share in [0, 1), got {self.sharpen}, "
                              f"{self.reseed_every}, {self.reseed_share}")
+        if self.b_read_size and self.b_read_size < 16:
+            raise ValueError(f"b_read_size must be 0 or >= 16, got {self.b_read_size}")
+        if self.b_pivot < 0:
+            raise ValueError(f"b_pivot must be >= 0, got {self.b_pivot}")
+        if self.b_pivot and self.b_design != "keypoints":
+            raise ValueError("b_pivot needs the keypoint design of Network B (b_design='keypoints')")
         if self.b_equivariance and self.b_design != "keypoints":
             raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
         if self.edge_smooth < 0 or self.edge_sigma <= 0 or self.reseed_weakest < 0 or self.reseed_teach < 0:
             raise ValueError(f"edge_smooth, reseed_weakest and reseed_teach must be >= 0 and edge_sigma > 0, got {self.edge_smooth}, "
                              f"{self.reseed_weakest}, {self.reseed_teach}, {self.edge_sigma}")
+        if self.grow_from and (not 1 <= self.grow_from <= self.m or not 0 < self.grow_until < self.reseed_until or not self.reseed_every):
+            raise ValueError(f"grow_from must be in [1, m] with 0 < grow_until < reseed_until and re-seeding on (reseed_every > 0), got "
+                             f"{self.grow_from}, {self.grow_until}, {self.reseed_until}, {self.reseed_every}")
+        if self.refine < 0 or self.refine_lr <= 0 or self.distill < 0:
+            raise ValueError(f"refine and distill must be >= 0 and refine_lr > 0, got {self.refine}, {self.refine_lr}, {self.distill}")
+        if self.refine_b not in ("refined", "own"):
+            raise ValueError(f"refine_b must be 'refined' or 'own', got {self.refine_b!r}")
+        if self.refine and self.mask:
+            raise ValueError("refine does not support Network A's mask head (mask=True)")
         if not 0 < self.hard_from <= 1 or not 0 < self.reseed_until <= 1:
             raise ValueError(f"hard_from and reseed_until must be in (0, 1], got {self.hard_from}, {self.reseed_until}")
         if self.composite not in skinning.COMPOSITES:
             raise ValueError(f"composite must be one of {skinning.COMPOSITES}, got {self.composite!r}")
+        if self.a_lr <= 0 or not math.isfinite(self.a_lr):
+            raise ValueError(f"a_lr must be a positive number, got {self.a_lr}")
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
         return self
@@ -180,10 +221,10 @@ class Rig(nn.Module):
 
     def __init__(self, cfg: TrainConfig, in_channels: int = 4):
         super().__init__()
-        self.net_a = networks.NetworkA(m=cfg.m, in_channels=in_channels, fraction=cfg.fraction,
+        self.net_a = networks.NetworkA(m=cfg.m, in_channels=in_channels, fraction=cfg.fraction, width=cfg.a_width,
                                        activation=cfg.activation, mask=cfg.mask)
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
-                                             init=cfg.init, design=cfg.b_design, seed=cfg.seed)
+                                             init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.composite = cfg.composite or "sum"  # runs saved before the option existed used Eq. 3.2's sum
         if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
             warnings.warn("opaque (3-channel) images carry no coverage to normalise by: using Eq. 3.2's sum", stacklevel=2)
@@ -194,11 +235,14 @@ class Rig(nn.Module):
         return procedure.procedure_a(self.net_a, self.net_b, stack, hints, composite=self.composite)
 
     def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0, sharpen=0.0, hard=False,
-                edge_smooth=0.0, edge_sigma=0.1, b_equivariance=0.0):
+                edge_smooth=0.0, edge_sigma=0.1, b_equivariance=0.0, refine=0, refine_lr=0.02, distill=0.0, refine_b="refined",
+                b_pivot=0.0):
         loss, terms, out = procedure.training_loss(self.net_a, self.net_b, stack, regularizer, reg_weight,
                                                    generator=generator, blur=blur, usage=usage, sharpen=sharpen,
                                                    composite=self.composite, hard=hard, edge_smooth=edge_smooth,
-                                                   edge_sigma=edge_sigma, b_equivariance=b_equivariance)
+                                                   edge_sigma=edge_sigma, b_equivariance=b_equivariance, refine=refine,
+                                                   refine_lr=refine_lr, distill=distill, refine_b=refine_b,
+                                                   b_pivot=b_pivot)
         return loss, terms, out
 
 
@@ -416,7 +460,7 @@ class _Data:
     def batch(self, step: int, progress: float = 1.0) -> dict:
         """The batch of global step `step` (0-based) for this rank; `progress` (0-1) drives the size curriculum."""
         cfg = self.cfg
-        small = cfg.small_size if cfg.small_size and progress < cfg.small_until else 0
+        small = cfg.small_size if cfg.small_size and cfg.small_size < self.size and progress < cfg.small_until else 0
         if cfg.data:
             epoch, k = divmod(step, self.steps_per_epoch)
             perm = np.random.default_rng([cfg.seed, self.rank, epoch]).permutation(len(self.train))
@@ -478,7 +522,10 @@ def load_run(run_dir, device="cpu"):
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    cfg = TrainConfig(**{k: v for k, v in json.loads(cfg_path.read_text()).items() if k in {f.name for f in fields(TrainConfig)}})
+    saved = json.loads(cfg_path.read_text())
+    for k in ("b_read_size", "small_size", "small_until"):  # runs saved before these recipe fields existed had them off
+        saved.setdefault(k, 0)
+    cfg = TrainConfig(**{k: v for k, v in saved.items() if k in {f.name for f in fields(TrainConfig)}})
     ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     rig = Rig(cfg, in_channels=ck.get("in_channels", 4))
     rig.load_state_dict(ck["model"])
@@ -589,7 +636,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     torch.manual_seed(cfg.seed)
     in_ch = data.test["bind"].shape[1]
     rig = Rig(cfg, in_channels=in_ch).to(device)
-    opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
+    if cfg.grow_from:
+        rig.net_a.active[cfg.grow_from:] = False
+    groups = rig.parameters() if cfg.a_lr == 1 else [{"params": list(rig.net_a.parameters()), "lr": cfg.lr * cfg.a_lr},
+                                                     {"params": list(rig.net_b.parameters())}]
+    opt = torch.optim.Adam(groups, lr=cfg.lr)
     lr_factor = [1.0]  # set from the run's progress every step (`lr_final`)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor[0])
     step, history = 0, []
@@ -659,7 +710,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         model.train()
         loss, terms, train_out = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage, sharpen, progress >= cfg.hard_from,
-                                       cfg.edge_smooth, cfg.edge_sigma, cfg.b_equivariance)
+                                       cfg.edge_smooth, cfg.edge_sigma, cfg.b_equivariance, cfg.refine, cfg.refine_lr, cfg.distill,
+                                       cfg.refine_b, cfg.b_pivot)
         if not torch.isfinite(loss):
             bar.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "
@@ -692,8 +744,17 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     weakest = int(costs.argmin())
                     if costs[weakest] < cfg.reseed_weakest * terms["recon"]:
                         redundant = [weakest] + [j for j in redundant if j != weakest]
-                pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
-                                             redundant=redundant)
+                share, blame, new = share.cpu(), blame.cpu(), []
+                if cfg.grow_from:  # growing: the channels due now join as dead ones, the rest wait
+                    active = rig.net_a.active
+                    due = cfg.grow_from + math.ceil((cfg.m - cfg.grow_from) * min(1.0, progress / cfg.grow_until))
+                    new = [int(j) for j in torch.nonzero(~active).flatten()[:max(0, due - int(active.sum()))]]
+                    share = torch.where(active.cpu(), share, torch.ones_like(share))
+                    blame = torch.where(active.cpu(), blame, torch.full_like(blame, -1.0))  # a waiting channel is no source
+                    share[new] = -1.0  # dead whatever the threshold
+                    active[new] = True
+                pairs = reseed_dead_channels(rig, opt, share, blame, cfg.reseed_share, seed=cfg.seed * 7919 + step,
+                                             redundant=redundant, max_new=2 + len(new))
             if pairs and cfg.reseed_teach:
                 with torch.no_grad():
                     a = rig.net_a(stack[:, 0])  # the weights after re-seeding
@@ -727,7 +788,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     out.mask[:, 0] if out.mask is not None else torch.ones_like(test_stack[:, 0, 0]))
                 rec = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)),
                        "test_loss": test_loss, **collapse_metrics(out.weights, alpha),
-                       "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[0]["lr"]}
+                       "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[-1]["lr"]}
                 if evaluate_fn is not None and data.has_gt:
                     rec.update(evaluate_fn(rig, data.test))
             history.append(rec)

@@ -164,7 +164,10 @@ plt.show()
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
-# of adding them (notebook 01, section 2), which raised the benchmark's figures to 0.44 and 0.59.
+# of adding them (notebook 01, section 2), which raised the benchmark's figures to 0.44 and 0.59,
+# and, for images larger than 32², lets Network B read them pooled to 32² and trains at 32² for the
+# first half of the run: more steps in the same time (round 5 of the results; at this notebook's
+# 32² neither changes anything).
 #
 # ## Summary
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.

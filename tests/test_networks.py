@@ -233,3 +233,19 @@ def test_keypoint_equivariance_is_small_for_equivariant_keypoints_and_not_for_fi
     assert torch.isfinite(loss) and net_b.out.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="keypoint design"):
         pr.keypoint_equivariance(nw.make_network_b(m=5, n=2), imgs, g())
+
+
+def test_keypoint_network_b_with_a_read_size_reads_the_pooled_images():
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    fine = nw.make_network_b(m=3, n=2, design="keypoints", seed=0, read_size=32)
+    coarse = nw.make_network_b(m=3, n=2, design="keypoints", seed=0)
+    coarse.load_state_dict(fine.state_dict())
+    stack = torch.rand(2, 3, 4, 64, 64)
+    pooled = F.avg_pool2d(stack.flatten(0, 1), 2).view(2, 3, 4, 32, 32)
+    torch.testing.assert_close(fine.params(stack), coarse.params(pooled))  # normalised units: the same numbers
+    assert fine(stack).shape == (2, 2, 3, 2, 3)
+    torch.testing.assert_close(fine.params(pooled), coarse.params(pooled))  # images no larger are read as they are
+    with pytest.raises(ValueError, match="read_size 8"):
+        nw.make_network_b(m=3, n=2, design="keypoints", read_size=8)

@@ -254,10 +254,16 @@ def test_recipes_fill_only_what_was_not_given():
 def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     from deeprig_lite import characters
 
+    assert training.TrainConfig(recipe="parts").resolved().small_size == 32  # the recipe's curriculum: for the stream ...
+    assert training.TrainConfig(recipe="parts", data="x.npz").resolved().small_size == 0  # ... not for a dataset file
+    assert training.TrainConfig(recipe="parts", data="x.npz", small_size=16, small_until=0.5).resolved().small_size == 16
+
     cfg = training.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
     data = training._Data(cfg)
     assert data.batch(0, progress=0.2)["bind"].shape[-1] == 16 and data.batch(0, progress=0.6)["bind"].shape[-1] == 32
     assert data.test["bind"].shape[-1] == 32
+    same = training._Data(training.TrainConfig(**{**SMALL, "size": 16, "small_size": 32, "small_until": 0.5}).resolved())
+    assert same.batch(0, progress=0.2)["bind"].shape[-1] == 16  # images no larger than small_size train as they are
     f = tmp_path / "a.npz"
     characters.make_dataset_a(f, 10, characters.CharacterConfig(size=32, n=2), seed=0, quiet=True)
     data = training._Data(training.TrainConfig(**{**SMALL, "data": str(f), "small_size": 16, "small_until": 0.5}).resolved())
@@ -366,6 +372,12 @@ def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
     ("reseed_until", 1.5, "hard_from and reseed_until"),
     ("edge_sigma", 0.0, "edge_sigma > 0"),
     ("reseed_teach", -1, "reseed_teach must be >= 0"),
+    ("a_lr", 0.0, "a_lr must be a positive number"),
+    ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
+    ("b_pivot", -0.1, "b_pivot must be >= 0"),
+    ("refine_b", "both", "refine_b must be"),
+    ("refine_lr", 0.0, "refine_lr > 0"),
+    ("grow_from", 20, "grow_from must be in"),
 ])
 def test_part_discovery_options_are_checked(field, value, msg):
     with pytest.raises(ValueError, match=msg):
@@ -383,3 +395,113 @@ def test_the_parts_recipe_normalizes_overlaps_and_opaque_images_fall_back_to_the
     stack = torch.rand(1, 5, 3, 32, 32)
     with torch.no_grad():
         assert rig.procedure(stack).output.shape == (1, 4, 3, 32, 32)
+
+
+def test_refinement_through_the_renderer_recovers_perturbed_transforms():
+    from deeprig_lite import characters, procedure, skinning, transforms
+
+    S = 32
+    d = characters.generate(2, characters.CharacterConfig(size=S, n=2), seed=5)
+    w = characters.idealised_weights(d["parts"])  # (2, 15, S, S) the true parts
+    truth = transforms.invert(d["target_transforms"])  # (2, 2, 15, 2, 3) pixels
+    g = torch.Generator().manual_seed(0)
+    turn = transforms.rotation_about(0.15 * (2 * torch.rand(2, 2, 15, generator=g) - 1), torch.full((2, 2, 15, 2), S / 2))
+    off = transforms.compose(transforms.rigid(torch.zeros(()), 1.5, -1.0), turn)  # up to 8.6° and 1.8 px
+    start = transforms.compose(off, truth).requires_grad_(True)
+    err = lambda t: procedure.l2(skinning.render_eq32(d["bind"], w, t, composite="normalized"), d["targets"]).item()
+    assert procedure.refine_transforms(d["bind"], w, start, d["targets"], 0) is start
+    refined = procedure.refine_transforms(d["bind"], w, start, d["targets"], steps=40, lr=0.02, composite="normalized")
+    assert err(refined) < 0.5 * err(start), (err(start), err(refined), err(truth))
+    grid = transforms.pixel_grid(S, S)
+    centre = torch.einsum("bjhw,hwc->bjc", w, grid) / w.sum((2, 3))[..., None].clamp_min(1)  # (2, 15, 2) each part's centre
+    present = w.sum((2, 3)) > 0  # (2, 15)
+
+    def px(t):  # how far from the truth each part's centre lands in the targets (pixels)
+        land = lambda T: torch.einsum("bnjik,bjk->bnji", transforms.invert(T)[..., :2], centre) + transforms.invert(T)[..., 2]
+        return (land(t.detach()) - land(truth)).norm(dim=-1)[present[:, None].expand(-1, 2, -1)].mean().item()
+
+    assert px(refined) < 0.5 * px(start), (px(start), px(refined))
+    refined.sum().backward()  # the correction is a constant: the gradient reaches the unrefined transforms
+    assert start.grad is not None and start.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="steps must be >= 0"):
+        procedure.refine_transforms(d["bind"], w, start, d["targets"], -1)
+
+
+def test_refined_training_step_distills_network_b_towards_the_refined_transforms():
+    from deeprig_lite import characters
+
+    d = characters.generate(2, characters.CharacterConfig(size=32, n=2), seed=6)
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    torch.manual_seed(0)
+    rig = training.Rig(training.TrainConfig(n=2).resolved())
+    with torch.no_grad():
+        plain = procedure_out = rig.procedure(stack)
+    _, _, out = rig(stack, refine=5)
+    assert out.tinv_net is not None and plain.tinv_net is None
+    torch.testing.assert_close(out.tinv_net, procedure_out.tinv)  # Network B's own transforms are kept
+    assert (out.tinv - out.tinv_net).abs().max() > 1e-3
+    l0, _, _ = rig(stack, refine=5)
+    l1, _, _ = rig(stack, refine=5, distill=1.0)
+    assert l1.item() > l0.item()  # the pull adds to the loss ...
+    rig.zero_grad()
+    l1.backward()
+    assert rig.net_b.out.weight.grad.abs().sum() > 0  # ... and reaches Network B
+    with pytest.raises(ValueError, match="refine and distill"):
+        training.TrainConfig(refine=-1).resolved()
+
+
+def test_growing_starts_with_few_channels_and_switches_the_rest_on_as_splits(tmp_path):
+    from deeprig_lite import characters, networks
+
+    net = networks.NetworkA(m=4)
+    net.active[2:] = False
+    bind = characters.generate(2, characters.CharacterConfig(size=16), seed=0)["bind"]
+    w = net(bind)
+    assert (w[:, 2:] == 0).all()
+    torch.testing.assert_close(w.sum(1), torch.ones(2, 16, 16))  # the channels in use still sum to one
+    old = {k: v for k, v in net.state_dict().items() if k != "active"}
+    fresh = networks.NetworkA(m=4)
+    fresh.load_state_dict(old)  # runs saved before the switch existed load with every channel on
+    assert fresh.active.all()
+
+    cfg = training.TrainConfig(epochs=6, reseed_every=2, grow_from=1, grow_until=0.5, reseed_share=0.0, **{**SMALL, "m": 5})
+    training.train(cfg, tmp_path / "run", quiet=True)  # 24 steps: channels join at steps 2, 4, ... until step 12
+    events = [e for e in _losses(tmp_path / "run") if "reseeded" in e]
+    joined = [pair[0] for e in events for pair in e["reseeded"]]
+    assert sorted(joined) == [1, 2, 3, 4] and max(e["step"] for e in events) <= 12, events
+    assert all(src < new for new, src in (p for e in events for p in e["reseeded"]))  # each a split of a channel in use
+    rig, _ = training.load_run(tmp_path / "run")
+    assert rig.net_a.active.all()
+    with pytest.raises(ValueError, match="grow_from must be in"):
+        training.TrainConfig(grow_from=20).resolved()
+
+
+def test_keypoint_pivot_tie_is_zero_on_the_channels_centres_and_pulls_network_b_only():
+    from deeprig_lite import networks, procedure
+
+    S = 16
+    bind = torch.zeros(1, 4, S, S)
+    bind[:, :, 2:6, 2:6] = 1  # channel 0's block: centre at pixel 3.5 -> normalised (2 * 3.5 + 1) / 16 - 1 = -0.5
+    bind[:, :, 10:14, 8:16] = 1  # channel 1's block: centre x 11.5 -> 0.5, y 11.5 -> 0.5
+    w = torch.zeros(1, 2, S, S)
+    w[0, 0, :8] = 1
+    w[0, 1, 8:] = 1
+
+    class Fixed:  # a stand-in for the keypoint design with keypoints where we put them
+        def __init__(self, kp):
+            self.kp = kp
+
+        def keypoints(self, images):
+            return self.kp, torch.zeros(1, 2), None
+
+    on = torch.tensor([[[-0.5, -0.5], [0.5, 0.5]]])
+    assert procedure.keypoint_pivot_tie(Fixed(on), bind, w).item() < 1e-10
+    off = on + torch.tensor([0.2, 0.0])
+    # shares 1/3 and 2/3 (16 and 32 pixels), each keypoint 0.2 off: 0.04
+    torch.testing.assert_close(procedure.keypoint_pivot_tie(Fixed(off), bind, w), torch.tensor(0.04))
+    net_b = networks.make_network_b(m=2, n=1, design="keypoints", seed=0)
+    ww = w.clone().requires_grad_(True)
+    procedure.keypoint_pivot_tie(net_b, bind, ww).backward()
+    assert ww.grad is None and net_b.out.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoint design"):
+        procedure.keypoint_pivot_tie(networks.make_network_b(m=2, n=1), bind, w)
