@@ -51,6 +51,13 @@ def hard_weights(weights: torch.Tensor) -> torch.Tensor:
     return F.one_hot(weights.argmax(1), weights.shape[1]).permute(0, 3, 1, 2).to(weights.dtype)
 
 
+def channel_centres(weights: torch.Tensor) -> torch.Tensor:
+    """The weighted centre of each channel `(B, m, S, S)` -> `(B, m, 2)` pixel (x, y)."""
+    H, W = weights.shape[-2:]
+    grid = transforms.pixel_grid(H, W, dtype=weights.dtype, device=weights.device)  # (S, S, 2)
+    return torch.einsum("bmhw,hwc->bmc", weights, grid) / weights.sum((2, 3))[..., None].clamp_min(1e-6)
+
+
 def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, steps: int,
                       lr: float = 0.02, composite: str = "sum") -> torch.Tensor:
     """Analysis by synthesis (our addition): correct Network B's inverse transforms per sample by
@@ -67,9 +74,7 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
         return tinv
     B, m, H, W = weights.shape
     w, t0 = weights.detach(), tinv.detach()
-    grid = transforms.pixel_grid(H, W, dtype=w.dtype, device=w.device)  # (S, S, 2)
-    centre = torch.einsum("bmhw,hwc->bmc", w, grid) / w.sum((2, 3))[..., None].clamp_min(1e-6)  # (B, m, 2)
-    centre = centre[:, None].expand(*tinv.shape[:3], 2)  # (B, n, m, 2)
+    centre = channel_centres(w)[:, None].expand(*tinv.shape[:3], 2)  # (B, n, m, 2)
     half = torch.tensor([W / 2, H / 2], dtype=w.dtype, device=w.device)
 
     def correction(d):  # d (B, n, m, 3) -> (B, n, m, 2, 3) pixels
@@ -218,10 +223,9 @@ def keypoint_pivot_tie(net_b, bind: torch.Tensor, weights: torch.Tensor) -> torc
     w = weights.detach() * bind_foreground(bind[:, None])  # (B, m, S, S)
     B, m, H, W = w.shape
     kp, _, _ = net_b.keypoints(bind)  # (B, m, 2)
-    grid = transforms.pixel_grid(H, W, dtype=w.dtype, device=w.device)  # (S, S, 2) pixels
-    grid = (2 * grid + 1) / torch.tensor([W, H], dtype=w.dtype, device=w.device) - 1  # normalised (align_corners=False)
+    size = torch.tensor([W, H], dtype=w.dtype, device=w.device)
+    centre = (2 * channel_centres(w) + 1) / size - 1  # (B, m, 2) normalised (align_corners=False)
     mass = w.sum((2, 3))  # (B, m)
-    centre = torch.einsum("bmhw,hwc->bmc", w, grid) / mass[..., None].clamp_min(1e-6)  # (B, m, 2)
     share = mass / mass.sum(1, keepdim=True).clamp_min(1e-6)
     return ((kp - centre).square().sum(-1) * share).sum(1).mean()
 
@@ -303,6 +307,6 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "refine_transforms", "keypoint_pivot_tie",
+__all__ = ["procedure_a", "training_loss", "refine_transforms", "keypoint_pivot_tie", "channel_centres",
            "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
            "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -74,6 +74,8 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # recipe fields that apply to the stream of fresh characters only: on one character's dataset file the
 # size curriculum lowered part mIoU (0.58 -> 0.51 in the 10-minute benchmark, results/rig_quality.md round 5)
 STREAM_ONLY = ("small_size", "small_until")
+# what runs saved before a recipe field existed did instead (their config.json lacks it)
+BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -225,7 +227,7 @@ class Rig(nn.Module):
                                        activation=cfg.activation, mask=cfg.mask)
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
-        self.composite = cfg.composite or "sum"  # runs saved before the option existed used Eq. 3.2's sum
+        self.composite = cfg.composite
         if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
             warnings.warn("opaque (3-channel) images carry no coverage to normalise by: using Eq. 3.2's sum", stacklevel=2)
             self.composite = "sum"
@@ -234,16 +236,10 @@ class Rig(nn.Module):
         """Procedure A with this rig's networks and compositing."""
         return procedure.procedure_a(self.net_a, self.net_b, stack, hints, composite=self.composite)
 
-    def forward(self, stack, regularizer="none", reg_weight=1.0, blur=0.0, generator=None, usage=0.0, sharpen=0.0, hard=False,
-                edge_smooth=0.0, edge_sigma=0.1, b_equivariance=0.0, refine=0, refine_lr=0.02, distill=0.0, refine_b="refined",
-                b_pivot=0.0):
-        loss, terms, out = procedure.training_loss(self.net_a, self.net_b, stack, regularizer, reg_weight,
-                                                   generator=generator, blur=blur, usage=usage, sharpen=sharpen,
-                                                   composite=self.composite, hard=hard, edge_smooth=edge_smooth,
-                                                   edge_sigma=edge_sigma, b_equivariance=b_equivariance, refine=refine,
-                                                   refine_lr=refine_lr, distill=distill, refine_b=refine_b,
-                                                   b_pivot=b_pivot)
-        return loss, terms, out
+    def forward(self, stack, **options):
+        """`procedure.training_loss` of this rig's networks, with its compositing; `options` are that
+        function's keyword arguments (`regularizer`, `blur`, `refine`, ...)."""
+        return procedure.training_loss(self.net_a, self.net_b, stack, composite=self.composite, **options)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -282,8 +278,7 @@ def redundant_channels(out: "procedure.ProcedureOutput", stack: torch.Tensor, to
     fg = procedure.bind_foreground(stack)
     wm = w * fg
     mass = wm.sum((2, 3))  # (B, m)
-    xy = transforms.pixel_grid(H, W, w.dtype, w.device)  # (S, S, 2)
-    c = torch.einsum("bmhw,hwc->bmc", wm, xy) / mass.clamp_min(1e-6)[..., None]  # (B, m, 2) centroids
+    c = procedure.channel_centres(wm)  # (B, m, 2) centroids
     ch = torch.cat([c, torch.ones_like(c[..., :1])], -1)  # (B, m, 3)
     P = torch.einsum("btjrc,bkc->btjkr", tinv.to(w.dtype), ch)  # (B, n, m, m, 2): transform j at centroid k
     own = torch.diagonal(P, dim1=2, dim2=3).permute(0, 1, 3, 2)  # (B, n, m, 2): transform k at centroid k
@@ -334,14 +329,17 @@ def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, gen
 
 
 def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tensor, min_share: float = 0.01,
-                         max_new: int = 2, noise: float = 0.05, seed: int = 0, redundant: list = ()) -> list:
+                         max_new: int = 2, noise: float = 0.05, seed: int = 0, redundant: list = (), join: list = (),
+                         waiting: list = ()) -> list:
     """Restart up to `max_new` dead channels (share < `min_share`, then the `redundant` ones) as noisy
     copies of the channels with the largest blamed error (see `channel_fit`), in Network A's output
-    layer and Network B's per-joint outputs. Returns the `(dead, source)` pairs."""
+    layer and Network B's per-joint outputs. Growing: the `join` channels come first (beyond
+    `max_new`), the `waiting` ones are neither restarted nor copied. Returns the `(dead, source)` pairs."""
     m = share.numel()
-    dead = [int(j) for j in torch.argsort(share) if share[j] < min_share]
-    dead = (dead + [int(j) for j in redundant if int(j) not in dead])[:max_new]
-    alive = [int(j) for j in torch.argsort(blame, descending=True) if share[j] >= min_share and int(j) not in dead]
+    skip = {int(j) for j in (*join, *waiting)}
+    dead = [int(j) for j in torch.argsort(share) if share[j] < min_share and int(j) not in skip]
+    dead = [int(j) for j in join] + (dead + [int(j) for j in redundant if int(j) not in dead and int(j) not in skip])[:max_new]
+    alive = [int(j) for j in torch.argsort(blame, descending=True) if share[j] >= min_share and int(j) not in dead and int(j) not in skip]
     pairs = list(zip(dead, alive))
     if not pairs:
         return []
@@ -522,9 +520,7 @@ def load_run(run_dir, device="cpu"):
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    saved = json.loads(cfg_path.read_text())
-    for k in ("b_read_size", "small_size", "small_until"):  # runs saved before these recipe fields existed had them off
-        saved.setdefault(k, 0)
+    saved = {**BEFORE_RECIPE_FIELDS, **json.loads(cfg_path.read_text())}
     cfg = TrainConfig(**{k: v for k, v in saved.items() if k in {f.name for f in fields(TrainConfig)}})
     ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     rig = Rig(cfg, in_channels=ck.get("in_channels", 4))
@@ -686,6 +682,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         lock_mask = epoch < cfg.lock_mask_epochs
         return [*(rig.net_b.parameters() if lock_b else []), *(rig.net_a.mask_parameters() if lock_mask else [])]
 
+    # procedure.training_loss's options that stay fixed through the run (blur, sharpening, hard weights follow the schedule)
+    loss_options = {k: getattr(cfg, k) for k in ("regularizer", "reg_weight", "usage", "edge_smooth", "edge_sigma", "b_equivariance",
+                                                 "refine", "refine_lr", "distill", "refine_b", "b_pivot")}
     t_start = time.perf_counter()
     seconds_before = history[-1]["seconds"] if history else 0.0
     # a time budget far below the epoch budget: count steps without a misleading total, show the time left
@@ -709,9 +708,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - 0.7) / 0.3))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         model.train()
-        loss, terms, train_out = model(stack, cfg.regularizer, cfg.reg_weight, blur, g, cfg.usage, sharpen, progress >= cfg.hard_from,
-                                       cfg.edge_smooth, cfg.edge_sigma, cfg.b_equivariance, cfg.refine, cfg.refine_lr, cfg.distill,
-                                       cfg.refine_b, cfg.b_pivot)
+        loss, terms, train_out = model(stack, blur=blur, generator=g, sharpen=sharpen, hard=progress >= cfg.hard_from, **loss_options)
         if not torch.isfinite(loss):
             bar.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "
@@ -744,17 +741,13 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     weakest = int(costs.argmin())
                     if costs[weakest] < cfg.reseed_weakest * terms["recon"]:
                         redundant = [weakest] + [j for j in redundant if j != weakest]
-                share, blame, new = share.cpu(), blame.cpu(), []
-                if cfg.grow_from:  # growing: the channels due now join as dead ones, the rest wait
-                    active = rig.net_a.active
-                    due = cfg.grow_from + math.ceil((cfg.m - cfg.grow_from) * min(1.0, progress / cfg.grow_until))
-                    new = [int(j) for j in torch.nonzero(~active).flatten()[:max(0, due - int(active.sum()))]]
-                    share = torch.where(active.cpu(), share, torch.ones_like(share))
-                    blame = torch.where(active.cpu(), blame, torch.full_like(blame, -1.0))  # a waiting channel is no source
-                    share[new] = -1.0  # dead whatever the threshold
-                    active[new] = True
-                pairs = reseed_dead_channels(rig, opt, share, blame, cfg.reseed_share, seed=cfg.seed * 7919 + step,
-                                             redundant=redundant, max_new=2 + len(new))
+                active = rig.net_a.active  # growing (grow_from): the channels due now join as splits, the rest wait
+                due = cfg.grow_from + math.ceil((cfg.m - cfg.grow_from) * min(1.0, progress / cfg.grow_until)) if cfg.grow_from else cfg.m
+                waiting = [int(j) for j in torch.nonzero(~active).flatten()]
+                join, waiting = waiting[:max(0, due - int(active.sum()))], waiting[max(0, due - int(active.sum())):]
+                active[join] = True
+                pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
+                                             redundant=redundant, join=join, waiting=waiting)
             if pairs and cfg.reseed_teach:
                 with torch.no_grad():
                     a = rig.net_a(stack[:, 0])  # the weights after re-seeding
