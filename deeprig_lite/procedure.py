@@ -230,11 +230,40 @@ def keypoint_pivot_tie(net_b, bind: torch.Tensor, weights: torch.Tensor) -> torc
     return ((kp - centre).square().sum(-1) * share).sum(1).mean()
 
 
+def forward_warp_error(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor,
+                       size: int = 0) -> torch.Tensor:
+    """Each bind pixel carried forward by each joint's transform, compared with the target there:
+    `mean over (B, n, C, S, S) of Σ_j w_j(p) · |target(T_j p) − bind(p)|²`, inside the character.
+
+    A mixture-of-experts loss (Jacobs et al. 1991) beside Eq. 3.2's mixture: the renderer's L2 lets
+    channels cooperate (a blend of transforms can stand in for a missing part), this term makes them
+    compete — a pixel lowers it only by moving its weight to the one transform that carries it onto
+    the matching colour and coverage, and each transform is pulled to register its own pixels.
+    bind `(B, C, S, S)`, weights `(B, m, S, S)`, tinv `(B, n, m, 2, 3)` (target -> bind, pixels),
+    targets `(B, n, C, S, S)` -> scalar. `size` > 0 and < S: computed on images average-pooled to
+    that side (the transforms in normalised units carry over; 6x cheaper at 64² -> 32²) (our addition)."""
+    B, m, H, W = weights.shape
+    n, C = targets.shape[1], targets.shape[2]
+    theta = transforms.to_normalized(transforms.invert(tinv), H, W).reshape(B * n * m, 2, 3).to(bind.dtype)  # bind -> target
+    if 0 < size < H:
+        k = H // size
+        bind, weights = F.avg_pool2d(bind, k), F.avg_pool2d(weights, k)  # (B, C, s, s), (B, m, s, s)
+        targets = F.avg_pool2d(targets.flatten(0, 1), k).unflatten(0, (B, n))  # (B, n, C, s, s)
+        H, W = bind.shape[-2:]
+    grid = F.affine_grid(theta, [B * n * m, C, H, W], align_corners=False)
+    src = targets[:, :, None].expand(B, n, m, C, H, W).reshape(B * n * m, C, H, W)
+    landed = F.grid_sample(src, grid, align_corners=False).view(B, n, m, C, H, W)  # target(T_j p)
+    cost = (landed - bind[:, None, None]).square().sum(3)  # (B, n, m, s, s)
+    fg = bind_foreground(bind[:, None])  # (B, 1, s, s)
+    return (cost * (weights * fg)[:, None]).sum(2).mean() / C
+
+
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
                   hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0,
                   composite: str = "sum", hard: bool = False, edge_smooth: float = 0.0, edge_sigma: float = 0.1,
                   b_equivariance: float = 0.0, refine: int = 0, refine_lr: float = 0.02, distill: float = 0.0,
-                  refine_b: str = "refined", b_pivot: float = 0.0) -> tuple:
+                  refine_b: str = "refined", b_pivot: float = 0.0, forward_fit: float = 0.0,
+                  forward_size: int = 0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
@@ -249,7 +278,9 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     finds (analysis by synthesis; our addition). `refine_b` says what trains Network B then:
     "refined" (the loss at the refined transforms, through the correction) or "own" (Network A
     learns from the refined render, Network B from a second render with its own transforms and the
-    weights detached). `b_pivot` > 0 adds `b_pivot · keypoint_pivot_tie`.
+    weights detached). `b_pivot` > 0 adds `b_pivot · keypoint_pivot_tie`. `forward_fit` > 0 adds
+    `forward_fit · forward_warp_error` (a competitive forward-warp term, on
+    images pooled to `forward_size`).
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
@@ -300,6 +331,8 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         loss = loss + b_equivariance * keypoint_equivariance(net_b, stack.flatten(0, 1), generator)
     if b_pivot > 0:
         loss = loss + b_pivot * keypoint_pivot_tie(net_b, stack[:, 0], out.weights)
+    if forward_fit > 0:
+        loss = loss + forward_fit * forward_warp_error(stack[:, 0], out.weights, out.tinv, targets, forward_size)
     if distill > 0 and out.tinv_net is not None:
         H, W = stack.shape[-2:]
         gap = transforms.to_normalized(out.tinv_net, H, W) - transforms.to_normalized(out.tinv.detach(), H, W)  # (B, n, m, 2, 3)
@@ -307,6 +340,6 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "refine_transforms", "keypoint_pivot_tie", "channel_centres",
+__all__ = ["procedure_a", "training_loss", "forward_warp_error", "refine_transforms", "keypoint_pivot_tie", "channel_centres",
            "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
            "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

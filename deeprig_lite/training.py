@@ -15,7 +15,8 @@ so a run killed at any point and resumed from its last checkpoint reproduces the
 Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
-frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least,
+frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least
+(a "merge" move; the `parts` recipe's for dataset files),
 `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far
 half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
 sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
@@ -24,7 +25,8 @@ edge-aware smoothness of the weights (`edge_smooth`), Network B reading pooled i
 (`b_read_size`), analysis by synthesis (`refine`, `refine_b`, `distill`: Network B's transforms
 corrected per sample through the renderer), keypoints tied to their channels (`b_pivot`), growing
 the channels one split at a time (`grow_from`, `grow_until`), and Network A's own width and
-learning rate (`a_width`, `a_lr`). Schedules (coarse-to-fine blur, sharpening,
+learning rate and normalisation (`a_width`, `a_lr`, `a_norm`), and a competitive forward-warp
+term (`forward_fit`, `forward_size`). Schedules (coarse-to-fine blur, sharpening,
 the size curriculum, the learning rate, hard weights, re-seeding stops at `reseed_until`)
 follow the run's progress: the larger of steps done / step budget and time used / time budget — so
 a run under a time budget is not bit-reproducible on resume, one under a step budget is.
@@ -55,27 +57,29 @@ RECIPES = {
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
-                   small_size=0, small_until=0.0),
+                   small_size=0, small_until=0.0, reseed_weakest=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
     # moved layers average instead of adding (skinning.render_eq32's normalized composite), and Network B
     # reads larger images pooled to 32² (at 64², 1.6x the steps in the same time); streamed characters
-    # larger than 32² train at 32² for the first half of the run (a size curriculum; see STREAM_ONLY)
+    # larger than 32² train at 32² for the first half of the run (a size curriculum; for the stream only, see FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
-                  small_size=32, small_until=0.5),
+                  small_size=32, small_until=0.5, reseed_weakest=0.0),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
-                 "b_read_size", "small_size", "small_until")
+                 "b_read_size", "small_size", "small_until", "reseed_weakest")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
-# recipe fields that apply to the stream of fresh characters only: on one character's dataset file the
-# size curriculum lowered part mIoU (0.58 -> 0.51 in the 10-minute benchmark, results/rig_quality.md round 5)
-STREAM_ONLY = ("small_size", "small_until")
+# what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
+# characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
+# in the 10-minute benchmark, round 5), and re-seeding the channel whose removal costs least helped (round 6)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_weakest=0.01)}
+assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
-BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0}
+BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0, "reseed_weakest": 0.0}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -111,6 +115,7 @@ class TrainConfig:
     # the regressing design ignores it) (None: the recipe's)
     fraction: float = 0.75  # Network A weights-texture size
     a_width: int = 16  # Network A's first-layer channels (networks.NetworkAConfig.width)
+    a_norm: bool = False  # GroupNorm after each of Network A's convolutions (networks.NetworkAConfig.norm)
     activation: str = "softmax"  # Network A: softmax / sigmoid (thesis text)
     mask: bool = False  # Network A mask head (§3.3.2)
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
@@ -126,7 +131,7 @@ class TrainConfig:
     reseed_teach: int = 0  # steps of Network A that start each re-seeded copy on the far half of its source's region (0 = off)
     grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
-    reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs less than this share of the loss (0 = off)
+    reseed_weakest: float | None = None  # no dead channel: re-seed the one whose removal costs < this share of the loss (None: recipe's)
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
@@ -135,6 +140,8 @@ class TrainConfig:
     refine: int = 0  # steps of per-sample transform refinement through the renderer before each loss (procedure.refine_transforms; 0 = off)
     refine_lr: float = 0.02  # its Adam step (radians, half-images)
     distill: float = 0.0  # weight pulling Network B's transforms to the refined ones (procedure.training_loss)
+    forward_fit: float = 0.0  # weight of the competitive forward-warp term (procedure.forward_warp_error; 0 = off)
+    forward_size: int = 32  # ... computed on images average-pooled to this side (0 = as they are)
     b_pivot: float = 0.0  # weight of the tie of each keypoint to its channel's centre (procedure.keypoint_pivot_tie; 0 = off)
     refine_b: str = "refined"  # what trains Network B under refinement: "refined" or "own" transforms (procedure.training_loss)
     hard_from: float = 1.0  # from this fraction of the run on, render with hard (argmax) weights, straight-through (1 = never)
@@ -149,14 +156,15 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the recipe's settings filled in: every field a recipe sets (`RECIPE_FIELDS`) that
-        is None here takes the recipe's value; a value given explicitly (0 included) is kept. A recipe's
-        size curriculum is for the stream only (`STREAM_ONLY`): with a dataset file it is off unless given."""
+        is None here takes the recipe's value; a value given explicitly (0 included) is kept. With a
+        dataset file, the recipe's values for files (`FOR_FILES`) take precedence over its stream values."""
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose from {sorted(RECIPES)}")
         cfg = TrainConfig(**asdict(self))
+        values = {**RECIPES[self.recipe], **(FOR_FILES.get(self.recipe, {}) if cfg.data else {})}
         for k in RECIPE_FIELDS:
             if getattr(cfg, k) is None:
-                setattr(cfg, k, 0 if cfg.data and k in STREAM_ONLY else RECIPES[self.recipe][k])
+                setattr(cfg, k, values[k])
         cfg.validate()
         return cfg
 
@@ -181,6 +189,8 @@ class TrainConfig:
                              f"{self.reseed_every}, {self.reseed_share}")
         if self.b_read_size and self.b_read_size < 16:
             raise ValueError(f"b_read_size must be 0 or >= 16, got {self.b_read_size}")
+        if self.forward_fit < 0:
+            raise ValueError(f"forward_fit must be >= 0, got {self.forward_fit}")
         if self.b_pivot < 0:
             raise ValueError(f"b_pivot must be >= 0, got {self.b_pivot}")
         if self.b_pivot and self.b_design != "keypoints":
@@ -224,7 +234,7 @@ class Rig(nn.Module):
     def __init__(self, cfg: TrainConfig, in_channels: int = 4):
         super().__init__()
         self.net_a = networks.NetworkA(m=cfg.m, in_channels=in_channels, fraction=cfg.fraction, width=cfg.a_width,
-                                       activation=cfg.activation, mask=cfg.mask)
+                                       norm=cfg.a_norm, activation=cfg.activation, mask=cfg.mask)
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.composite = cfg.composite
@@ -684,7 +694,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
 
     # procedure.training_loss's options that stay fixed through the run (blur, sharpening, hard weights follow the schedule)
     loss_options = {k: getattr(cfg, k) for k in ("regularizer", "reg_weight", "usage", "edge_smooth", "edge_sigma", "b_equivariance",
-                                                 "refine", "refine_lr", "distill", "refine_b", "b_pivot")}
+                                                 "refine", "refine_lr", "distill", "refine_b", "b_pivot",
+                                                 "forward_fit", "forward_size")}
     t_start = time.perf_counter()
     seconds_before = history[-1]["seconds"] if history else 0.0
     # a time budget far below the epoch budget: count steps without a misleading total, show the time left

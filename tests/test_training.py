@@ -226,6 +226,14 @@ def test_a_training_run_reseeds_dead_channels_and_logs_it(tmp_path):
     assert events and all(len(pair) == 2 for e in events for pair in e["reseeded"])
 
 
+def test_a_training_run_reseeds_the_weakest_channel_when_none_is_dead(tmp_path):
+    for weakest, expect in ((0.0, False), (10.0, True)):  # no channel counts as dead (share < 0): only the merge move acts
+        cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.0, reseed_weakest=weakest, **{**SMALL, "m": 8})
+        training.train(cfg, tmp_path / f"run{weakest}", quiet=True)
+        events = [e for e in _losses(tmp_path / f"run{weakest}") if "reseeded" in e]
+        assert bool(events) == expect, events
+
+
 def test_channels_that_move_alike_are_found_redundant():
     from deeprig_lite import characters, procedure, transforms
 
@@ -257,6 +265,11 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     assert training.TrainConfig(recipe="parts").resolved().small_size == 32  # the recipe's curriculum: for the stream ...
     assert training.TrainConfig(recipe="parts", data="x.npz").resolved().small_size == 0  # ... not for a dataset file
     assert training.TrainConfig(recipe="parts", data="x.npz", small_size=16, small_until=0.5).resolved().small_size == 16
+    # re-seeding the weakest channel: for a dataset file only, and not in the thesis recipe
+    assert training.TrainConfig(recipe="parts").resolved().reseed_weakest == 0.0
+    assert training.TrainConfig(recipe="parts", data="x.npz").resolved().reseed_weakest == 0.01
+    assert training.TrainConfig(recipe="parts", data="x.npz", reseed_weakest=0).resolved().reseed_weakest == 0
+    assert training.TrainConfig(recipe="thesis", data="x.npz").resolved().reseed_weakest == 0.0
 
     cfg = training.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
     data = training._Data(cfg)
@@ -505,3 +518,41 @@ def test_keypoint_pivot_tie_is_zero_on_the_channels_centres_and_pulls_network_b_
     assert ww.grad is None and net_b.out.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="keypoint design"):
         procedure.keypoint_pivot_tie(networks.make_network_b(m=2, n=1), bind, w)
+
+
+def test_forward_warp_error_is_zero_when_nothing_moves_and_prefers_the_true_parts():
+    from deeprig_lite import characters, procedure, transforms
+
+    S = 32
+    d = characters.generate(4, characters.CharacterConfig(size=S, n=2), seed=7)
+    w = characters.idealised_weights(d["parts"])  # (4, 15, S, S)
+    truth = transforms.invert(d["target_transforms"])  # (4, 2, 15, 2, 3)
+    still = d["bind"][:, None].expand(-1, 2, -1, -1, -1)
+    assert procedure.forward_warp_error(d["bind"], w, transforms.identity(4, 2, 15), still).item() < 1e-10
+    err = lambda ww, t, size=0: procedure.forward_warp_error(d["bind"], ww, t, d["targets"], size).item()
+    names = d["part_names"]
+    hand, arm = names.index("l_hand"), names.index("l_forearm")
+    grouped = w.clone()
+    grouped[:, arm] += grouped[:, hand]
+    grouped[:, hand] = 0  # the hand carried by the forearm's transform
+    assert err(w, truth) < err(grouped, truth) < err(w, transforms.identity(4, 2, 15))
+    assert err(w, truth) < 0.2 * err(w, truth[:, :, torch.roll(torch.arange(15), 1)])  # each part needs its own transform
+    assert err(w, truth, 16) < err(w, transforms.identity(4, 2, 15), 16)  # pooled, the same order
+    # competitive: at the hand's pixels the gradient favours the hand's channel over the forearm's
+    ww = w.clone().requires_grad_(True)
+    procedure.forward_warp_error(d["bind"], ww, truth, d["targets"]).backward()
+    at_hand = w[:, hand] > 0
+    assert ww.grad[:, hand][at_hand].mean() < ww.grad[:, arm][at_hand].mean()
+    tt = truth.clone().requires_grad_(True)
+    procedure.forward_warp_error(d["bind"], w, tt, d["targets"]).backward()
+    assert tt.grad.abs().sum() > 0  # and it reaches the transforms (Network B)
+    with pytest.raises(ValueError, match="forward_fit must be >= 0"):
+        training.TrainConfig(forward_fit=-1).resolved()
+
+
+def test_a_norm_puts_group_norm_into_network_a_only_when_asked():
+    def norms(cfg):
+        return sum(isinstance(mod, torch.nn.GroupNorm) for mod in training.Rig(cfg.resolved()).net_a.modules())
+
+    assert norms(training.TrainConfig(size=32, a_norm=False)) == 0
+    assert norms(training.TrainConfig(size=32, a_norm=True)) >= 6  # one after each convolution
