@@ -16,7 +16,7 @@ Our additions for part discovery (results/rig_quality.md has the measurements): 
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
 frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least
-(a "merge" move; the `parts` recipe's for dataset files),
+(a "merge" move),
 `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far
 half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
 sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
@@ -57,7 +57,7 @@ RECIPES = {
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
-                   small_size=0, small_until=0.0, reseed_weakest=0.0),
+                   small_size=0, small_until=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -66,20 +66,20 @@ RECIPES = {
     # larger than 32² train at 32² for the first half of the run (a size curriculum; for the stream only, see FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
-                  small_size=32, small_until=0.5, reseed_weakest=0.0),
+                  small_size=32, small_until=0.5),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
-                 "b_read_size", "small_size", "small_until", "reseed_weakest")
+                 "b_read_size", "small_size", "small_until")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
-# in the 10-minute benchmark, round 5), and re-seeding the channel whose removal costs least helped (round 6)
-FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_weakest=0.01)}
+# in the 10-minute benchmark, round 5)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
-BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0, "reseed_weakest": 0.0}
+BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -131,7 +131,7 @@ class TrainConfig:
     reseed_teach: int = 0  # steps of Network A that start each re-seeded copy on the far half of its source's region (0 = off)
     grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
-    reseed_weakest: float | None = None  # no dead channel: re-seed the one whose removal costs < this share of the loss (None: recipe's)
+    reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs < this share of the loss (0 = off)
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)

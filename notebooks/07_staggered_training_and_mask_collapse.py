@@ -167,9 +167,7 @@ plt.show()
 # of adding them (notebook 01, section 2), which raised the benchmark's figures to 0.44 and 0.59,
 # and, for images larger than 32², lets Network B read them pooled to 32² and trains at 32² for the
 # first half of the run: more steps in the same time (round 5 of the results; at this notebook's
-# 32² neither changes anything). On a dataset file (one character, many epochs) it also frees, when
-# no channel is dead, the channel whose removal costs least and re-seeds it as a split (the "merge"
-# move, `reseed_weakest`): on one character's poses 0.58 → 0.68 (round 6).
+# 32² neither changes anything).
 #
 # ## Summary
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.

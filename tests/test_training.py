@@ -265,11 +265,7 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     assert training.TrainConfig(recipe="parts").resolved().small_size == 32  # the recipe's curriculum: for the stream ...
     assert training.TrainConfig(recipe="parts", data="x.npz").resolved().small_size == 0  # ... not for a dataset file
     assert training.TrainConfig(recipe="parts", data="x.npz", small_size=16, small_until=0.5).resolved().small_size == 16
-    # re-seeding the weakest channel: for a dataset file only, and not in the thesis recipe
-    assert training.TrainConfig(recipe="parts").resolved().reseed_weakest == 0.0
-    assert training.TrainConfig(recipe="parts", data="x.npz").resolved().reseed_weakest == 0.01
-    assert training.TrainConfig(recipe="parts", data="x.npz", reseed_weakest=0).resolved().reseed_weakest == 0
-    assert training.TrainConfig(recipe="thesis", data="x.npz").resolved().reseed_weakest == 0.0
+    assert training.TrainConfig(recipe="parts", data="x.npz").resolved().b_read_size == 32  # the rest of the recipe holds for files
 
     cfg = training.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
     data = training._Data(cfg)
