@@ -250,9 +250,10 @@ def forward_warp_error(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Te
         bind, weights = F.avg_pool2d(bind, k), F.avg_pool2d(weights, k)  # (B, C, s, s), (B, m, s, s)
         targets = F.avg_pool2d(targets.flatten(0, 1), k).unflatten(0, (B, n))  # (B, n, C, s, s)
         H, W = bind.shape[-2:]
-    grid = F.affine_grid(theta, [B * n * m, C, H, W], align_corners=False)
-    src = targets[:, :, None].expand(B, n, m, C, H, W).reshape(B * n * m, C, H, W)
-    landed = F.grid_sample(src, grid, align_corners=False).view(B, n, m, C, H, W)  # target(T_j p)
+    # the joints stacked along the grid's height: each target is read once for all m (skinning's "stacked" layout)
+    grid = F.affine_grid(theta, [B * n * m, C, H, W], align_corners=False).view(B * n, m * H, W, 2)
+    landed = F.grid_sample(targets.reshape(B * n, C, H, W), grid, align_corners=False)  # (B*n, C, m*s, s): target(T_j p)
+    landed = landed.view(B, n, C, m, H, W).transpose(2, 3)  # (B, n, m, C, s, s)
     cost = (landed - bind[:, None, None]).square().sum(3)  # (B, n, m, s, s)
     fg = bind_foreground(bind[:, None])  # (B, 1, s, s)
     return (cost * (weights * fg)[:, None]).sum(2).mean() / C
@@ -279,8 +280,7 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     "refined" (the loss at the refined transforms, through the correction) or "own" (Network A
     learns from the refined render, Network B from a second render with its own transforms and the
     weights detached). `b_pivot` > 0 adds `b_pivot · keypoint_pivot_tie`. `forward_fit` > 0 adds
-    `forward_fit · forward_warp_error` (a competitive forward-warp term, on
-    images pooled to `forward_size`).
+    `forward_fit · forward_warp_error` on images pooled to `forward_size` (a competitive term).
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""

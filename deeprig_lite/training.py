@@ -16,9 +16,8 @@ Our additions for part discovery (results/rig_quality.md has the measurements): 
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
 frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least
-(a "merge" move),
-`reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far
-half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
+(a "merge" move), `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the
+copy on the far half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
 sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
 the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`), an
 edge-aware smoothness of the weights (`edge_smooth`), Network B reading pooled images
