@@ -16,7 +16,8 @@ Our additions for part discovery (results/rig_quality.md has the measurements): 
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
 frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least
-(a "merge" move), `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the
+(a "merge" move; with `reseed_trial` it is kept only if a probe batch's loss fell some steps later, as
+split-and-merge EM accepts a move), `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the
 copy on the far half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
 sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
 the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`), an
@@ -35,6 +36,7 @@ DistributedDataParallel (gloo on CPU, NCCL on GPU), each rank with its own data 
 rank 0 writes the files.
 """
 
+import copy
 import json
 import math
 import os
@@ -132,6 +134,8 @@ class TrainConfig:
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
     reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs < this share of the loss (0 = off)
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
+    reseed_trial: int = 0  # a merge move (reseed_weakest / reseed_redundant) is a trial judged after this many steps on a fixed probe
+    # batch: it is kept only if the probe's loss fell, else the networks and the optimiser go back to before it (0 = always kept)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
     edge_sigma: float = 0.1  # its colour scale
@@ -196,6 +200,8 @@ class TrainConfig:
             raise ValueError("b_pivot needs the keypoint design of Network B (b_design='keypoints')")
         if self.b_equivariance and self.b_design != "keypoints":
             raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
+        if self.reseed_trial < 0:
+            raise ValueError(f"reseed_trial must be >= 0, got {self.reseed_trial}")
         if self.edge_smooth < 0 or self.edge_sigma <= 0 or self.reseed_weakest < 0 or self.reseed_teach < 0:
             raise ValueError(f"edge_smooth, reseed_weakest and reseed_teach must be >= 0 and edge_sigma > 0, got {self.edge_smooth}, "
                              f"{self.reseed_weakest}, {self.reseed_teach}, {self.edge_sigma}")
@@ -703,6 +709,20 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                disable=quiet or not is_main, dynamic_ncols=True)
     stopped = "done"
     epoch_losses = []
+    trial = None  # a merge move on trial (reseed_trial): its probe batch, the probe's loss before it, the states to go back to
+
+    def probe_loss(probe):
+        """The rig's reconstruction loss on a probe stack (the mean over the ranks)."""
+        was = rig.training
+        rig.eval()
+        with torch.no_grad():
+            loss_now = procedure.l2(rig.procedure(probe).output, probe[:, 1:]).reshape(1)
+            if distributed:
+                dist.all_reduce(loss_now)
+                loss_now = loss_now / world
+        rig.train(was)
+        return float(loss_now)
+
     last_good = step
     while step < total:
         epoch = step // spe
@@ -730,7 +750,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         opt.step()
         sched.step()
         step += 1
-        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until:
+        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until and trial is None:
             with torch.no_grad():
                 share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
                 if distributed:  # every rank re-seeds the same channels
@@ -756,8 +776,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 waiting = [int(j) for j in torch.nonzero(~active).flatten()]
                 join, waiting = waiting[:max(0, due - int(active.sum()))], waiting[max(0, due - int(active.sum())):]
                 active[join] = True
+                saved = None
+                if cfg.reseed_trial and redundant:  # the merge move is a trial: keep what to judge it by and what to go back to
+                    probe = torch.cat([stack_of(data.batch(k, progress)) for k in range(4)]).to(device)
+                    saved = {"probe": probe, "before": probe_loss(probe), "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
                 pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
                                              redundant=redundant, join=join, waiting=waiting)
+                merged = [(d, k) for d, k in pairs if d in redundant]
+                if saved and merged:
+                    trial = {**saved, "until": step + cfg.reseed_trial, "pairs": merged}
             if pairs and cfg.reseed_teach:
                 with torch.no_grad():
                     a = rig.net_a(stack[:, 0])  # the weights after re-seeding
@@ -766,6 +793,14 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     teach_split(rig.net_a, stack[:, 0], target, where, cfg.reseed_teach)
             if pairs:
                 terms["reseeded"] = pairs
+        if trial is not None and step >= trial["until"]:  # judge the merge move: kept only if the probe's loss fell
+            after = probe_loss(trial["probe"])
+            kept = after < trial["before"]
+            if not kept:
+                rig.load_state_dict(trial["state"][0])
+                opt.load_state_dict(trial["state"][1])
+            terms["merge_trial"] = {"pairs": trial["pairs"], "before": trial["before"], "after": after, "kept": kept}
+            trial = None
         epoch_losses.append(terms["recon"])
         if is_main:
             with open(out_dir / "steps.jsonl", "a") as f:

@@ -234,6 +234,31 @@ def test_a_training_run_reseeds_the_weakest_channel_when_none_is_dead(tmp_path):
         assert bool(events) == expect, events
 
 
+def test_a_merge_move_on_trial_is_undone_when_the_probe_loss_rises(tmp_path, monkeypatch):
+    # a merge move that wrecks Network B (large noise on every parameter) is judged 3 steps later and undone: the run then holds
+    # exactly the state of a run stopped at the move; a harmless move on trial is kept
+    real = training.reseed_dead_channels
+
+    def wrecking(rig, *args, **kwargs):
+        pairs = real(rig, *args, **kwargs)
+        with torch.no_grad():
+            for p in rig.net_b.parameters():
+                p.add_(torch.randn(p.shape, generator=torch.Generator().manual_seed(0)))
+        return pairs
+
+    base = dict(epochs=10, reseed_every=8, reseed_share=0.0, reseed_weakest=10.0, **{**SMALL, "m": 8})
+    training.train(training.TrainConfig(max_steps=8, **{**base, "reseed_every": 0}), tmp_path / "stopped", quiet=True)
+    training.train(training.TrainConfig(max_steps=11, reseed_trial=3, **base), tmp_path / "kept", quiet=True)
+    monkeypatch.setattr(training, "reseed_dead_channels", wrecking)
+    training.train(training.TrainConfig(max_steps=11, reseed_trial=3, **base), tmp_path / "undone", quiet=True)
+    kept, undone = ([e["merge_trial"] for e in _losses(tmp_path / name) if "merge_trial" in e] for name in ("kept", "undone"))
+    assert len(kept) == len(undone) == 1 and kept[0]["kept"] and kept[0]["after"] < kept[0]["before"]
+    assert not undone[0]["kept"] and undone[0]["after"] > undone[0]["before"]
+    stopped, after = (training.load_run(tmp_path / name)[0].state_dict() for name in ("stopped", "undone"))
+    for k in stopped:
+        torch.testing.assert_close(after[k], stopped[k], rtol=0, atol=0, msg=k)
+
+
 def test_channels_that_move_alike_are_found_redundant():
     from deeprig_lite import characters, procedure, transforms
 
@@ -381,6 +406,7 @@ def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
     ("reseed_until", 1.5, "hard_from and reseed_until"),
     ("edge_sigma", 0.0, "edge_sigma > 0"),
     ("reseed_teach", -1, "reseed_teach must be >= 0"),
+    ("reseed_trial", -1, "reseed_trial must be >= 0"),
     ("a_lr", 0.0, "a_lr must be a positive number"),
     ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
     ("b_pivot", -0.1, "b_pivot must be >= 0"),
