@@ -107,7 +107,14 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
     `refine_detach` the output carries no gradient to Network B; our addition)."""
     _check_stack(stack)
     bind = stack[:, 0]  # (B, C, S, S)
-    a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
+    B = bind.shape[0]
+    if hints is None and B > 1 and torch.equal(bind, bind[:1].expand_as(bind)):
+        # one character's bind image in every sample (the per-character regime): Network A runs once; the expanded
+        # weights carry the same values and the same gradient (the sum over the batch) as B runs would
+        a = net_a(bind[:1])
+        a = tuple(x.expand(B, *x.shape[1:]) for x in a) if isinstance(a, tuple) else a.expand(B, *a.shape[1:])
+    else:
+        a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
     weights, mask = a if isinstance(a, tuple) else (a, None)
     tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
     w = hard_weights(weights) + weights - weights.detach() if hard else weights  # straight-through

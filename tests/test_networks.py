@@ -249,3 +249,30 @@ def test_keypoint_network_b_with_a_read_size_reads_the_pooled_images():
     torch.testing.assert_close(fine.params(pooled), coarse.params(pooled))  # images no larger are read as they are
     with pytest.raises(ValueError, match="read_size 8"):
         nw.make_network_b(m=3, n=2, design="keypoints", read_size=8)
+
+
+@pytest.mark.parametrize("mask", [False, True])
+def test_network_a_runs_once_on_one_characters_batch_with_the_same_values_and_gradients(mask):
+    torch.manual_seed(0)
+    d = ch.generate(1, ch.CharacterConfig(size=32, n=2), seed=3)
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1).expand(3, -1, -1, -1, -1).contiguous()  # one character, 3 poses
+    stack[1:, 1:] = stack[1:, 1:].roll(2, -1)  # other targets, the same bind image
+    net_a, net_b = nw.NetworkA(m=5, mask=mask), nw.KeypointNetworkB(nw.NetworkBConfig(m=5, n=2))
+    calls = []
+    net_a.register_forward_hook(lambda mod, inp, out: calls.append(inp[0].shape[0]))
+    out = pr.procedure_a(net_a, net_b, stack)
+    grads = torch.autograd.grad(pr.l2(out.output, stack[:, 1:]), list(net_a.parameters()))
+    assert calls == [1]
+    # the reference: Network A on every sample, as for different characters
+    a = net_a(stack[:, 0])
+    w, m_ = a if mask else (a, None)
+    torch.testing.assert_close(out.weights, w)
+    if mask:
+        torch.testing.assert_close(out.mask, m_)
+    stack2 = stack.clone()
+    stack2[2, 0] += 1e-7 * torch.rand(stack2[2, 0].shape)  # binds no longer equal: Network A on all three
+    out2 = pr.procedure_a(net_a, net_b, stack2)
+    grads2 = torch.autograd.grad(pr.l2(out2.output, stack2[:, 1:]), list(net_a.parameters()))
+    assert calls[-1] == 3
+    for g1, g2 in zip(grads, grads2):
+        torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
