@@ -15,21 +15,24 @@ so a run killed at any point and resumed from its last checkpoint reproduces the
 Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead
 channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
 noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
-frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least
-(a "merge" move; with `reseed_trial` it is kept only if a probe batch's loss fell some steps later, as
-split-and-merge EM accepts a move), `reseed_won` judges "dead" on the pixels a channel wins, `reseed_teach` starts the
-copy on the far half of its source's region), a size curriculum (`small_size`, `small_until`), an entropy term that
-sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
-the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`), an
-edge-aware smoothness of the weights (`edge_smooth`), Network B reading pooled images
-(`b_read_size`), analysis by synthesis (`refine`, `refine_b`, `distill`: Network B's transforms
-corrected per sample through the renderer), keypoints tied to their channels (`b_pivot`), growing
-the channels one split at a time (`grow_from`, `grow_until`), and Network A's own width and
-learning rate and normalisation (`a_width`, `a_lr`, `a_norm`), and a competitive forward-warp
-term (`forward_fit`, `forward_size`). Schedules (coarse-to-fine blur, sharpening,
-the size curriculum, the learning rate, hard weights, re-seeding stops at `reseed_until`)
-follow the run's progress: the larger of steps done / step budget and time used / time budget — so
-a run under a time budget is not bit-reproducible on resume, one under a step budget is.
+frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least (a
+"merge" move; with `reseed_trial` it is kept only if a probe stack's loss some steps later beats its
+recent trend, as split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges
+"dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far half of its source's
+region), a size curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights
+(`sharpen`), a falling learning rate (`lr_final`), the normalized composite of the moved layers
+(`composite`), rendering with hard weights late in the run (`hard_from`), an edge-aware smoothness
+of the weights (`edge_smooth`), Network B reading pooled images (`b_read_size`), analysis by
+synthesis (`refine`, `refine_b`, `distill`: Network B's transforms corrected per sample through the
+renderer), keypoints tied to their channels (`b_pivot`), growing the channels one split at a time
+(`grow_from`, `grow_until`), and Network A's own width and learning rate and normalisation
+(`a_width`, `a_lr`, `a_norm`), a competitive forward-warp term (`forward_fit`, `forward_size`), and
+training with more channels than the rig keeps (`extra_channels`: the cheapest to remove are
+switched off from `prune_start` to `prune_until`, and the networks are then cut down to `m`,
+`keep_channels`). Schedules (coarse-to-fine blur, sharpening, the size curriculum, the learning
+rate, hard weights, re-seeding stops at `reseed_until`) follow the run's progress: the larger of
+steps done / step budget and time used / time budget — so a run under a time budget is not
+bit-reproducible on resume, one under a step budget is.
 
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs
 DistributedDataParallel (gloo on CPU, NCCL on GPU), each rank with its own data shard and seed;
@@ -134,8 +137,13 @@ class TrainConfig:
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
     reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs < this share of the loss (0 = off)
     reseed_redundant: float = 0.0  # also re-seed one of two channels that move alike within this many pixels (at 64²; 0 = off)
+    extra_channels: int = 0  # train with m + this many channels, then switch off the ones whose removal costs least, one by one ...
+    prune_start: float = 0.3  # ... from this fraction of the run (at re-seeding events) ...
+    prune_until: float = 0.5  # ... until m are left by this fraction; the rig is then cut down to its m channels (0 extra = off)
+    reseed_source: str = "blame"  # re-seeded channels copy the one with the largest blamed error ("blame") or share ("mass")
     reseed_trial: int = 0  # a merge move (reseed_weakest / reseed_redundant) is a trial judged after this many steps on a fixed probe
-    # batch: it is kept only if the probe's loss fell, else the networks and the optimiser go back to before it (0 = always kept)
+    # stack: it is kept only if the probe's loss fell below what its trend over the last as many steps predicts, else the networks
+    # and the optimiser go back to before it (0 = always kept)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
     edge_sigma: float = 0.1  # its colour scale
@@ -200,8 +208,15 @@ class TrainConfig:
             raise ValueError("b_pivot needs the keypoint design of Network B (b_design='keypoints')")
         if self.b_equivariance and self.b_design != "keypoints":
             raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
+        if self.reseed_source not in ("blame", "mass"):
+            raise ValueError(f"reseed_source must be 'blame' or 'mass', got {self.reseed_source!r}")
         if self.reseed_trial < 0:
             raise ValueError(f"reseed_trial must be >= 0, got {self.reseed_trial}")
+        if self.extra_channels < 0 or (self.extra_channels and (not 0 <= self.prune_start < self.prune_until <= self.reseed_until
+                                                                or not self.reseed_every or self.grow_from)):
+            raise ValueError(f"extra_channels must be >= 0; pruning them needs 0 <= prune_start < prune_until <= reseed_until, "
+                             f"re-seeding on (reseed_every > 0) and no growing (grow_from 0), got {self.extra_channels}, "
+                             f"{self.prune_start}, {self.prune_until}, {self.reseed_until}, {self.reseed_every}, {self.grow_from}")
         if self.edge_smooth < 0 or self.edge_sigma <= 0 or self.reseed_weakest < 0 or self.reseed_teach < 0:
             raise ValueError(f"edge_smooth, reseed_weakest and reseed_teach must be >= 0 and edge_sigma > 0, got {self.edge_smooth}, "
                              f"{self.reseed_weakest}, {self.reseed_teach}, {self.edge_sigma}")
@@ -236,11 +251,14 @@ class TrainingError(RuntimeError):
 class Rig(nn.Module):
     """Network A + Network B; `forward(stack)` is one training iteration's loss (Fig. 3-13)."""
 
-    def __init__(self, cfg: TrainConfig, in_channels: int = 4):
+    def __init__(self, cfg: TrainConfig, in_channels: int = 4, channels: int | None = None):
+        """`channels`: how many weight channels the networks have (default `cfg.m`; a run with extra channels starts
+        with `cfg.m + cfg.extra_channels` and is cut down to `cfg.m`, `keep_channels`)."""
         super().__init__()
-        self.net_a = networks.NetworkA(m=cfg.m, in_channels=in_channels, fraction=cfg.fraction, width=cfg.a_width,
+        m = channels or cfg.m
+        self.net_a = networks.NetworkA(m=m, in_channels=in_channels, fraction=cfg.fraction, width=cfg.a_width,
                                        norm=cfg.a_norm, activation=cfg.activation, mask=cfg.mask)
-        self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
+        self.net_b = networks.make_network_b(m=m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.composite = cfg.composite
         if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
@@ -343,18 +361,58 @@ def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, gen
                 state[key][dst] = state[key][src].clone()
 
 
+def _keep_rows(module: nn.Module, name: str, rows: list, opt) -> None:
+    """module.<name> = its rows `rows` (a new Parameter), and the optimiser's state and groups likewise."""
+    old = getattr(module, name)
+    new = nn.Parameter(old.detach()[rows].clone())
+    setattr(module, name, new)
+    if opt is None:
+        return
+    for group in opt.param_groups:
+        group["params"] = [new if p is old else p for p in group["params"]]
+    if old in opt.state:
+        opt.state[new] = {k: (v[rows].clone() if torch.is_tensor(v) and v.ndim and v.shape[0] == old.shape[0] else v)
+                          for k, v in opt.state.pop(old).items()}
+
+
+def keep_channels(rig: "Rig", opt, keep: list) -> None:
+    """Cut the rig down to the weight channels `keep` (in that order): Network A's output rows and its `active`
+    flags, Network B's per-joint outputs (and the keypoints' prior centres), the optimiser's moments of both."""
+    a, b = rig.net_a, rig.net_b
+    m = a.config.m
+    keep = [int(j) for j in keep]
+    _keep_rows(a.weights_out, "weight", keep, opt)
+    _keep_rows(a.weights_out, "bias", keep, opt)
+    a.active = a.active[keep].clone()
+    a.config.m = len(keep)
+    if isinstance(b, networks.KeypointNetworkB):
+        rows = [r * m + j for r in range(3) for j in keep]
+        _keep_rows(b.out, "weight", rows, opt)
+        _keep_rows(b.out, "bias", rows, opt)
+        b.prior_centres = b.prior_centres[keep].clone()
+    else:
+        k3, n = b.k, b.config.n
+        rows = [(t * m + j) * k3 + p for t in range(n) for j in keep for p in range(k3)]
+        _keep_rows(b.fc[-1], "weight", rows, opt)
+        _keep_rows(b.fc[-1], "bias", rows, opt)
+    b.config.m = len(keep)
+
+
 def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tensor, min_share: float = 0.01,
                          max_new: int = 2, noise: float = 0.05, seed: int = 0, redundant: list = (), join: list = (),
-                         waiting: list = ()) -> list:
+                         waiting: list = (), source: str = "blame", avoid: list = ()) -> list:
     """Restart up to `max_new` dead channels (share < `min_share`, then the `redundant` ones) as noisy
     copies of the channels with the largest blamed error (see `channel_fit`), in Network A's output
     layer and Network B's per-joint outputs. Growing: the `join` channels come first (beyond
-    `max_new`), the `waiting` ones are neither restarted nor copied. Returns the `(dead, source)` pairs."""
+    `max_new`), the `waiting` ones are neither restarted nor copied. `source="mass"` copies the
+    channels with the largest share instead of the largest blame; `avoid` are not copied.
+    Returns the `(dead, source)` pairs."""
     m = share.numel()
     skip = {int(j) for j in (*join, *waiting)}
     dead = [int(j) for j in torch.argsort(share) if share[j] < min_share and int(j) not in skip]
     dead = [int(j) for j in join] + (dead + [int(j) for j in redundant if int(j) not in dead and int(j) not in skip])[:max_new]
-    alive = [int(j) for j in torch.argsort(blame, descending=True) if share[j] >= min_share and int(j) not in dead and int(j) not in skip]
+    order = torch.argsort(share if source == "mass" else blame, descending=True)
+    alive = [int(j) for j in order if share[j] >= min_share and int(j) not in dead and int(j) not in skip and int(j) not in avoid]
     pairs = list(zip(dead, alive))
     if not pairs:
         return []
@@ -529,6 +587,12 @@ def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
     return ck
 
 
+def checkpoint_channels(ck: dict) -> int:
+    """The number of weight channels a checkpoint's networks have (a run with extra channels that stopped
+    before they were pruned has more than its `m`)."""
+    return int(ck["model"]["net_a.weights_out.bias"].shape[0])
+
+
 def load_run(run_dir, device="cpu"):
     """`(rig, config)` of a trained run (last checkpoint), in eval mode."""
     run_dir = Path(run_dir)
@@ -538,7 +602,7 @@ def load_run(run_dir, device="cpu"):
     saved = {**BEFORE_RECIPE_FIELDS, **json.loads(cfg_path.read_text())}
     cfg = TrainConfig(**{k: v for k, v in saved.items() if k in {f.name for f in fields(TrainConfig)}})
     ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
-    rig = Rig(cfg, in_channels=ck.get("in_channels", 4))
+    rig = Rig(cfg, in_channels=ck.get("in_channels", 4), channels=checkpoint_channels(ck))
     rig.load_state_dict(ck["model"])
     return rig.to(device).eval(), cfg
 
@@ -646,7 +710,12 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
 
     torch.manual_seed(cfg.seed)
     in_ch = data.test["bind"].shape[1]
-    rig = Rig(cfg, in_channels=in_ch).to(device)
+    ck = load_checkpoint(ckpt_path, cfg) if resume and ckpt_path.exists() else None
+    if distributed and cfg.extra_channels:
+        raise ValueError("extra_channels cuts the networks down during the run: it is not supported with several processes")
+    rig = Rig(cfg, in_channels=in_ch, channels=checkpoint_channels(ck) if ck else cfg.m + cfg.extra_channels).to(device)
+    if device.type == "cpu":  # oneDNN's convolutions run faster with channels-last weights (a 32² step 94-99 ms vs 106-117 ms)
+        rig = rig.to(memory_format=torch.channels_last)
     if cfg.grow_from:
         rig.net_a.active[cfg.grow_from:] = False
     groups = rig.parameters() if cfg.a_lr == 1 else [{"params": list(rig.net_a.parameters()), "lr": cfg.lr * cfg.a_lr},
@@ -655,8 +724,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     lr_factor = [1.0]  # set from the run's progress every step (`lr_final`)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor[0])
     step, history = 0, []
-    if resume and ckpt_path.exists():
-        ck = load_checkpoint(ckpt_path, cfg)
+    if ck is not None:
         rig.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -709,7 +777,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                disable=quiet or not is_main, dynamic_ncols=True)
     stopped = "done"
     epoch_losses = []
-    trial = None  # a merge move on trial (reseed_trial): its probe batch, the probe's loss before it, the states to go back to
+    trial = None  # a merge move on trial (reseed_trial): the probe's loss before it and expected without it, the states to go back to
+    probe, probe_log = None, {}  # a fixed probe stack (training batches) and its loss by step
+    tabu = set()  # sources of merge moves undone since the last one kept: not split again until one is kept
 
     def probe_loss(probe):
         """The rig's reconstruction loss on a probe stack (the mean over the ranks)."""
@@ -750,13 +820,17 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         opt.step()
         sched.step()
         step += 1
+        if cfg.reseed_trial and cfg.reseed_every and step % cfg.reseed_every == 0:  # the probe's loss: the trend a merge move must beat
+            if probe is None:
+                probe = torch.cat([stack_of(data.batch(k)) for k in range(4)]).to(device)  # 4 training batches, full size
+            probe_log[step] = probe_loss(probe)
         if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until and trial is None:
             with torch.no_grad():
                 share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
                 if distributed:  # every rank re-seeds the same channels
                     both = torch.cat([share, blame])
                     dist.all_reduce(both)
-                    share, blame = both[:cfg.m] / world, both[cfg.m:]
+                    share, blame = both[:share.numel()] / world, both[share.numel():]
                 # (redundant pairs are judged on rank 0's batch only: broadcast keeps the ranks in step)
                 redundant = redundant_channels(train_out, stack, cfg.reseed_redundant * data.size / 64) if cfg.reseed_redundant else []
                 if distributed and cfg.reseed_redundant:
@@ -773,18 +847,31 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                         redundant = [weakest] + [j for j in redundant if j != weakest]
                 active = rig.net_a.active  # growing (grow_from): the channels due now join as splits, the rest wait
                 due = cfg.grow_from + math.ceil((cfg.m - cfg.grow_from) * min(1.0, progress / cfg.grow_until)) if cfg.grow_from else cfg.m
+                if cfg.extra_channels and progress >= cfg.prune_start and active.sum() > cfg.m:  # pruning: the cheapest channels go
+                    left = cfg.m + cfg.extra_channels - math.ceil(
+                        cfg.extra_channels * min(1.0, (progress - cfg.prune_start) / (cfg.prune_until - cfg.prune_start)))
+                    costs = removal_costs(train_out, stack, rig.composite).masked_fill(~active, float("inf"))
+                    gone = [int(j) for j in costs.argsort()[:max(0, int(active.sum()) - left)]]
+                    active[gone] = False
+                    redundant = [j for j in redundant if j not in gone]
+                    if gone:
+                        terms["pruned"] = gone
+                    due = int(active.sum())
                 waiting = [int(j) for j in torch.nonzero(~active).flatten()]
                 join, waiting = waiting[:max(0, due - int(active.sum()))], waiting[max(0, due - int(active.sum())):]
                 active[join] = True
                 saved = None
-                if cfg.reseed_trial and redundant:  # the merge move is a trial: keep what to judge it by and what to go back to
-                    probe = torch.cat([stack_of(data.batch(k, progress)) for k in range(4)]).to(device)
-                    saved = {"probe": probe, "before": probe_loss(probe), "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
+                if cfg.reseed_trial:
+                    if redundant and rig.net_a.config.m == cfg.m:  # the merge move is a trial (not while pruning): what to judge
+                        # it by (the loss the probe would reach by the recent trend) and what to go back to
+                        before = probe_log[step]
+                        trend = min(1.0, before / probe_log.get(step - cfg.reseed_trial, before))
+                        saved = {"before": before, "expected": before * trend, "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
                 pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
-                                             redundant=redundant, join=join, waiting=waiting)
+                                             redundant=redundant, join=join, waiting=waiting, source=cfg.reseed_source, avoid=tabu)
                 merged = [(d, k) for d, k in pairs if d in redundant]
                 if saved and merged:
-                    trial = {**saved, "until": step + cfg.reseed_trial, "pairs": merged}
+                    trial = {**saved, "start": step, "until": step + cfg.reseed_trial, "pairs": merged}
             if pairs and cfg.reseed_teach:
                 with torch.no_grad():
                     a = rig.net_a(stack[:, 0])  # the weights after re-seeding
@@ -793,13 +880,21 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     teach_split(rig.net_a, stack[:, 0], target, where, cfg.reseed_teach)
             if pairs:
                 terms["reseeded"] = pairs
-        if trial is not None and step >= trial["until"]:  # judge the merge move: kept only if the probe's loss fell
-            after = probe_loss(trial["probe"])
-            kept = after < trial["before"]
+            if cfg.extra_channels and rig.net_a.config.m > cfg.m and int(rig.net_a.active.sum()) == cfg.m:
+                keep_channels(rig, opt, [int(j) for j in torch.nonzero(rig.net_a.active).flatten()])  # the rig has its m channels now
+        if trial is not None and step >= trial["until"]:  # judge the merge move: kept only if it beat the probe's trend
+            after = probe_log[step] if step in probe_log else probe_loss(probe)
+            kept = after < trial["expected"]
             if not kept:
                 rig.load_state_dict(trial["state"][0])
                 opt.load_state_dict(trial["state"][1])
-            terms["merge_trial"] = {"pairs": trial["pairs"], "before": trial["before"], "after": after, "kept": kept}
+                tabu |= {k for _, k in trial["pairs"]}  # the next trials split other channels
+                probe_log = {k: v for k, v in probe_log.items() if k <= trial["start"]}  # the trend of the state we went back to
+                probe_log[step] = trial["before"]
+            else:
+                tabu.clear()
+            terms["merge_trial"] = {"pairs": trial["pairs"], "before": trial["before"], "expected": trial["expected"], "after": after,
+                                    "kept": kept}
             trial = None
         epoch_losses.append(terms["recon"])
         if is_main:

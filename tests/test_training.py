@@ -217,6 +217,11 @@ def test_reseeding_restarts_a_dead_channel_as_a_noisy_copy_of_the_worst_fitting_
     assert (p[:, :, 3] - p[:, :, src]).abs().max() < 0.5 * p[:, :, src].abs().max() + 0.05
     # nothing dead: nothing changes
     assert training.reseed_dead_channels(rig, opt, torch.full((5,), 0.2), blame) == []
+    # the source by share instead of blame, and sources to avoid
+    share2, blame2 = torch.tensor([0.0, 0.4, 0.3, 0.2, 0.1]), torch.tensor([0.0, 0.1, 0.2, 0.3, 0.4])
+    assert training.reseed_dead_channels(rig, opt, share2, blame2) == [(0, 4)]
+    assert training.reseed_dead_channels(rig, opt, share2, blame2, source="mass") == [(0, 1)]
+    assert training.reseed_dead_channels(rig, opt, share2, blame2, source="mass", avoid=[1]) == [(0, 2)]
 
 
 def test_a_training_run_reseeds_dead_channels_and_logs_it(tmp_path):
@@ -257,6 +262,48 @@ def test_a_merge_move_on_trial_is_undone_when_the_probe_loss_rises(tmp_path, mon
     stopped, after = (training.load_run(tmp_path / name)[0].state_dict() for name in ("stopped", "undone"))
     for k in stopped:
         torch.testing.assert_close(after[k], stopped[k], rtol=0, atol=0, msg=k)
+
+
+@pytest.mark.parametrize("design", ["keypoints", "regress"])
+def test_keep_channels_cuts_the_rig_down_without_changing_what_the_kept_channels_do(design):
+    torch.manual_seed(0)
+    cfg = training.TrainConfig(**{**SMALL, "m": 6}, b_design=design).resolved()
+    rig = training.Rig(cfg)
+    rig.net_a.active[[1, 4]] = False  # switched off, as pruning leaves them
+    stack = torch.rand(2, 3, 4, 16, 16)
+    opt = torch.optim.Adam(rig.parameters(), lr=1e-3)
+    rig(stack)[0].backward()
+    opt.step()
+    with torch.no_grad():
+        before = rig.procedure(stack)
+    keep = [0, 2, 3, 5]
+    old_moment = opt.state[rig.net_a.weights_out.weight]["exp_avg"][keep].clone()
+    training.keep_channels(rig, opt, keep)
+    with torch.no_grad():
+        after = rig.procedure(stack)
+    assert rig.net_a.config.m == rig.net_b.config.m == 4 and after.weights.shape[1] == 4
+    torch.testing.assert_close(after.weights, before.weights[:, keep])
+    torch.testing.assert_close(after.tinv, before.tinv[:, :, keep])
+    torch.testing.assert_close(opt.state[rig.net_a.weights_out.weight]["exp_avg"], old_moment)
+    opt.zero_grad()
+    rig(stack)[0].backward()  # the optimiser goes on with the kept rows' moments
+    opt.step()
+    assert all(p.grad is not None for p in rig.parameters())
+
+
+def test_a_run_with_extra_channels_prunes_the_cheapest_and_ends_with_m(tmp_path):
+    cfg = training.TrainConfig(epochs=8, reseed_every=2, reseed_share=0.0, extra_channels=3, prune_start=0.25, prune_until=0.5,
+                               **{**SMALL, "m": 5})
+    r = training.train(cfg, tmp_path / "run", quiet=True)
+    pruned = [j for e in _losses(tmp_path / "run") if "pruned" in e for j in e["pruned"]]
+    assert len(pruned) == 3 and len(set(pruned)) == 3  # three distinct channels of eight switched off
+    rig, _ = training.load_run(tmp_path / "run")
+    assert r["rig"].net_a.config.m == rig.net_a.config.m == 5 and rig.net_a.active.all()
+    stack = torch.rand(2, 3, 4, 16, 16)
+    with torch.no_grad():
+        assert rig.procedure(stack).tinv.shape == (2, 2, 5, 2, 3)
+    with pytest.raises(ValueError, match="extra_channels must be >= 0"):
+        training.TrainConfig(extra_channels=2, prune_start=0.6, prune_until=0.5).resolved()
 
 
 def test_channels_that_move_alike_are_found_redundant():
@@ -407,6 +454,7 @@ def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
     ("edge_sigma", 0.0, "edge_sigma > 0"),
     ("reseed_teach", -1, "reseed_teach must be >= 0"),
     ("reseed_trial", -1, "reseed_trial must be >= 0"),
+    ("reseed_source", "area", "reseed_source must be"),
     ("a_lr", 0.0, "a_lr must be a positive number"),
     ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
     ("b_pivot", -0.1, "b_pivot must be >= 0"),
