@@ -361,6 +361,15 @@ def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, gen
                 state[key][dst] = state[key][src].clone()
 
 
+def _joint_rows(net_b, joints: list) -> tuple:
+    """Network B's output layer and the rows of it that belong to `joints`: the keypoint design's heatmap, cos and
+    sin rows (`r · m + j`), or the regressing design's n · k numbers per joint (`(t · m + j) · k + p`)."""
+    m = net_b.config.m
+    if isinstance(net_b, networks.KeypointNetworkB):
+        return net_b.out, [r * m + j for r in range(3) for j in joints]
+    return net_b.fc[-1], [(t * m + j) * net_b.k + p for t in range(net_b.config.n) for j in joints for p in range(net_b.k)]
+
+
 def _keep_rows(module: nn.Module, name: str, rows: list, opt) -> None:
     """module.<name> = its rows `rows` (a new Parameter), and the optimiser's state and groups likewise."""
     old = getattr(module, name)
@@ -379,22 +388,16 @@ def keep_channels(rig: "Rig", opt, keep: list) -> None:
     """Cut the rig down to the weight channels `keep` (in that order): Network A's output rows and its `active`
     flags, Network B's per-joint outputs (and the keypoints' prior centres), the optimiser's moments of both."""
     a, b = rig.net_a, rig.net_b
-    m = a.config.m
     keep = [int(j) for j in keep]
     _keep_rows(a.weights_out, "weight", keep, opt)
     _keep_rows(a.weights_out, "bias", keep, opt)
     a.active = a.active[keep].clone()
     a.config.m = len(keep)
+    last, rows = _joint_rows(b, keep)
+    _keep_rows(last, "weight", rows, opt)
+    _keep_rows(last, "bias", rows, opt)
     if isinstance(b, networks.KeypointNetworkB):
-        rows = [r * m + j for r in range(3) for j in keep]
-        _keep_rows(b.out, "weight", rows, opt)
-        _keep_rows(b.out, "bias", rows, opt)
         b.prior_centres = b.prior_centres[keep].clone()
-    else:
-        k3, n = b.k, b.config.n
-        rows = [(t * m + j) * k3 + p for t in range(n) for j in keep for p in range(k3)]
-        _keep_rows(b.fc[-1], "weight", rows, opt)
-        _keep_rows(b.fc[-1], "bias", rows, opt)
     b.config.m = len(keep)
 
 
@@ -407,7 +410,6 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     `max_new`), the `waiting` ones are neither restarted nor copied. `source="mass"` copies the
     channels with the largest share instead of the largest blame; `avoid` are not copied.
     Returns the `(dead, source)` pairs."""
-    m = share.numel()
     skip = {int(j) for j in (*join, *waiting)}
     dead = [int(j) for j in torch.argsort(share) if share[j] < min_share and int(j) not in skip]
     dead = [int(j) for j in join] + (dead + [int(j) for j in redundant if int(j) not in dead and int(j) not in skip])[:max_new]
@@ -422,19 +424,13 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     _copy_rows(a.weight, opt, dst, src, noise, g)
     _copy_rows(a.bias, opt, dst, src, 0.0, g)
     b = rig.net_b
+    last, rows_d = _joint_rows(b, dst)
+    _, rows_s = _joint_rows(b, src)
+    _copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
+    _copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
     if isinstance(b, networks.KeypointNetworkB):
-        rows_d = [r * m + d for r in range(3) for d in dst]
-        rows_s = [r * m + k for r in range(3) for k in src]
-        _copy_rows(b.out.weight, opt, rows_d, rows_s, noise, g)
-        _copy_rows(b.out.bias, opt, rows_d, rows_s, 0.0, g)
         with torch.no_grad():
             b.prior_centres[dst] = b.prior_centres[src] + 0.05 * torch.randn(len(dst), 2, generator=g)
-    else:
-        last, k3, n = b.fc[-1], b.k, b.config.n
-        rows_d = [(t * m + d) * k3 + p for t in range(n) for d in dst for p in range(k3)]
-        rows_s = [(t * m + k) * k3 + p for t in range(n) for k in src for p in range(k3)]
-        _copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
-        _copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
     return pairs
 
 
@@ -856,7 +852,6 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     redundant = [j for j in redundant if j not in gone]
                     if gone:
                         terms["pruned"] = gone
-                    due = int(active.sum())
                 waiting = [int(j) for j in torch.nonzero(~active).flatten()]
                 join, waiting = waiting[:max(0, due - int(active.sum()))], waiting[max(0, due - int(active.sum())):]
                 active[join] = True
