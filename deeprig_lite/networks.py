@@ -6,6 +6,9 @@ Network A: bind image `(B, C, S, S)` -> attachment weights `(B, m, S, S)` (and o
 size w₂ = `fraction`·S (the thesis's best was 0.75), whose logits are bilinearly resized to S.
 Partition of unity comes from a **softmax over the m channels**; the thesis says a sigmoid enforces
 it, which it does not — `activation="sigmoid"` keeps that variant so the notebook can measure it.
+With `segments` > 0 (our addition) the logits are averaged over superpixels of the bind image before
+the softmax (`bind_segments`, `segment_mean`), so a whole superpixel goes to one channel: weights free
+per pixel learn to hedge Network B's sub-pixel errors (results/rig_quality.md, round 8).
 
 Network B: the whole input stack `(B, n+1, C, S, S)` -> θ, Δx, Δy for every (target, joint) ->
 inverse transforms `tinv (B, n, m, 2, 3)` in the renderer's convention (pixel space, see
@@ -68,6 +71,39 @@ class NetworkAConfig:
     width: int = 16  # channels of the first layer (doubles with each pooling, capped at 4x)
     coords: bool = True  # append x, y coordinate channels to the input (CoordConv)
     norm: bool = False  # GroupNorm after every convolution
+    segments: float = 0.0  # > 0: the weights' logits are averaged over superpixels of the bind image (Felzenszwalb's scale; 0 = off)
+    # in eval mode always, in training mode while `NetworkA.pool_in_training` (training's `a_segments_from` schedule)
+
+
+def bind_segments(bind: torch.Tensor, scale: float = 5.0) -> torch.Tensor:
+    """Superpixels of each bind image: `(B, C, S, S)` -> `(B, S, S)` int64 segment ids, numbered on
+    from one image to the next (so the batch's ids are distinct), by Felzenszwalb & Huttenlocher's
+    graph segmentation (`skimage.segmentation.felzenszwalb` of the premultiplied colour; sigma 0.5,
+    segments of at least 4 pixels at 64², scaled with the area). A character's parts differ in colour
+    (Dataset A) or at least meet at edges, so a superpixel rarely straddles two parts (on three 64²
+    Dataset A characters the best labelling of their 69–126 superpixels scores part mIoU 0.90–0.97)."""
+    from skimage.segmentation import felzenszwalb
+
+    B, _, H, W = bind.shape
+    min_size = max(1, round(4 * H * W / 64**2))
+    rgb = bind[:, :3].detach().permute(0, 2, 3, 1).cpu().double().numpy()  # (B, S, S, 3)
+    out, offset = [], 0
+    for img in rgb:  # one library call per image
+        seg = torch.from_numpy(felzenszwalb(img, scale=scale, sigma=0.5, min_size=min_size)).long()
+        out.append(seg + offset)
+        offset += int(seg.max()) + 1
+    return torch.stack(out).to(bind.device)  # (B, S, S)
+
+
+def segment_mean(z: torch.Tensor, segments: torch.Tensor) -> torch.Tensor:
+    """Average `z (B, k, S, S)` over each segment of `segments (B, S, S)` (distinct ids across the batch):
+    every pixel gets its segment's mean; the gradient spreads evenly over the segment."""
+    B, k, H, W = z.shape
+    ids = segments.reshape(-1)  # (B*S*S,)
+    flat = z.permute(0, 2, 3, 1).reshape(-1, k)  # (B*S*S, k)
+    total = torch.zeros(int(ids.max()) + 1, k, dtype=z.dtype, device=z.device).index_add_(0, ids, flat)
+    count = torch.bincount(ids, minlength=total.shape[0]).clamp_min(1).to(z.dtype)
+    return (total / count[:, None])[ids].view(B, H, W, k).permute(0, 3, 1, 2)  # (B, k, S, S)
 
 
 class NetworkA(nn.Module):
@@ -82,6 +118,8 @@ class NetworkA(nn.Module):
             raise ValueError(f"m (weight channels) must be >= 1, got {cfg.m}")
         if not 0 < cfg.fraction <= 1:
             raise ValueError(f"fraction (weights-texture size / input size) must be in (0, 1], got {cfg.fraction}")
+        if not (cfg.segments >= 0 and math.isfinite(cfg.segments)):
+            raise ValueError(f"segments (a superpixel scale) must be >= 0, got {cfg.segments}")
         if cfg.activation not in ("softmax", "sigmoid"):
             raise ValueError(f"activation must be 'softmax' or 'sigmoid', got {cfg.activation!r}")
         self.config = cfg
@@ -99,6 +137,8 @@ class NetworkA(nn.Module):
         # channels in use: the others get weight 0 (training's growing schedule switches them on one by one)
         self.register_buffer("active", torch.ones(cfg.m, dtype=torch.bool))
         self._register_load_state_dict_pre_hook(self._default_active)
+        self.pool_in_training = True  # superpixel pooling (config.segments) also in training mode
+        self._segments_cache = (None, None, None)  # the last bind image, scale and superpixels (one character: computed once)
 
     def _default_active(self, state_dict, prefix, *args):
         state_dict.setdefault(prefix + "active", torch.ones(self.config.m, dtype=torch.bool))  # runs saved before it existed
@@ -144,12 +184,23 @@ class NetworkA(nn.Module):
         z = self.logits(bind, hints)
         m = self.config.m
         wz = z[:, :m]
+        if self.config.segments > 0 and (self.pool_in_training or not self.training):
+            wz = segment_mean(wz, self.segments(bind))  # (B, m, S, S) one value per superpixel
         if not self.active.all():
             wz = wz.masked_fill(~self.active[None, :, None, None], float("-inf"))
         weights = torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
         if self.config.mask:
             return weights, torch.sigmoid(z[:, m:])
         return weights
+
+    def segments(self, bind: torch.Tensor) -> torch.Tensor:
+        """`bind_segments` of the bind images, reused while the same images come again."""
+        last, scale, seg = self._segments_cache
+        if (last is None or scale != self.config.segments or last.shape != bind.shape or last.device != bind.device
+                or not torch.equal(last, bind)):
+            seg = bind_segments(bind, self.config.segments)
+            self._segments_cache = (bind.detach().clone(), self.config.segments, seg)
+        return seg
 
     def mask_parameters(self):
         """Parameters that only feed the mask output (locked by staggered training, §3.4.2)."""
@@ -338,7 +389,7 @@ def config_dict(net) -> dict:
     return asdict(net.config)
 
 
-__all__ = ["NetworkA", "NetworkAConfig", "NetworkB", "NetworkBConfig", "joint_hints", "coord_channels"]
+__all__ = ["NetworkA", "NetworkAConfig", "bind_segments", "segment_mean", "NetworkB", "NetworkBConfig", "joint_hints", "coord_channels"]
 
 
 def make_network_b(config: NetworkBConfig | None = None, seed: int | None = None, **kw) -> nn.Module:

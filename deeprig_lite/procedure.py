@@ -266,12 +266,48 @@ def forward_warp_error(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Te
     return (cost * (weights * fg)[:, None]).sum(2).mean() / C
 
 
+def channel_adjacency(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
+    """Which channels share a boundary: `(B, m, S, S)`, fg `(B, 1, S, S)` -> `(B, m, m)`, a_ij the
+    number of pixels that channel i wins (argmax, inside the character: fg > 0.5) next to one that j
+    wins (3×3 neighbourhood), symmetrised, zero on the diagonal, divided by its total per sample.
+    Read off the argmax, so a channel's small weight spread over the character joins nothing; no gradient."""
+    with torch.no_grad():
+        hard = hard_weights(weights) * (fg > 0.5)  # (B, m, S, S)
+        a = torch.einsum("bihw,bjhw->bij", hard, F.max_pool2d(hard, 3, stride=1, padding=1))  # (B, m, m)
+        a = (a + a.transpose(1, 2)) * (1 - torch.eye(a.shape[1], dtype=a.dtype, device=a.device))
+        return a / a.sum((1, 2), keepdim=True).clamp_min(1e-12)
+
+
+def articulation_error(tinv: torch.Tensor, adjacency: torch.Tensor, size: int, eps: float = 1e-2) -> torch.Tensor:
+    """How far neighbouring channels' motions are from turning about a shared joint (our addition).
+
+    Two rigid parts joined at a joint c (a bind-pose point) carry it to the same place in every
+    target: `T_i c = T_j c` for all n targets, so their relative motion turns about a fixed point that
+    is the same in every pose. For every pair (i, j), c is solved in closed form by least squares over
+    the targets (`Σ_t |(A_i − A_j) c + (b_i − b_j)|²`, A, b the forward transforms in normalised
+    units, `eps` a ridge for pairs that barely turn), and the residual left is the pair's error; the
+    pairs are weighted by `adjacency (B, m, m)` (`channel_adjacency`: the channels that share a
+    boundary). A transform that is a compromise between two parts (a channel straddling a joint) does
+    not articulate with its neighbours; the true parts' transforms do (zero). Measured (results/rig_quality.md,
+    round 8): Network B's learned transforms are nearly articulated already, and as a training term it lost.
+    tinv `(B, n, m, 2, 3)` (target -> bind, pixels) of `size`² images -> scalar, in squared half-images."""
+    fwd = transforms.to_normalized(transforms.invert(tinv), size, size)  # (B, n, m, 2, 3) bind -> target
+    A, b = fwd[..., :2], fwd[..., 2]  # (B, n, m, 2, 2), (B, n, m, 2)
+    dA = A[:, :, :, None] - A[:, :, None, :]  # (B, n, m, m, 2, 2)
+    db = b[:, :, :, None] - b[:, :, None, :]  # (B, n, m, m, 2)
+    M = (dA.transpose(-1, -2) @ dA).sum(1) + eps * torch.eye(2, dtype=tinv.dtype, device=tinv.device)  # (B, m, m, 2, 2)
+    v = (dA.transpose(-1, -2) @ db[..., None]).sum(1)  # (B, m, m, 2, 1)
+    c = -torch.linalg.solve(M, v)  # (B, m, m, 2, 1) the joint each pair turns about
+    r = ((dA @ c[:, None]).squeeze(-1) + db).square().sum(-1).mean(1)  # (B, m, m)
+    return (r * adjacency).sum((1, 2)).mean()
+
+
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
                   hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0,
                   composite: str = "sum", hard: bool = False, edge_smooth: float = 0.0, edge_sigma: float = 0.1,
                   b_equivariance: float = 0.0, refine: int = 0, refine_lr: float = 0.02, distill: float = 0.0,
                   refine_b: str = "refined", b_pivot: float = 0.0, forward_fit: float = 0.0,
-                  forward_size: int = 0) -> tuple:
+                  forward_size: int = 0, articulate: float = 0.0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
@@ -288,6 +324,8 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     learns from the refined render, Network B from a second render with its own transforms and the
     weights detached). `b_pivot` > 0 adds `b_pivot · keypoint_pivot_tie`. `forward_fit` > 0 adds
     `forward_fit · forward_warp_error` on images pooled to `forward_size` (a competitive term).
+    `articulate` > 0 adds `articulate · articulation_error` of Network B's transforms, the channels'
+    adjacency read off the (detached) weights: neighbours must turn about a shared joint.
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
@@ -340,6 +378,9 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
         loss = loss + b_pivot * keypoint_pivot_tie(net_b, stack[:, 0], out.weights)
     if forward_fit > 0:
         loss = loss + forward_fit * forward_warp_error(stack[:, 0], out.weights, out.tinv, targets, forward_size)
+    if articulate > 0:
+        tinv = out.tinv if out.tinv_net is None else out.tinv_net
+        loss = loss + articulate * articulation_error(tinv, channel_adjacency(out.weights.detach(), fg), stack.shape[-1])
     if distill > 0 and out.tinv_net is not None:
         H, W = stack.shape[-2:]
         gap = transforms.to_normalized(out.tinv_net, H, W) - transforms.to_normalized(out.tinv.detach(), H, W)  # (B, n, m, 2, 3)
@@ -347,6 +388,7 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "forward_warp_error", "refine_transforms", "keypoint_pivot_tie", "channel_centres",
+__all__ = ["procedure_a", "training_loss", "forward_warp_error", "articulation_error", "channel_adjacency",
+           "refine_transforms", "keypoint_pivot_tie", "channel_centres",
            "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
            "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -29,9 +29,12 @@ renderer), keypoints tied to their channels (`b_pivot`), growing the channels on
 (`a_width`, `a_lr`, `a_norm`), a competitive forward-warp term (`forward_fit`, `forward_size`), and
 training with more channels than the rig keeps (`extra_channels`: the cheapest to remove are
 switched off from `prune_start` to `prune_until`, and the networks are then cut down to `m`,
-`keep_channels`). Schedules (coarse-to-fine blur, sharpening, the size curriculum, the learning
+`keep_channels`), an articulation prior on Network B (`articulate`: neighbouring channels must turn
+about a shared joint), and Network A's logits averaged over the bind image's superpixels
+(`a_segments`, from `a_segments_from` of the run on and always in use; the `parts` recipe does so
+throughout). Schedules (coarse-to-fine blur, sharpening, the size curriculum, the learning
 rate, hard weights, re-seeding stops at `reseed_until`) follow the run's progress: the larger of
-steps done / step budget and time used / time budget — so a run under a time budget is not
+steps done / step budget and time used / time budget (superpixel pooling too) — so a run under a time budget is not
 bit-reproducible on resume, one under a step budget is.
 
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs
@@ -61,21 +64,23 @@ RECIPES = {
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
-                   small_size=0, small_until=0.0),
+                   small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
     # moved layers average instead of adding (skinning.render_eq32's normalized composite), and Network B
     # reads larger images pooled to 32² (at 64², 1.6x the steps in the same time); streamed characters
-    # larger than 32² train at 32² for the first half of the run (a size curriculum; for the stream only, see FOR_FILES)
+    # larger than 32² train at 32² for the first half of the run (a size curriculum; for the stream only, see FOR_FILES);
+    # Network A's logits are averaged over the bind image's superpixels (Felzenszwalb, scale 5), and a channel is dead
+    # when it wins (argmax) less than 1 % of the pixels
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
-                  small_size=32, small_until=0.5),
+                  small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
-                 "b_read_size", "small_size", "small_until")
+                 "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -83,7 +88,8 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
-BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0}
+BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
+                        "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -120,6 +126,8 @@ class TrainConfig:
     fraction: float = 0.75  # Network A weights-texture size
     a_width: int = 16  # Network A's first-layer channels (networks.NetworkAConfig.width)
     a_norm: bool = False  # GroupNorm after each of Network A's convolutions (networks.NetworkAConfig.norm)
+    a_segments: float | None = None  # > 0: Network A's logits averaged over the bind image's superpixels of this scale ...
+    a_segments_from: float | None = None  # ... (networks.bind_segments) in training from this fraction of the run on (1 = only in use)
     activation: str = "softmax"  # Network A: softmax / sigmoid (thesis text)
     mask: bool = False  # Network A mask head (§3.3.2)
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
@@ -130,7 +138,7 @@ class TrainConfig:
     sharpen: float = 0.0  # weight of the weights' entropy (procedure.training_loss), ramped in from 20 % to 60 % of the run
     reseed_every: int | None = None  # steps between re-seeding dead channels as splits of the worst-fitting one (0 = off)
     reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
-    reseed_won: bool = False  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
+    reseed_won: bool | None = None  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
     reseed_until: float = 0.8  # re-seeding stops at this fraction of the run
     reseed_teach: int = 0  # steps of Network A that start each re-seeded copy on the far half of its source's region (0 = off)
     grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
@@ -153,6 +161,7 @@ class TrainConfig:
     distill: float = 0.0  # weight pulling Network B's transforms to the refined ones (procedure.training_loss)
     forward_fit: float = 0.0  # weight of the competitive forward-warp term (procedure.forward_warp_error; 0 = off)
     forward_size: int = 32  # ... computed on images average-pooled to this side (0 = as they are)
+    articulate: float = 0.0  # weight of the articulation prior on Network B (procedure.articulation_error; 0 = off)
     b_pivot: float = 0.0  # weight of the tie of each keypoint to its channel's centre (procedure.keypoint_pivot_tie; 0 = off)
     refine_b: str = "refined"  # what trains Network B under refinement: "refined" or "own" transforms (procedure.training_loss)
     hard_from: float = 1.0  # from this fraction of the run on, render with hard (argmax) weights, straight-through (1 = never)
@@ -202,6 +211,10 @@ class TrainConfig:
             raise ValueError(f"b_read_size must be 0 or >= 16, got {self.b_read_size}")
         if self.forward_fit < 0:
             raise ValueError(f"forward_fit must be >= 0, got {self.forward_fit}")
+        if self.a_segments < 0 or not 0 <= self.a_segments_from <= 1:
+            raise ValueError(f"a_segments must be >= 0 and a_segments_from in [0, 1], got {self.a_segments}, {self.a_segments_from}")
+        if self.articulate < 0 or not math.isfinite(self.articulate):
+            raise ValueError(f"articulate must be a number >= 0, got {self.articulate}")
         if self.b_pivot < 0:
             raise ValueError(f"b_pivot must be >= 0, got {self.b_pivot}")
         if self.b_pivot and self.b_design != "keypoints":
@@ -257,7 +270,8 @@ class Rig(nn.Module):
         super().__init__()
         m = channels or cfg.m
         self.net_a = networks.NetworkA(m=m, in_channels=in_channels, fraction=cfg.fraction, width=cfg.a_width,
-                                       norm=cfg.a_norm, activation=cfg.activation, mask=cfg.mask)
+                                       norm=cfg.a_norm, activation=cfg.activation, mask=cfg.mask,
+                                       segments=cfg.a_segments)
         self.net_b = networks.make_network_b(m=m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.composite = cfg.composite
@@ -764,7 +778,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     # procedure.training_loss's options that stay fixed through the run (blur, sharpening, hard weights follow the schedule)
     loss_options = {k: getattr(cfg, k) for k in ("regularizer", "reg_weight", "usage", "edge_smooth", "edge_sigma", "b_equivariance",
                                                  "refine", "refine_lr", "distill", "refine_b", "b_pivot",
-                                                 "forward_fit", "forward_size")}
+                                                 "forward_fit", "forward_size", "articulate")}
     t_start = time.perf_counter()
     seconds_before = history[-1]["seconds"] if history else 0.0
     # a time budget far below the epoch budget: count steps without a misleading total, show the time left
@@ -803,6 +817,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         sharpen = cfg.sharpen * min(1.0, max(0.0, (progress - 0.2) / 0.4))
         lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - 0.7) / 0.3))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+        rig.net_a.pool_in_training = progress >= cfg.a_segments_from
         model.train()
         loss, terms, train_out = model(stack, blur=blur, generator=g, sharpen=sharpen, hard=progress >= cfg.hard_from, **loss_options)
         if not torch.isfinite(loss):

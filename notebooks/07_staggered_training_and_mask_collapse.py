@@ -130,8 +130,11 @@ for name, r in runs_b.items():
 # stay grouped with their neighbours. `reseed_every` restarts dead channels every so many steps as
 # a noisy copy of the channel whose pixels fit worst (`training.channel_fit` blames each channel for
 # the reconstruction error its moved layer covers): the two copies share that channel's pixels, and
-# the noise lets each drift to the pixels its transform fits — the "split" move of k-means. Two runs
-# of the `parts` recipe (keypoint Network B), without and with it:
+# the noise lets each drift to the pixels its transform fits — the "split" move of k-means. The
+# recipe calls a channel dead when it wins (argmax) less than 1 % of the character's pixels
+# (`reseed_won`): with Network A's weights pooled over superpixels, a channel can keep a soft share
+# of a large superpixel without winning any of it (results/rig_quality.md, round 8). Two runs of the
+# `parts` recipe (keypoint Network B), without and with it:
 
 # %%
 RESEED = 3 if SMOKE else 50  # steps between re-seedings

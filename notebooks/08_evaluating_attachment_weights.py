@@ -21,7 +21,8 @@
 # 3. put numbers on it — part mIoU after Hungarian matching, grouped and split parts, disconnected
 #    channels, reconstruction PSNR/SSIM, rig error on novel poses — for the learned weights beside
 #    the classical baselines (bone heat, nearest bone, inverse distance) and their runtimes;
-# 4. write a walking animation and a dissected one (Appendix ).
+# 4. snap the weights to superpixels of the bind image and measure what it changes;
+# 5. write a walking animation and a dissected one (Appendix ).
 
 # %%
 import time
@@ -32,7 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from deeprig_lite import baselines, characters, metrics, rigging, training, viz
+from deeprig_lite import baselines, characters, metrics, networks, rigging, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -167,7 +168,48 @@ t_bh = time.perf_counter() - t0
 print(f"{S}²: Network A {1e3 * t_net:.2f} ms, bone heat {1e3 * t_bh:.2f} ms per character -> {t_bh / t_net:.1f}x")
 
 # %% [markdown]
-# ## 4. Animation: a walk, and a dissected walk (Appendix)
+# ## 4. Snapping the weights to superpixels (our addition; `results/rig_quality.md`, round 8)
+#
+# Network A's weights hedge Network B's imprecision pixel by pixel: a channel whose transform follows
+# one part to within a pixel still reaches half a part beyond it, where its transform happens to land
+# the pixels a little better than the neighbour's. A character's parts differ in colour, so the
+# superpixels of the bind image (Felzenszwalb's graph segmentation, `networks.bind_segments`) rarely
+# straddle two parts; averaging Network A's logits over each superpixel (`NetworkAConfig.segments`,
+# `TrainConfig.a_segments`; the `parts` recipe trains with it) gives a whole superpixel to one channel.
+# The same trained Network A on the same held-out characters, without and with it:
+
+# %%
+scale_before = rig_model.net_a.config.segments
+SCALE = scale_before or 5.0  # the rig's own superpixel scale (the recipe's 5 for a rig trained without)
+pooled = {}
+for scale in (0.0, SCALE):
+    rig_model.net_a.config.segments = scale
+    w = metrics.learned_weights(rig_model, sample["bind"])
+    pooled[scale] = (w, metrics.evaluate_weights(w, sample, poses=0))
+rig_model.net_a.config.segments = scale_before
+for scale, (w, ev) in pooled.items():
+    print(f"superpixel scale {scale:4.0f}: part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, "
+          f"split {ev['split_parts']:.2f}")
+
+# %%
+from skimage.segmentation import mark_boundaries
+
+seg = networks.bind_segments(sample["bind"][i:i + 1], SCALE)[0]
+rgb = sample["bind"][i, :3].permute(1, 2, 0).numpy()
+fig, axs = plt.subplots(1, 4, figsize=(12, 3.2))
+axs[0].imshow(mark_boundaries(rgb, seg.numpy(), color=(1, 1, 0)))
+axs[0].set_title(f"{len(seg.unique())} superpixels")
+inside = sample["parts"][i] < 0
+for ax, (title, lab) in zip(axs[1:], [("true parts", sample["parts"][i]), ("argmax per pixel", pooled[0.0][0][i].argmax(0)),
+                                      ("argmax on superpixels", pooled[SCALE][0][i].argmax(0))]):
+    ax.imshow(np.ma.masked_where(inside.numpy(), lab.numpy()), cmap="tab20", vmin=0, vmax=19, interpolation="nearest")
+    ax.set_title(title)
+for ax in axs:
+    ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# ## 5. Animation: a walk, and a dissected walk (Appendix)
 
 # %%
 char = rigging.Rig.from_weights(sample["bind"][i], learned[i])
@@ -192,6 +234,9 @@ plt.show()
 # - The table compares the learned weights with the classical baselines that are *given* the true
 #   skeleton; Network A needs no skeleton, and the timing cell above says how much faster than bone
 #   heat's sparse solve it runs here (the goal was 100×; on this CPU it is a few times).
+# - Averaging Network A's logits over the bind image's superpixels takes the pixel-by-pixel hedging
+#   out of the weights: applied to three streaming runs trained without it (round 8), it raised
+#   held-out part mIoU by 0.07 on each; trained with it, the recipe's weights isolate the parts better still.
 #
 # ## Exercises
 # 1. Use the argmax variant of `joints_from_weights` and compare the pivot errors.

@@ -276,3 +276,38 @@ def test_network_a_runs_once_on_one_characters_batch_with_the_same_values_and_gr
     assert calls[-1] == 3
     for g1, g2 in zip(grads, grads2):
         torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
+
+
+def test_superpixel_pooling_makes_the_weights_constant_on_segments_that_follow_the_parts():
+    d = ch.generate(2, ch.CharacterConfig(size=64, n=1), seed=3)
+    seg = nw.bind_segments(d["bind"])  # (2, 64, 64)
+    assert seg.shape == (2, 64, 64) and seg.dtype == torch.int64
+    assert not set(seg[0].unique().tolist()) & set(seg[1].unique().tolist())  # ids distinct across the batch
+    # a superpixel rarely straddles two parts: labelling each by its majority part keeps >= 90 % of the character right
+    parts = d["parts"]
+    inside = parts >= 0
+    majority = torch.zeros_like(parts)
+    for k in seg.unique():
+        sel = seg == k
+        if (sel & inside).any():
+            majority[sel] = parts[sel & inside].mode().values
+    assert (majority[inside] == parts[inside]).float().mean() > 0.9
+    # segment_mean: one value per segment, the segment's mean, and the gradient spread evenly over it
+    z = torch.randn(2, 3, 64, 64, requires_grad=True)
+    pooled = nw.segment_mean(z, seg)
+    k = int(seg[0, 32, 32])
+    sel = seg[0] == k
+    torch.testing.assert_close(pooled[0, :, sel], z[0, :, sel].mean(1, keepdim=True).expand(-1, int(sel.sum())).detach())
+    pooled[0, 0, 32, 32].backward()
+    torch.testing.assert_close(z.grad[0, 0][sel], torch.full((int(sel.sum()),), 1.0 / float(sel.sum())))
+    assert z.grad[0, 0][~sel].abs().max() == 0 and z.grad[1].abs().max() == 0
+    # Network A with superpixels: partition of unity, constant on every segment; the segments are reused for the same image
+    net = nw.NetworkA(m=5, segments=5.0)
+    w = net(d["bind"])
+    torch.testing.assert_close(w.sum(1), torch.ones(2, 64, 64))
+    torch.testing.assert_close(nw.segment_mean(w.detach(), seg), w.detach())  # its own segment mean: constant on each segment
+    first = net.segments(d["bind"])
+    assert net.segments(d["bind"].clone()) is first and not torch.equal(net.segments(d["bind"].flip(-1)), first)
+    assert nw.NetworkA(m=5)(d["bind"]).detach().flatten(2).std(2).mean() > 0  # off by default: per-pixel weights
+    with pytest.raises(ValueError, match="superpixel scale"):
+        nw.NetworkA(m=5, segments=-1.0)

@@ -620,9 +620,75 @@ def test_forward_warp_error_is_zero_when_nothing_moves_and_prefers_the_true_part
         training.TrainConfig(forward_fit=-1).resolved()
 
 
+def test_articulation_error_is_zero_for_parts_turning_about_shared_joints_and_reads_adjacency_off_the_argmax():
+    from deeprig_lite import characters, procedure, transforms
+
+    S = 32
+    d = characters.generate(4, characters.CharacterConfig(size=S, n=3), seed=5)
+    fg = (d["parts"] >= 0).float()[:, None]  # (4, 1, S, S)
+    onehot = torch.nn.functional.one_hot(d["parts"].clamp_min(0), 15).permute(0, 3, 1, 2).float()
+    adj = procedure.channel_adjacency(onehot, fg)  # (4, 15, 15)
+    names = d["part_names"]
+    parents = d["parents"].tolist()
+    tree = {frozenset((j, p)) for j, p in enumerate(parents) if p >= 0}
+    touching = {frozenset((i, j)) for i, j in (adj[0] > 0).nonzero().tolist()}
+    assert touching == tree  # the T-pose's boundaries are the skeleton's bones
+    torch.testing.assert_close(adj.sum((1, 2)), torch.ones(4))
+    assert torch.equal(adj, adj.transpose(1, 2)) and adj.diagonal(dim1=1, dim2=2).abs().max() == 0
+    truth = transforms.invert(d["target_transforms"])  # (4, 3, 15, 2, 3)
+    err = lambda t: procedure.articulation_error(t, adj, S).item()
+    # the true parts turn about their joints: no error beyond the ridge's bias
+    g = torch.Generator().manual_seed(0)
+    noisy = truth.clone()
+    noisy[..., 2] += torch.randn(noisy[..., 2].shape, generator=g)  # 1 px of independent shift per part and target
+    assert err(truth) < 0.02 * err(noisy)
+    # a hand that slides off its forearm (not a turn about the wrist) is an error; the same slide for the whole character is not
+    hand, arm = names.index("l_hand"), names.index("l_forearm")
+    wrist = torch.zeros(4, 15, 15)
+    wrist[:, hand, arm] = wrist[:, arm, hand] = 0.5  # only the wrist
+    slid = truth.clone()
+    slid[:, :, hand, 0, 2] += torch.tensor([1.5, -1.5, 0.75])  # the hand slides (pixels) differently in each target
+    pair = lambda t: procedure.articulation_error(t, wrist, S).item()
+    assert pair(slid) > 30 * pair(truth)
+    assert err(slid) > err(truth) + 0.02 * pair(slid)
+    moved = truth.clone()
+    moved[..., 0, 2] += 1.5  # the bind frame shifted (tinv maps target -> bind): the joints move with it
+    assert abs(err(moved) - err(truth)) < 1e-6
+    tt = noisy.clone().requires_grad_(True)
+    procedure.articulation_error(tt, adj, S).backward()
+    assert tt.grad.abs().sum() > 0  # it trains Network B
+    with pytest.raises(ValueError, match="articulate must be a number >= 0"):
+        training.TrainConfig(articulate=-1).resolved()
+
+
 def test_a_norm_puts_group_norm_into_network_a_only_when_asked():
     def norms(cfg):
         return sum(isinstance(mod, torch.nn.GroupNorm) for mod in training.Rig(cfg.resolved()).net_a.modules())
 
     assert norms(training.TrainConfig(size=32, a_norm=False)) == 0
     assert norms(training.TrainConfig(size=32, a_norm=True)) >= 6  # one after each convolution
+
+
+def test_superpixel_pooling_can_start_late_and_the_trained_rig_always_pools(tmp_path):
+    from deeprig_lite import characters, networks
+
+    cfg = training.TrainConfig(epochs=1, max_steps=3, a_segments=5.0, a_segments_from=1.0, **{**SMALL, "size": 32})
+    r = training.train(cfg, tmp_path / "run", quiet=True)
+    net_a = r["rig"].net_a
+    assert net_a.pool_in_training is False  # the run never reached the fraction: trained per pixel
+    bind = characters.generate(2, characters.CharacterConfig(size=32, n=1), seed=9)["bind"]
+    seg = networks.bind_segments(bind, 5.0)
+    net_a.eval()
+    with torch.no_grad():
+        pooled = net_a(bind)
+    torch.testing.assert_close(networks.segment_mean(pooled, seg), pooled)  # in use: one value per superpixel
+    net_a.train()
+    with torch.no_grad():
+        per_pixel = net_a(bind)
+    assert (networks.segment_mean(per_pixel, seg) - per_pixel).abs().max() > 1e-4  # in training, before the fraction: per pixel
+    rig, saved = training.load_run(tmp_path / "run")
+    assert saved.a_segments == 5.0
+    with torch.no_grad():
+        torch.testing.assert_close(rig.net_a(bind), pooled)
+    with pytest.raises(ValueError, match="a_segments_from in"):
+        training.TrainConfig(a_segments=5.0, a_segments_from=1.5).resolved()
