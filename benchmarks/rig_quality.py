@@ -44,6 +44,41 @@ def parse_overrides(items: list) -> dict:
     return out
 
 
+def held_out_set(size: int, n: int, seed: int) -> dict:
+    """The streaming regime's held-out characters: a seed the training stream never uses."""
+    return characters.generate(n, characters.CharacterConfig(size=size), seed=424_242 + seed)
+
+
+def streaming_figures(rig, held: dict) -> dict:
+    """Part mIoU, grouped channels, split parts and the largest channel's share of a rig on held-out characters."""
+    w = metrics.learned_weights(rig, held["bind"])
+    ev = metrics.evaluate_weights(w, held, poses=0)
+    return {"part_miou": ev["part_miou"], "grouped": ev["grouped_channels"], "split": ev["split_parts"],
+            "largest_share": training.collapse_metrics(w, held["bind"][:, 3])["collapse"]}
+
+
+def character_test_set(data, test_fraction: float, seed: int) -> dict:
+    """The per-character regime's held-out poses: the test split of its dataset file, as training makes it."""
+    arrays = dataset.load(data)
+    _, test_idx = dataset.split_indices(len(arrays["bind"]), test_fraction, seed=seed)
+    return dataset.to_tensors(arrays, test_idx)
+
+
+def character_figures(rig, test: dict) -> dict:
+    """Part mIoU and grouped channels of the character's weights, the held-out reconstruction MSE and its
+    true-parts ceiling (idealised weights, ground-truth transforms, through the same renderer as the rig)."""
+    stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
+    with torch.no_grad():
+        out = rig.procedure(stack)
+    ideal = characters.idealised_weights(test["parts"])
+    ceiling = procedure.l2(skinning.render_eq32(test["bind"], ideal, transforms.invert(test["target_transforms"]),
+                                                composite=rig.composite), test["targets"])
+    ev = metrics.evaluate_weights(out.weights[:1], {k: (v[:1] if torch.is_tensor(v) and v.ndim > 1 else v) for k, v in test.items()},
+                                  poses=0)
+    return {"part_miou": ev["part_miou"], "grouped": ev["grouped_channels"], "mse": float(procedure.l2(out.output, test["targets"])),
+            "ceiling_mse": float(ceiling)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipe", default=training.DEFAULT_RECIPE, choices=sorted(training.RECIPES))
@@ -71,15 +106,12 @@ def main(argv=None):
                                    snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
-        held = characters.generate(args.held_out, characters.CharacterConfig(size=S), seed=424_242 + args.seed)
-        w = metrics.learned_weights(r["rig"], held["bind"])
-        ev = metrics.evaluate_weights(w, held, poses=0)
-        share = training.collapse_metrics(w, held["bind"][:, 3])
-        res.update(streaming_part_miou=round(ev["part_miou"], 4), streaming_grouped=round(ev["grouped_channels"], 3),
-                   streaming_split=round(ev["split_parts"], 3), streaming_largest_share=round(share["collapse"], 4),
+        fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed))
+        res.update(streaming_part_miou=round(fig["part_miou"], 4), streaming_grouped=round(fig["grouped"], 3),
+                   streaming_split=round(fig["split"], 3), streaming_largest_share=round(fig["largest_share"], 4),
                    streaming_steps=r["step"], streaming_seconds=round(time.perf_counter() - t0, 1))
-        print(f"streaming: {r['step']} steps, held-out part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, "
-              f"largest share {share['collapse']:.3f}", flush=True)
+        print(f"streaming: {r['step']} steps, held-out part mIoU {fig['part_miou']:.3f}, grouped {fig['grouped']:.2f}, "
+              f"largest share {fig['largest_share']:.3f}", flush=True)
 
     if "character" in args.regimes:
         data = work / "character.npz"
@@ -91,23 +123,12 @@ def main(argv=None):
                                    seed=args.seed, snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
-        arrays = dataset.load(data)
-        _, test_idx = dataset.split_indices(args.samples, cfg.test_fraction, seed=args.seed)
-        test = dataset.to_tensors(arrays, test_idx)
-        stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
-        with torch.no_grad():
-            out = r["rig"].procedure(stack)
-        mse = float(procedure.l2(out.output, test["targets"]))
-        ideal = characters.idealised_weights(test["parts"])
-        # the ceiling goes through the same renderer as the rig (Eq. 3.2's sum, or the normalized composite)
-        ceiling = float(procedure.l2(skinning.render_eq32(test["bind"], ideal, transforms.invert(test["target_transforms"]),
-                                                          composite=r["rig"].composite), test["targets"]))
-        ev = metrics.evaluate_weights(out.weights[:1], {k: (v[:1] if torch.is_tensor(v) and v.ndim > 1 else v) for k, v in test.items()},
-                                      poses=0)
-        res.update(character_part_miou=round(ev["part_miou"], 4), character_mse=round(mse, 6), character_ceiling_mse=round(ceiling, 6),
-                   character_mse_ratio=round(mse / ceiling, 2), character_grouped=ev["grouped_channels"], character_steps=r["step"],
+        fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
+        mse, ceiling = fig["mse"], fig["ceiling_mse"]
+        res.update(character_part_miou=round(fig["part_miou"], 4), character_mse=round(mse, 6), character_ceiling_mse=round(ceiling, 6),
+                   character_mse_ratio=round(mse / ceiling, 2), character_grouped=fig["grouped"], character_steps=r["step"],
                    character_seconds=round(time.perf_counter() - t0, 1))
-        print(f"per-character: {r['step']} steps, part mIoU {ev['part_miou']:.3f}, held-out MSE {mse:.5f} "
+        print(f"per-character: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE {mse:.5f} "
               f"(ceiling {ceiling:.5f}, ratio {mse / ceiling:.2f})", flush=True)
     res["seconds"] = round(time.perf_counter() - t_all, 1)
     if not args.out:

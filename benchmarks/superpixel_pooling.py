@@ -14,9 +14,9 @@ import argparse
 from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
-import torch
+from rig_quality import character_figures, character_test_set, held_out_set, streaming_figures  # this folder's benchmark
 
-from deeprig_lite import characters, dataset, metrics, procedure, training
+from deeprig_lite import training
 
 
 def main(argv=None):
@@ -28,26 +28,19 @@ def main(argv=None):
     for folder in args.folders:
         if (folder / "streaming" / "config.json").exists():
             rig, cfg = training.load_run(folder / "streaming")
-            held = characters.generate(args.held_out, characters.CharacterConfig(size=cfg.size), seed=424_242 + cfg.seed)
+            held = held_out_set(cfg.size, args.held_out, cfg.seed)
             for scale in args.scales:
                 rig.net_a.config.segments = scale
-                ev = metrics.evaluate_weights(metrics.learned_weights(rig, held["bind"]), held, poses=0)
-                print(f"{folder} streaming scale {scale:g}: part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}")
+                fig = streaming_figures(rig, held)
+                print(f"{folder} streaming scale {scale:g}: part mIoU {fig['part_miou']:.3f}, grouped {fig['grouped']:.2f}")
         if (folder / "character" / "config.json").exists():
             rig, cfg = training.load_run(folder / "character")
-            arrays = dataset.load(folder / "character.npz")
-            _, test_idx = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
-            test = dataset.to_tensors(arrays, test_idx)
-            stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
-            first = {k: (v[:1] if torch.is_tensor(v) and v.ndim > 1 else v) for k, v in test.items()}
+            test = character_test_set(folder / "character.npz", cfg.test_fraction, cfg.seed)
             for scale in args.scales:
                 rig.net_a.config.segments = scale
-                with torch.no_grad():
-                    out = rig.procedure(stack)
-                ev = metrics.evaluate_weights(out.weights[:1], first, poses=0)
-                mse = float(procedure.l2(out.output, test["targets"]))
-                print(f"{folder} character scale {scale:g}: part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.0f}, "
-                      f"held-out MSE {mse:.5f}")
+                fig = character_figures(rig, test)
+                print(f"{folder} character scale {scale:g}: part mIoU {fig['part_miou']:.3f}, grouped {fig['grouped']:.0f}, "
+                      f"held-out MSE {fig['mse']:.5f}")
 
 
 if __name__ == "__main__":
