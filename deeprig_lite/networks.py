@@ -150,6 +150,10 @@ class NetworkA(nn.Module):
 
     def logits(self, bind: torch.Tensor, hints: torch.Tensor | None = None) -> torch.Tensor:
         """Pre-activation logits `(B, m [+1 mask], S, S)` (bilinearly resized from w2)."""
+        return self.output_logits(self.features(bind, hints), bind.shape[-2:])
+
+    def features(self, bind: torch.Tensor, hints: torch.Tensor | None = None) -> torch.Tensor:
+        """What the output layers read: `(B, c2, h2, w2)` at the weights texture's size."""
         cfg = self.config
         if bind.ndim != 4 or bind.shape[1] != cfg.in_channels:
             raise ValueError(f"bind must be (B, {cfg.in_channels}, S, S), got {tuple(bind.shape)}")
@@ -175,23 +179,31 @@ class NetworkA(nn.Module):
                  F.interpolate(e1, size=(h2, w2), mode="bilinear", align_corners=False, antialias=cfg.fraction < 1)]
         if cfg.coords:
             feats.append(coord_channels(B, h2, w2, x.device, x.dtype))
-        h = self.head(torch.cat(feats, 1))  # (B, c2, h2, w2)
+        return self.head(torch.cat(feats, 1))  # (B, c2, h2, w2)
+
+    def output_logits(self, h: torch.Tensor, size) -> torch.Tensor:
+        """`features` -> logits `(B, m [+1 mask], *size)`."""
         z = self.weights_out(h) if self.mask_out is None else torch.cat([self.weights_out(h), self.mask_out(h)], 1)
-        return F.interpolate(z, size=(H, W), mode="bilinear", align_corners=False)  # (B, m [+1], S, S)
+        return F.interpolate(z, size=tuple(size), mode="bilinear", align_corners=False)  # (B, m [+1], S, S)
 
     def forward(self, bind: torch.Tensor, hints: torch.Tensor | None = None):
         """`bind (B, C, S, S)` -> `weights (B, m, S, S)`, or `(weights, mask (B, 1, S, S))` with a mask head."""
         z = self.logits(bind, hints)
         m = self.config.m
-        wz = z[:, :m]
-        if self.config.segments > 0 and (self.pool_in_training or not self.training):
-            wz = segment_mean(wz, self.segments(bind))  # (B, m, S, S) one value per superpixel
-        if not self.active.all():
-            wz = wz.masked_fill(~self.active[None, :, None, None], float("-inf"))
+        wz = self.weight_logits(z[:, :m], bind)
         weights = torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
         if self.config.mask:
             return weights, torch.sigmoid(z[:, m:])
         return weights
+
+    def weight_logits(self, z: torch.Tensor, bind: torch.Tensor) -> torch.Tensor:
+        """What the softmax reads: the m weight logits `z (B, m, S, S)` averaged over the bind image's
+        superpixels where this network pools, with switched-off channels at -inf."""
+        if self.config.segments > 0 and (self.pool_in_training or not self.training):
+            z = segment_mean(z, self.segments(bind))  # (B, m, S, S) one value per superpixel
+        if not self.active.all():
+            z = z.masked_fill(~self.active[None, :, None, None], float("-inf"))
+        return z
 
     def segments(self, bind: torch.Tensor) -> torch.Tensor:
         """`bind_segments` of the bind images, reused while the same images come again."""

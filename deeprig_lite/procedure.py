@@ -94,14 +94,26 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     return transforms.compose(correction(delta.detach()), tinv)
 
 
+def gumbel_sample(weights: torch.Tensor, tau: float, generator=None) -> torch.Tensor:
+    """A Gumbel-softmax sample `(B, m, S, S)` of per-pixel channel probabilities `weights (B, m, S, S)`
+    at temperature `tau`, drawn independently at every pixel (differentiable in the weights)."""
+    u = torch.rand(weights.shape, generator=generator).to(weights) if generator is not None else torch.rand_like(weights)
+    gumbel = -torch.log(-torch.log(u.clamp(1e-9, 1 - 1e-9)))  # (B, m, S, S)
+    return torch.softmax((weights.clamp_min(1e-9).log() + gumbel) / tau, 1)
+
+
 def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop",
                 composite: str = "sum", hard: bool = False, refine: int = 0, refine_lr: float = 0.02,
-                refine_detach: bool = False) -> ProcedureOutput:
+                refine_detach: bool = False, sample: float = 0.0, generator=None) -> ProcedureOutput:
     """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
     output stack `(B, n, C, S, S)`, weights `(B, m, S, S)`, tinv, and the mask if any.
     composite: how the moved layers combine (`skinning.render_eq32`: "sum" is Eq. 3.2).
     hard: render with each pixel wholly in its largest channel (one-hot argmax), with the soft
     weights' gradient (straight-through estimator); the returned weights stay soft (our addition).
+    sample > 0: render with a Gumbel-softmax sample of the weights at that temperature, drawn per
+    pixel (Jang et al. 2017): two channels sharing pixels at half weight each render as a random
+    speckle of their two transforms instead of their average, so sharing no longer averages Network
+    B's errors away; the returned weights stay as Network A gave them (our addition).
     refine: correct Network B's transforms by that many steps through the renderer first
     (`refine_transforms`; the returned tinv is the corrected one, `tinv_net` Network B's own; with
     `refine_detach` the output carries no gradient to Network B; our addition)."""
@@ -118,6 +130,8 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
     weights, mask = a if isinstance(a, tuple) else (a, None)
     tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
     w = hard_weights(weights) + weights - weights.detach() if hard else weights  # straight-through
+    if sample > 0:
+        w = gumbel_sample(w, sample, generator)
     if refine:
         if mask is not None:
             raise ValueError("refine does not support Network A's mask head")
@@ -307,7 +321,7 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
                   composite: str = "sum", hard: bool = False, edge_smooth: float = 0.0, edge_sigma: float = 0.1,
                   b_equivariance: float = 0.0, refine: int = 0, refine_lr: float = 0.02, distill: float = 0.0,
                   refine_b: str = "refined", b_pivot: float = 0.0, forward_fit: float = 0.0,
-                  forward_size: int = 0, articulate: float = 0.0) -> tuple:
+                  forward_size: int = 0, articulate: float = 0.0, sample: float = 0.0) -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3).
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
@@ -326,6 +340,7 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     `forward_fit · forward_warp_error` on images pooled to `forward_size` (a competitive term).
     `articulate` > 0 adds `articulate · articulation_error` of Network B's transforms, the channels'
     adjacency read off the (detached) weights: neighbours must turn about a shared joint.
+    `sample` > 0 renders a Gumbel-softmax sample of the weights (`procedure_a`).
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
@@ -334,7 +349,8 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     if refine_b not in ("refined", "own"):
         raise ValueError(f"refine_b must be 'refined' or 'own', got {refine_b!r}")
     own = bool(refine) and refine_b == "own"
-    out = procedure_a(net_a, net_b, stack, hints, composite=composite, hard=hard, refine=refine, refine_lr=refine_lr, refine_detach=own)
+    out = procedure_a(net_a, net_b, stack, hints, composite=composite, hard=hard, refine=refine, refine_lr=refine_lr, refine_detach=own,
+                      sample=sample, generator=generator)
     targets = stack[:, 1:]
     recon = l2(out.output, targets)
     fit = l2(gaussian_blur(out.output, blur), gaussian_blur(targets, blur)) if blur > 0.3 else recon
@@ -390,5 +406,5 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
 
 __all__ = ["procedure_a", "training_loss", "forward_warp_error", "articulation_error", "channel_adjacency",
            "refine_transforms", "keypoint_pivot_tie", "channel_centres",
-           "hard_weights", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
+           "hard_weights", "gumbel_sample", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
            "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

@@ -12,29 +12,29 @@ stream of fresh Dataset A characters (an "epoch" is `steps_per_epoch` steps) wit
 set of characters the model never trains on. Every batch is a pure function of (seed, rank, step),
 so a run killed at any point and resumed from its last checkpoint reproduces the same losses.
 
-Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead
-channels (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a
-noisy copy of the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also
-frees one of two channels that move alike, `reseed_weakest` the channel whose removal costs least (a
-"merge" move; with `reseed_trial` it is kept only if a probe stack's loss some steps later beats its
-recent trend, as split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges
-"dead" on the pixels a channel wins, `reseed_teach` starts the copy on the far half of its source's
-region), a size curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights
-(`sharpen`), a falling learning rate (`lr_final`), the normalized composite of the moved layers
-(`composite`), rendering with hard weights late in the run (`hard_from`), an edge-aware smoothness
-of the weights (`edge_smooth`), Network B reading pooled images (`b_read_size`), analysis by
-synthesis (`refine`, `refine_b`, `distill`: Network B's transforms corrected per sample through the
-renderer), keypoints tied to their channels (`b_pivot`), growing the channels one split at a time
-(`grow_from`, `grow_until`), and Network A's own width and learning rate and normalisation
-(`a_width`, `a_lr`, `a_norm`), a competitive forward-warp term (`forward_fit`, `forward_size`), and
-training with more channels than the rig keeps (`extra_channels`: the cheapest to remove are
-switched off from `prune_start` to `prune_until`, and the networks are then cut down to `m`,
-`keep_channels`), an articulation prior on Network B (`articulate`: neighbouring channels must turn
-about a shared joint), and Network A's logits averaged over the bind image's superpixels
-(`a_segments`, from `a_segments_from` of the run on and always in use; the `parts` recipe does so
-throughout). Schedules (coarse-to-fine blur, sharpening, the size curriculum, the learning
-rate, hard weights, re-seeding stops at `reseed_until`) follow the run's progress: the larger of
-steps done / step budget and time used / time budget (superpixel pooling too) — so a run under a time budget is not
+Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead channels
+(`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a noisy copy of
+the channel whose pixels fit worst, a k-means "split" move; `reseed_redundant` also frees one of two
+channels that move alike, `reseed_weakest` the channel whose removal costs least (a "merge" move; with
+`reseed_trial` it is kept only if a probe stack's loss some steps later beats its recent trend, as
+split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges "dead" on the pixels a
+channel wins, `reseed_teach` starts the copy on the far half of its source's region by training its row
+of Network A's output layer alone), a size curriculum (`small_size`, `small_until`), an entropy term
+that sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
+the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`) or with
+Gumbel-softmax samples of them (`sample`), an edge-aware smoothness of the weights (`edge_smooth`),
+Network B reading pooled images (`b_read_size`), analysis by synthesis (`refine`, `refine_b`, `distill`:
+Network B's transforms corrected per sample through the renderer), keypoints tied to their channels
+(`b_pivot`), growing the channels one split at a time (`grow_from`, `grow_until`), and Network A's own
+width and learning rate and normalisation (`a_width`, `a_lr`, `a_norm`), a competitive forward-warp term
+(`forward_fit`, `forward_size`), and training with more channels than the rig keeps (`extra_channels`:
+the cheapest to remove are switched off from `prune_start` to `prune_until`, and the networks are then
+cut down to `m`, `keep_channels`), an articulation prior on Network B (`articulate`: neighbouring
+channels must turn about a shared joint), and Network A's logits averaged over the bind image's
+superpixels (`a_segments`, from `a_segments_from` of the run on and always in use; the `parts` recipe
+does so throughout). Schedules (coarse-to-fine blur, sharpening, the size curriculum, the learning rate,
+hard weights, re-seeding stops at `reseed_until`) follow the run's progress: the larger of steps done /
+step budget and time used / time budget (superpixel pooling too) — so a run under a time budget is not
 bit-reproducible on resume, one under a step budget is.
 
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs
@@ -140,7 +140,7 @@ class TrainConfig:
     reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
     reseed_won: bool | None = None  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
     reseed_until: float = 0.8  # re-seeding stops at this fraction of the run
-    reseed_teach: int = 0  # steps of Network A that start each re-seeded copy on the far half of its source's region (0 = off)
+    reseed_teach: int = 0  # steps on the copy's output row of Network A that start it on the far half of its source's region (0 = off)
     grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
     reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs < this share of the loss (0 = off)
@@ -165,6 +165,7 @@ class TrainConfig:
     b_pivot: float = 0.0  # weight of the tie of each keypoint to its channel's centre (procedure.keypoint_pivot_tie; 0 = off)
     refine_b: str = "refined"  # what trains Network B under refinement: "refined" or "own" transforms (procedure.training_loss)
     hard_from: float = 1.0  # from this fraction of the run on, render with hard (argmax) weights, straight-through (1 = never)
+    sample: float = 0.0  # render a Gumbel-softmax sample of the weights at this temperature (procedure.procedure_a; 0 = off)
     lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final over the last 30 % of the run (1 = constant)
     small_size: int | None = None  # size curriculum: images larger than this side (pixels) train at it first ... (0 = off)
     small_until: float | None = None  # ... until this fraction of the run (by steps or time); the test set stays full size
@@ -242,6 +243,8 @@ class TrainConfig:
             raise ValueError(f"refine_b must be 'refined' or 'own', got {self.refine_b!r}")
         if self.refine and self.mask:
             raise ValueError("refine does not support Network A's mask head (mask=True)")
+        if self.sample < 0:
+            raise ValueError(f"sample (a temperature) must be >= 0, got {self.sample}")
         if not 0 < self.hard_from <= 1 or not 0 < self.reseed_until <= 1:
             raise ValueError(f"hard_from and reseed_until must be in (0, 1], got {self.hard_from}, {self.reseed_until}")
         if self.composite not in skinning.COMPOSITES:
@@ -475,17 +478,29 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list) -> tuple
     return target, mask
 
 
-def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, steps: int = 10, lr: float = 1e-3) -> float:
-    """A few Adam steps of Network A alone (its own optimiser) towards `target` labels on `mask`
-    (cross-entropy): the re-seeded copies start on different pixels instead of sharing them.
-    Returns the last cross-entropy."""
-    opt = torch.optim.Adam(net_a.parameters(), lr=lr)
+def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,
+                lr: float = 1e-2) -> float:
+    """A few Adam steps (an optimiser of its own) on the rows of Network A's output layer that give
+    the re-seeded `channels`, towards `target` labels on `mask` (cross-entropy through the softmax
+    Network A uses, pooled where it pools): each copy starts on its half of the source's pixels
+    instead of sharing them, and no other channel's weights change. (Taught through the whole of
+    Network A instead, 10 steps at 1e-3 re-labelled 67 % of the other channels' pixels: a fresh Adam
+    moves every parameter by about lr per step.) Returns the last cross-entropy."""
+    out = net_a.weights_out
+    rows = torch.zeros(out.weight.shape[0], dtype=torch.bool, device=out.weight.device)
+    rows[list(channels)] = True
+    opt = torch.optim.Adam([out.weight, out.bias], lr=lr)
     ce = torch.zeros(())
     m = net_a.config.m
+    with torch.no_grad():
+        feats = net_a.features(bind)  # (B, c, h2, w2) what the output layer reads: fixed while only it learns
     for _ in range(steps):
-        ce = F.cross_entropy(net_a.logits(bind)[:, :m], target, reduction="none")[mask].mean()
+        ce = F.cross_entropy(net_a.weight_logits(net_a.output_logits(feats, bind.shape[-2:])[:, :m], bind), target,
+                             reduction="none")[mask].mean()
         opt.zero_grad(set_to_none=True)
         ce.backward()
+        out.weight.grad[~rows] = 0  # only the copies' rows learn (Adam leaves a row with zero gradients where it is)
+        out.bias.grad[~rows] = 0
         opt.step()
     opt.zero_grad(set_to_none=True)
     return float(ce.detach())
@@ -778,7 +793,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     # procedure.training_loss's options that stay fixed through the run (blur, sharpening, hard weights follow the schedule)
     loss_options = {k: getattr(cfg, k) for k in ("regularizer", "reg_weight", "usage", "edge_smooth", "edge_sigma", "b_equivariance",
                                                  "refine", "refine_lr", "distill", "refine_b", "b_pivot",
-                                                 "forward_fit", "forward_size", "articulate")}
+                                                 "forward_fit", "forward_size", "articulate", "sample")}
     t_start = time.perf_counter()
     seconds_before = history[-1]["seconds"] if history else 0.0
     # a time budget far below the epoch budget: count steps without a misleading total, show the time left
@@ -883,11 +898,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 if saved and merged:
                     trial = {**saved, "start": step, "until": step + cfg.reseed_trial, "pairs": merged}
             if pairs and cfg.reseed_teach:
-                with torch.no_grad():
-                    a = rig.net_a(stack[:, 0])  # the weights after re-seeding
-                    target, where = split_targets(a[0] if isinstance(a, tuple) else a, procedure.bind_foreground(stack), pairs)
+                with torch.no_grad():  # the source's region as it was before the re-seeding (its copy shares it now)
+                    target, where = split_targets(train_out.weights.detach(), procedure.bind_foreground(stack), pairs)
                 with torch.enable_grad():
-                    teach_split(rig.net_a, stack[:, 0], target, where, cfg.reseed_teach)
+                    teach_split(rig.net_a, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
             if pairs:
                 terms["reseeded"] = pairs
             if cfg.extra_channels and rig.net_a.config.m > cfg.m and int(rig.net_a.active.sum()) == cfg.m:

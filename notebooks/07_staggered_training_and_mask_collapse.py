@@ -164,6 +164,56 @@ viz.savefig(fig, "07_reseeding")
 plt.show()
 
 # %% [markdown]
+# A copy that shares its source's pixels can lose all of them again before the next re-seeding: in
+# the 10-minute streaming runs of round 8 one or two channels were dead at *every* re-seeding event,
+# and the three channels it left spare were the same on every character (shin + foot twice,
+# forearm + hand). `reseed_teach` gives the copy its own half from the start: the source's region
+# is cut across its principal axis at its centroid (`training.split_targets`: the half farther from
+# the character's centre, a limb's distal end, goes to the copy), and a few Adam steps train the
+# copy's row of Network A's output layer alone towards it (`training.teach_split`), so no other
+# channel's row changes (the copy can still rise above them outside its source's region: the cell
+# counts those pixels). On the trained rig above, with its smallest channel taken as dead:
+
+# %%
+import copy
+
+from deeprig_lite import procedure
+
+rig0 = runs_r[f"re-seed every {RESEED} steps"]["rig"]
+stack = torch.cat([held["bind"][:8, None], held["targets"][:8]], 1)  # (8, n+1, C, S, S)
+with torch.no_grad():
+    out = rig0.procedure(stack)
+share, blame = training.channel_fit(out, stack, won=True)
+fg = procedure.bind_foreground(stack)  # (8, 1, S, S)
+for teach in (0, 10):
+    rig = copy.deepcopy(rig0)
+    opt = torch.optim.Adam(rig.parameters(), lr=1e-3)
+    pairs = training.reseed_dead_channels(rig, opt, share, blame, min_share=float(share.min()) + 1e-6, max_new=1)
+    (new, src), = pairs
+    target, where = training.split_targets(out.weights, fg, pairs)  # (8, S, S) labels, and the source's pixels
+    if teach:
+        training.teach_split(rig.net_a, stack[:, 0], target, where, [new], steps=teach)
+    with torch.no_grad():
+        lab = rig.net_a(stack[:, 0]).argmax(1)  # (8, S, S)
+    far, near = (target == new) & where, (target == src) & where
+    others = (fg[:, 0] > 0.5) & ~where
+    print(f"taught {teach:>2} steps: channel {new} (copy of {src}) wins {float((lab[far] == new).float().mean()):.2f} of its half, "
+          f"{float((lab[near] == new).float().mean()):.2f} of the source's half; other pixels re-labelled "
+          f"{float((lab[others] != out.weights.argmax(1)[others]).float().mean()):.3f}")
+
+# %% [markdown]
+# Untaught, the two copies do not split the region: one of them takes all of it (in our full-size run
+# of this notebook the copy took 1.00 of both halves; taught, 0.71 of its own and 0.31 of the
+# source's, and 6.6 % of the other pixels against 4.0 % untaught), and the other is dead again at the
+# next count. On round 8's streaming rig at 64² the copy took 0.87 of its half and 0.05 of the other,
+# on 32 other characters 3.5 % of the pixels, and no other pixel changed; through the whole of Network
+# A (as the option first did) 10 steps re-labelled 67 % of the other channels' pixels — a fresh Adam
+# moves every parameter by about its learning rate per step. In 10-minute streaming runs the taught
+# copies lived (17–33 re-seeding events instead of 53–64), yet part mIoU and grouping came out the
+# same as without teaching (round 9 of the results): the spare channels went to a second chest or
+# upper-arm channel instead of the fused foot or hand. Teaching stays an option, off in the recipe.
+
+# %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead

@@ -187,7 +187,7 @@ for scale in (0.0, SCALE):
     w = metrics.learned_weights(rig_model, sample["bind"])
     pooled[scale] = (w, metrics.evaluate_weights(w, sample, poses=0))
 rig_model.net_a.config.segments = scale_before
-for scale, (w, ev) in pooled.items():
+for scale, (_, ev) in pooled.items():
     print(f"superpixel scale {scale:4.0f}: part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, "
           f"split {ev['split_parts']:.2f}")
 

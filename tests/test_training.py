@@ -231,6 +231,24 @@ def test_a_training_run_reseeds_dead_channels_and_logs_it(tmp_path):
     assert events and all(len(pair) == 2 for e in events for pair in e["reseeded"])
 
 
+def test_a_training_run_teaches_the_split_from_the_weights_the_channel_was_judged_dead_on(tmp_path, monkeypatch):
+    from deeprig_lite import procedure
+
+    seen, split = [], training.split_targets
+
+    def spy(weights, fg, pairs):
+        won = (procedure.hard_weights(weights) * fg).sum((2, 3))  # (B, m) pixels won, as channel_fit judges them
+        seen.append([(float((won[:, new] / won.sum(1)).mean()), int(won[:, src].sum())) for new, src in pairs])
+        return split(weights, fg, pairs)
+
+    monkeypatch.setattr(training, "split_targets", spy)
+    cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.02, reseed_won=True, reseed_teach=3, **{**SMALL, "m": 8})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    assert seen and all(pairs for pairs in seen)
+    # the weights from before the copy: the new channel still wins (almost) nothing, the source its whole region
+    assert all(share < 0.02 and src_pixels > 0 for pairs in seen for share, src_pixels in pairs), seen
+
+
 def test_a_training_run_reseeds_the_weakest_channel_when_none_is_dead(tmp_path):
     for weakest, expect in ((0.0, False), (10.0, True)):  # no channel counts as dead (share < 0): only the merge move acts
         cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.0, reseed_weakest=weakest, **{**SMALL, "m": 8})
@@ -383,6 +401,36 @@ def test_hard_rendering_uses_argmax_weights_with_the_soft_gradient():
     assert g is not None and g.abs().sum() > 0  # the gradient reaches Network A through the soft weights
 
 
+def test_gumbel_sampled_rendering_breaks_shared_pixels_apart():
+    from deeprig_lite import networks, procedure, skinning
+
+    g = torch.Generator().manual_seed(0)
+    half = torch.zeros(1, 3, 64, 64)
+    half[:, :2] = 0.5  # every pixel shared by channels 0 and 1
+    draws = torch.stack([procedure.gumbel_sample(half, 0.5, g) for _ in range(50)])  # (50, 1, 3, 64, 64)
+    torch.testing.assert_close(draws.sum(2), torch.ones(50, 1, 64, 64))  # each sample is a partition of unity
+    assert draws[:, :, 2].max() < 1e-6  # a channel with no weight is never drawn
+    assert abs(float(draws[:, :, 0].mean()) - 0.5) < 0.02  # on average the shares are kept ...
+    assert float((draws[:, :, 0] - 0.5).abs().mean()) > 0.3  # ... but a single draw mostly picks one of the two
+    onehot = torch.nn.functional.one_hot(torch.randint(0, 3, (1, 64, 64), generator=g), 3).permute(0, 3, 1, 2).float()
+    torch.testing.assert_close(procedure.gumbel_sample(onehot, 0.5, g), onehot)  # owned pixels stay with their channel
+    # in Procedure A: the rendered output changes with the draw, the returned weights do not
+    torch.manual_seed(0)
+    net_a, net_b = networks.NetworkA(m=3), networks.make_network_b(m=3, n=2, design="keypoints", seed=0)
+    stack = torch.rand(2, 3, 4, 32, 32)
+    soft = procedure.procedure_a(net_a, net_b, stack)
+    a = procedure.procedure_a(net_a, net_b, stack, sample=0.5, generator=torch.Generator().manual_seed(1))
+    b = procedure.procedure_a(net_a, net_b, stack, sample=0.5, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(a.weights, soft.weights)
+    assert (a.output - b.output).abs().max() > 1e-3
+    ref = skinning.render_eq32(stack[:, 0], procedure.gumbel_sample(soft.weights, 0.5, torch.Generator().manual_seed(1)), a.tinv)
+    torch.testing.assert_close(a.output, ref)
+    procedure.l2(a.output, stack[:, 1:]).backward()
+    assert net_a.weights_out.weight.grad.abs().sum() > 0  # the draw is differentiable in the weights
+    with pytest.raises(ValueError, match="sample"):
+        training.TrainConfig(sample=-1.0, **SMALL).resolved()
+
+
 def test_removal_cost_is_zero_for_a_channel_that_moves_like_its_neighbour():
     from deeprig_lite import characters, procedure, skinning, transforms
 
@@ -420,6 +468,18 @@ def test_channel_fit_counts_won_pixels_when_asked():
     torch.testing.assert_close(won, torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
 
+def _before_a_split(net, bind, labels, inside, steps=60):
+    """The state a re-seeding meets: Network A trained to `labels` (channels 0 and 1), channel 2 made a copy of channel 1."""
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(steps):
+        ce = torch.nn.functional.cross_entropy(net.weight_logits(net.logits(bind), bind), labels, reduction="none")[inside]
+        opt.zero_grad()
+        ce.mean().backward()
+        opt.step()
+    with torch.no_grad():
+        net.weights_out.weight[2], net.weights_out.bias[2] = net.weights_out.weight[1], net.weights_out.bias[1]
+
+
 def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
     from deeprig_lite import networks
 
@@ -439,12 +499,40 @@ def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
     torch.manual_seed(0)
     net = networks.NetworkA(m=3)
     bind = torch.rand(1, 4, S, S) * fg
+    _before_a_split(net, bind, w.argmax(1), fg[:, 0] > 0)
     before = torch.nn.functional.cross_entropy(net.logits(bind), target, reduction="none")[where].mean().item()
-    after = training.teach_split(net, bind, target, where, steps=30, lr=3e-3)
+    params = {k: v.clone() for k, v in net.state_dict().items()}
+    after = training.teach_split(net, bind, target, where, [2], steps=300)
     assert after < 0.5 * before
     with torch.no_grad():
         lab = net(bind).argmax(1)[0]
-    assert (lab[14:18, 26:30] == 2).float().mean() > 0.9 and (lab[14:18, 12:16] == 1).float().mean() > 0.9
+    assert (lab[14:18, 26:30] == 2).float().mean() > 0.9 and (lab[14:18, 12:16] == 2).float().mean() < 0.1
+    # only the new channel's row of the output layer learned
+    changed = [k for k, v in net.state_dict().items() if not torch.equal(v, params[k])]
+    assert changed == ["weights_out.weight", "weights_out.bias"], changed
+    assert torch.equal(net.weights_out.weight[:2], params["weights_out.weight"][:2]) and torch.equal(net.weights_out.bias[:2], params["weights_out.bias"][:2])
+
+
+def test_teaching_a_split_moves_whole_superpixels_when_network_a_pools():
+    from deeprig_lite import characters, networks
+
+    d = characters.generate(1, characters.CharacterConfig(size=64, n=1), seed=5)
+    bind, parts = d["bind"], d["parts"][0]
+    arm = (parts >= 3) & (parts <= 5)  # the left arm: upper arm, forearm, hand
+    w = torch.stack([((parts >= 0) & ~arm).float(), arm.float(), torch.zeros_like(arm, dtype=torch.float)])[None]
+    fg = (parts >= 0).float()[None, None]
+    target, where = training.split_targets(w, fg, [(2, 1)])
+    torch.manual_seed(0)
+    net = networks.NetworkA(m=3, segments=5.0)
+    _before_a_split(net, bind, w.argmax(1), fg[:, 0] > 0)
+    training.teach_split(net, bind, target, where, [2], steps=300)
+    with torch.no_grad():
+        wt = net(bind)
+    torch.testing.assert_close(networks.segment_mean(wt, net.segments(bind)), wt, atol=1e-4, rtol=0)  # one value per superpixel
+    lab = wt.argmax(1)[0]
+    assert (lab[(target[0] == 2) & where[0]] == 2).float().mean() > 0.9  # the hand end of the arm went to the new channel
+    assert (lab[(target[0] == 1) & where[0]] == 2).float().mean() < 0.3  # the shoulder end stayed with the source
+    assert (lab[(parts >= 0) & ~arm] == 0).all()  # and the body with its channel
 
 
 @pytest.mark.parametrize("field, value, msg", [
