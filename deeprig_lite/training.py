@@ -899,7 +899,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     trial = {**saved, "start": step, "until": step + cfg.reseed_trial, "pairs": merged}
             if pairs and cfg.reseed_teach:
                 with torch.no_grad():  # the source's region as it was before the re-seeding (its copy shares it now)
-                    target, where = split_targets(train_out.weights.detach(), procedure.bind_foreground(stack), pairs)
+                    target, where = split_targets(train_out.weights, procedure.bind_foreground(stack), pairs)
                 with torch.enable_grad():
                     teach_split(rig.net_a, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
             if pairs:

@@ -476,8 +476,8 @@ def _before_a_split(net, bind, labels, inside, steps=60):
         opt.zero_grad()
         ce.mean().backward()
         opt.step()
-    with torch.no_grad():
-        net.weights_out.weight[2], net.weights_out.bias[2] = net.weights_out.weight[1], net.weights_out.bias[1]
+    for param in (net.weights_out.weight, net.weights_out.bias):  # the re-seeding's own copy, without its noise
+        training._copy_rows(param, None, [2], [1], 0.0, None)
 
 
 def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
