@@ -59,7 +59,7 @@ def channel_centres(weights: torch.Tensor) -> torch.Tensor:
 
 
 def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, steps: int,
-                      lr: float = 0.02, composite: str = "sum") -> torch.Tensor:
+                      lr: float = 0.02, composite: str = "sum", free: torch.Tensor | None = None) -> torch.Tensor:
     """Analysis by synthesis (our addition): correct Network B's inverse transforms per sample by
     `steps` Adam steps on the reconstruction error, the weights held fixed.
 
@@ -67,7 +67,8 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     the channel's weights and a shift δt (normalised units, so `lr` is in radians and half-images):
     `T⁻¹_ref = C(δ) ∘ T⁻¹`. bind `(B, C, S, S)`, weights `(B, m, S, S)`, tinv `(B, n, m, 2, 3)`,
     targets `(B, n, C, S, S)` -> `(B, n, m, 2, 3)`: the correction carries no gradient, `tinv`'s
-    own gradient passes through (the loss at the refined transforms trains both networks)."""
+    own gradient passes through (the loss at the refined transforms trains both networks).
+    free `(B, m)` bool: only these joints are corrected (None: all)."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     if steps == 0:
@@ -78,6 +79,8 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     half = torch.tensor([W / 2, H / 2], dtype=w.dtype, device=w.device)
 
     def correction(d):  # d (B, n, m, 3) -> (B, n, m, 2, 3) pixels
+        if free is not None:
+            d = d * free[:, None, :, None].to(d.dtype)
         shift = d[..., 1:] * half
         return transforms.compose(transforms.rigid(torch.zeros_like(d[..., 0]), shift[..., 0], shift[..., 1]),
                                   transforms.rotation_about(d[..., 0], centre))

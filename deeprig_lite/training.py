@@ -19,9 +19,11 @@ channels that move alike, `reseed_weakest` the channel whose removal costs least
 `reseed_trial` it is kept only if a probe stack's loss some steps later beats its recent trend, as
 split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges "dead" on the pixels a
 channel wins, `reseed_teach` starts the copy on the far half of its source's region by training its row
-of Network A's output layer alone), a size curriculum (`small_size`, `small_until`), an entropy term
-that sharpens the weights (`sharpen`), a falling learning rate (`lr_final`), the normalized composite of
-the moved layers (`composite`), rendering with hard weights late in the run (`hard_from`) or with
+of Network A's output layer alone — and with `teach_keypoints` the copy's keypoint —,
+`reseed_source="gain"` splits the channel whose far half gains most from a transform of its own), a size
+curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
+falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
+with hard weights late in the run (`hard_from`) or with
 Gumbel-softmax samples of them (`sample`), an edge-aware smoothness of the weights (`edge_smooth`),
 Network B reading pooled images (`b_read_size`), analysis by synthesis (`refine`, `refine_b`, `distill`:
 Network B's transforms corrected per sample through the renderer), keypoints tied to their channels
@@ -64,7 +66,8 @@ RECIPES = {
     # Network B regressing the transforms from the whole stack
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
-                   small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False),
+                   small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
+                   reseed_teach=0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -72,24 +75,27 @@ RECIPES = {
     # reads larger images pooled to 32² (at 64², 1.6x the steps in the same time); streamed characters
     # larger than 32² train at 32² for the first half of the run (a size curriculum; for the stream only, see FOR_FILES);
     # Network A's logits are averaged over the bind image's superpixels (Felzenszwalb, scale 5), and a channel is dead
-    # when it wins (argmax) less than 1 % of the pixels
+    # when it wins (argmax) less than 1 % of the pixels; in the stream, the channel split is the one whose far half gains
+    # most from a transform of its own (split_gains), and the copy is taught that half (teach_split; for the stream only)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
-                  small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True),
+                  small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
+                  reseed_teach=10),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
-                 "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won")
+                 "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
-# in the 10-minute benchmark, round 5)
-FOR_FILES = {"parts": dict(small_size=0, small_until=0.0)}
+# in the 10-minute benchmark, round 5); splits ranked by gain, with every event at 64², cost 31 % of the steps and
+# 0.15 of part mIoU on character 0 (round 10)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
-                        "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False}
+                        "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -140,7 +146,9 @@ class TrainConfig:
     reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
     reseed_won: bool | None = None  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
     reseed_until: float = 0.8  # re-seeding stops at this fraction of the run
-    reseed_teach: int = 0  # steps on the copy's output row of Network A that start it on the far half of its source's region (0 = off)
+    reseed_teach: int | None = None  # steps on the copy's output row of Network A that start it on the far half of its source's
+    # region (0 = off) ...
+    teach_keypoints: bool = False  # ... and as many on the copy's heatmap row of the keypoint Network B, its keypoint to that half
     grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
     reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs < this share of the loss (0 = off)
@@ -148,7 +156,11 @@ class TrainConfig:
     extra_channels: int = 0  # train with m + this many channels, then switch off the ones whose removal costs least, one by one ...
     prune_start: float = 0.3  # ... from this fraction of the run (at re-seeding events) ...
     prune_until: float = 0.5  # ... until m are left by this fraction; the rig is then cut down to its m channels (0 extra = off)
-    reseed_source: str = "blame"  # re-seeded channels copy the one with the largest blamed error ("blame") or share ("mass")
+    reseed_source: str | None = None  # re-seeded channels copy the one with the largest blamed error ("blame"), share ("mass") or
+    # split gain ("gain": split_gains, how much the loss falls when its far half moves on its own)
+    gain_steps: int = 5  # split gains: refinement steps of the transforms, one and two per channel (procedure.refine_transforms) ...
+    gain_samples: int = 4  # ... on this many samples of the step's batch ...
+    gain_size: int = 0  # ... pooled to this side (0 = as they are)
     reseed_trial: int = 0  # a merge move (reseed_weakest / reseed_redundant) is a trial judged after this many steps on a fixed probe
     # stack: it is kept only if the probe's loss fell below what its trend over the last as many steps predicts, else the networks
     # and the optimiser go back to before it (0 = always kept)
@@ -222,8 +234,11 @@ class TrainConfig:
             raise ValueError("b_pivot needs the keypoint design of Network B (b_design='keypoints')")
         if self.b_equivariance and self.b_design != "keypoints":
             raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
-        if self.reseed_source not in ("blame", "mass"):
-            raise ValueError(f"reseed_source must be 'blame' or 'mass', got {self.reseed_source!r}")
+        if self.reseed_source not in ("blame", "mass", "gain"):
+            raise ValueError(f"reseed_source must be 'blame', 'mass' or 'gain', got {self.reseed_source!r}")
+        if self.gain_steps < 1 or self.gain_samples < 1 or self.gain_size < 0:
+            raise ValueError(f"gain_steps and gain_samples must be >= 1 and gain_size >= 0, got {self.gain_steps}, {self.gain_samples}, "
+                             f"{self.gain_size}")
         if self.reseed_trial < 0:
             raise ValueError(f"reseed_trial must be >= 0, got {self.reseed_trial}")
         if self.extra_channels < 0 or (self.extra_channels and (not 0 <= self.prune_start < self.prune_until <= self.reseed_until
@@ -422,7 +437,8 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
                          max_new: int = 2, noise: float = 0.05, seed: int = 0, redundant: list = (), join: list = (),
                          waiting: list = (), source: str = "blame", avoid: list = ()) -> list:
     """Restart up to `max_new` dead channels (share < `min_share`, then the `redundant` ones) as noisy
-    copies of the channels with the largest blamed error (see `channel_fit`), in Network A's output
+    copies of the channels with the largest `blame` (the blamed error of `channel_fit`, or any score:
+    with `source="gain"` the caller passes `split_gains`), in Network A's output
     layer and Network B's per-joint outputs. Growing: the `join` channels come first (beyond
     `max_new`), the `waiting` ones are neither restarted nor copied. `source="mass"` copies the
     channels with the largest share instead of the largest blame; `avoid` are not copied.
@@ -478,6 +494,44 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list) -> tuple
     return target, mask
 
 
+def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: int = 5, lr: float = 0.01, samples: int = 4,
+                composite: str = "sum", size: int = 0) -> torch.Tensor:
+    """Per channel `(m,)`: how much the reconstruction error of the first `samples` samples falls when
+    the channel is split as `split_targets` would split it — its far half a layer of its own — with
+    the transforms of the channel and of its far half refined per sample by `steps` Adam steps through
+    the renderer (`procedure.refine_transforms`), against the channel refined alone: the gain of the
+    split move, which split-and-merge EM ranks candidates by (Ueda et al. 2000). A channel that holds
+    two parts moving apart (a shin and its foot) gains; one whose pixels all move alike (a part, or one
+    of two channels sharing a part) gains nothing. All m candidates are rendered in one batch of
+    m · samples, on images average-pooled to `size` (0 = as they are)."""
+    w, tinv = out.weights[:samples].detach(), out.tinv[:samples].detach()  # (b, m, S, S), (b, n, m, 2, 3)
+    stack = stack[:samples]
+    S = w.shape[-1]
+    if size and size < S:  # the same weights, images and motions at size²: each transform in the smaller pixel grid
+        w = F.adaptive_avg_pool2d(w, size)
+        stack = F.adaptive_avg_pool2d(stack.flatten(0, 1), size).view(*stack.shape[:3], size, size)
+        tinv = transforms.to_pixel(transforms.to_normalized(tinv, S, S), size, size)
+    b, m = w.shape[:2]
+    bind, targets = stack[:, 0].repeat(m, 1, 1, 1), stack[:, 1:].repeat(m, 1, 1, 1, 1)  # candidate-major: (m·b, ...)
+    fg = procedure.bind_foreground(stack)
+
+    def refined_error(w, tinv, free):  # (m·b,) the error per sample after refining the `free` joints
+        t = procedure.refine_transforms(bind, w, tinv, targets, steps, lr, composite, free=free)
+        with torch.no_grad():
+            return (skinning.render_eq32(bind, w, t, check=False, composite=composite) - targets).square().sum((1, 2, 3, 4))
+
+    far = torch.stack([split_targets(w, fg, [(m, j)])[0] == m for j in range(m)]).to(w.dtype)[:, :, None]  # (m, b, 1, S, S)
+    rig = w[None].repeat(m, 1, 1, 1, 1)  # (m, b, m, S, S): candidate j's rig ...
+    own = torch.diagonal(rig, dim1=0, dim2=2).permute(3, 0, 1, 2)[:, :, None]  # (m, b, 1, S, S) channel j in candidate j
+    eye = torch.eye(m, dtype=w.dtype, device=w.device)[:, None, :, None, None]  # (m, 1, m, 1, 1)
+    split = torch.cat([rig - eye * own * far, own * far], 2).flatten(0, 1)  # ... with j's far half as channel m: (m·b, m+1, S, S)
+    tsplit = torch.cat([tinv[None].expand(m, *tinv.shape), tinv.permute(2, 0, 1, 3, 4)[:, :, :, None]], 3).flatten(0, 1)
+    alone = torch.eye(m, dtype=torch.bool, device=w.device).repeat_interleave(b, 0)  # (m·b, m): channel j free in candidate j
+    one = refined_error(rig.flatten(0, 1), tinv.repeat(m, 1, 1, 1, 1), alone)
+    two = refined_error(split, tsplit, torch.cat([alone, torch.ones_like(alone[:, :1])], 1))
+    return (one - two).view(m, b).sum(1)
+
+
 def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,
                 lr: float = 1e-2) -> float:
     """A few Adam steps (an optimiser of its own) on the rows of Network A's output layer that give
@@ -504,6 +558,39 @@ def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Ten
         opt.step()
     opt.zero_grad(set_to_none=True)
     return float(ce.detach())
+
+
+def teach_keypoints(net_b, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,
+                    lr: float = 1e-2) -> float:
+    """The keypoint design's counterpart of `teach_split`: a few Adam steps (an optimiser of its own) on
+    the heatmap rows of Network B's output layer that give the re-seeded `channels`, towards putting
+    each copy's keypoint in the bind image `(B, C, S, S)` at the centre of its half (`target == j` on
+    `mask`, normalised units as `procedure.keypoint_pivot_tie`), so that it turns and moves with the
+    part it is to hold instead of with its source's keypoint; no other row changes. The heatmap reads
+    each image alone, so a keypoint taught on the bind images finds the part in the targets too.
+    Returns the last mean squared distance (normalised units)."""
+    out = net_b.out
+    rows = torch.zeros(out.weight.shape[0], dtype=torch.bool, device=out.weight.device)
+    rows[list(channels)] = True  # rows j < m are the heatmaps (r · m + j, r = 0)
+    B, _, H, W = bind.shape
+    xy = transforms.pixel_grid(H, W, bind.dtype, bind.device)  # (S, S, 2)
+    half = torch.stack([(target == j) & mask for j in channels], 1).to(bind.dtype)  # (B, k, S, S)
+    count = half.sum((2, 3))  # (B, k)
+    centre = torch.einsum("bkhw,hwc->bkc", half, xy) / count.clamp_min(1)[..., None]
+    centre = (2 * centre + 1) / torch.tensor([W, H], dtype=bind.dtype, device=bind.device) - 1  # (B, k, 2) normalised
+    held = count > 0  # (B, k) samples where the copy has a half to go to
+    opt = torch.optim.Adam([out.weight, out.bias], lr=lr)
+    err = torch.zeros(())
+    for _ in range(steps):
+        kp = net_b.keypoints(bind)[0][:, list(channels)]  # (B, k, 2)
+        err = (kp - centre).square().sum(-1)[held].mean()
+        opt.zero_grad(set_to_none=True)
+        err.backward()
+        out.weight.grad[~rows] = 0
+        out.bias.grad[~rows] = 0
+        opt.step()
+    opt.zero_grad(set_to_none=True)
+    return float(err.detach()) if held.any() else 0.0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -709,8 +796,6 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         evaluate_fn = part_quality
     rank, world = _dist_info()
     distributed = world > 1
-    if distributed and cfg.reseed_teach:
-        raise ValueError("reseed_teach trains Network A on one rank's batch: it is not supported with several processes")
     if cfg.threads:
         runtime.setup_torch(cfg.threads)
     device = runtime.device(cfg.device)
@@ -892,6 +977,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                         before = probe_log[step]
                         trend = min(1.0, before / probe_log.get(step - cfg.reseed_trial, before))
                         saved = {"before": before, "expected": before * trend, "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
+                if cfg.reseed_source == "gain" and ((share < cfg.reseed_share).any() or redundant or join):  # a split is due
+                    blame = split_gains(train_out, stack, cfg.gain_steps, samples=cfg.gain_samples, composite=rig.composite,
+                                        size=cfg.gain_size)
+                    if distributed:
+                        dist.all_reduce(blame)
                 pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
                                              redundant=redundant, join=join, waiting=waiting, source=cfg.reseed_source, avoid=tabu)
                 merged = [(d, k) for d, k in pairs if d in redundant]
@@ -902,6 +992,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     target, where = split_targets(train_out.weights, procedure.bind_foreground(stack), pairs)
                 with torch.enable_grad():
                     teach_split(rig.net_a, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
+                    taught = [rig.net_a.weights_out]
+                    if cfg.teach_keypoints and isinstance(rig.net_b, networks.KeypointNetworkB):
+                        teach_keypoints(rig.net_b, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
+                        taught.append(rig.net_b.out)
+                if distributed:  # each rank taught the copies on its own batch: they go on with the mean (the other rows are equal)
+                    with torch.no_grad():
+                        for param in (p for layer in taught for p in (layer.weight, layer.bias)):
+                            dist.all_reduce(param)
+                            param /= world
             if pairs:
                 terms["reseeded"] = pairs
             if cfg.extra_channels and rig.net_a.config.m > cfg.m and int(rig.net_a.active.sum()) == cfg.m:

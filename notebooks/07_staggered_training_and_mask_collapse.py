@@ -23,7 +23,8 @@
 # 3. lock Network B for the first h epochs, as §3.4.2 suggests for low pose variance, and measure
 #    what it changes;
 # 4. meet the other collapse, of single channels: a channel that holds no pixels gets no gradient and
-#    stays dead — and restart dead channels as splits of the worst-fitting one (our addition).
+#    stays dead — and restart dead channels as splits of another channel, chosen by the error it is
+#    blamed for or by what splitting it would gain (our addition).
 #
 # The thesis reports the collapse qualitatively; here it is a number, whatever it turns out to be.
 
@@ -130,11 +131,12 @@ for name, r in runs_b.items():
 # stay grouped with their neighbours. `reseed_every` restarts dead channels every so many steps as
 # a noisy copy of the channel whose pixels fit worst (`training.channel_fit` blames each channel for
 # the reconstruction error its moved layer covers): the two copies share that channel's pixels, and
-# the noise lets each drift to the pixels its transform fits — the "split" move of k-means. The
-# recipe calls a channel dead when it wins (argmax) less than 1 % of the character's pixels
-# (`reseed_won`): with Network A's weights pooled over superpixels, a channel can keep a soft share
-# of a large superpixel without winning any of it (results/rig_quality.md, round 8). Two runs of the
-# `parts` recipe (keypoint Network B), without and with it:
+# the noise lets each drift to the pixels its transform fits — the "split" move of k-means (which
+# channel to copy, and how the copy starts, are refined below). The recipe calls a channel dead
+# when it wins (argmax) less than 1 % of the character's pixels (`reseed_won`): with Network A's
+# weights pooled over superpixels, a channel can keep a soft share of a large superpixel without
+# winning any of it (results/rig_quality.md, round 8). Two runs of the `parts` recipe (keypoint
+# Network B), without and with it:
 
 # %%
 RESEED = 3 if SMOKE else 50  # steps between re-seedings
@@ -203,15 +205,56 @@ for teach in (0, 10):
 
 # %% [markdown]
 # Untaught, the two copies do not split the region: one of them takes all of it (in our full-size run
-# of this notebook the copy took 1.00 of both halves; taught, 0.71 of its own and 0.31 of the
-# source's, and 6.6 % of the other pixels against 4.0 % untaught), and the other is dead again at the
-# next count. On round 8's streaming rig at 64² the copy took 0.87 of its half and 0.05 of the other,
+# of this notebook the copy of a forearm + hand channel took 1.00 of both halves; taught, 0.98 of its
+# own and 0.06 of the source's, and 1.9 % of the other pixels against 2.1 % untaught), and the other
+# is dead again at the next count. On round 8's streaming rig at 64² the copy took 0.87 of its half and 0.05 of the other,
 # on 32 other characters 3.5 % of the pixels, and no other pixel changed; through the whole of Network
 # A (as the option first did) 10 steps re-labelled 67 % of the other channels' pixels — a fresh Adam
 # moves every parameter by about its learning rate per step. In 10-minute streaming runs the taught
 # copies lived (17–33 re-seeding events instead of 53–64), yet part mIoU and grouping came out the
 # same as without teaching (round 9 of the results): the spare channels went to a second chest or
-# upper-arm channel instead of the fused foot or hand. Teaching stays an option, off in the recipe.
+# upper-arm channel instead of the fused foot or hand — the channels to split were chosen by the
+# error they are blamed for (below).
+
+# %% [markdown]
+# Which channel to split? The blamed error favours large channels (a chest carries more error than a
+# hand because it covers more pixels), so the copies went to a second chest channel. Split-and-merge
+# EM ranks split candidates by how much the split would gain (Ueda et al. 2000): `training.split_gains`
+# cuts each channel as `split_targets` would, gives its far half a transform of its own, refines the
+# two transforms per sample through the renderer for a few steps (`procedure.refine_transforms`
+# with `free` joints) and compares the error with the channel refined alone. A channel that holds a
+# shin and its foot gains; one whose pixels all move alike gains nothing, however large it is
+# (`reseed_source="gain"`). What the two rankings pick on the rig above, with the true parts each
+# channel holds most of:
+
+# %%
+parts = held["parts"][:8]
+lab = out.weights.argmax(1)  # (8, S, S)
+
+
+def holds(j):  # the true parts that make up at least a quarter of channel j's pixels
+    count = torch.bincount(parts[(lab == j) & (parts >= 0)], minlength=len(characters.PART_NAMES))
+    return "+".join(characters.PART_NAMES[p] for p in torch.argsort(count, descending=True)[:2] if count[p] > 0.25 * count.sum()) or "-"
+
+
+gain = training.split_gains(out, stack, steps=5, samples=8, composite=rig0.composite)
+for name, score in (("blamed error", blame), ("split gain", gain)):
+    alive = [int(j) for j in torch.argsort(score, descending=True) if share[j] >= 0.01]
+    print(f"{name:>12}: " + ", ".join(f"{j} ({holds(j)}, {float(score[j]):.3g})" for j in alive[:4]))
+
+# %% [markdown]
+# In our full-size run both put the right forearm + hand first; behind it the blamed error lists the
+# chest, the pelvis and the head (40.7, 31.3, 24 against 48.7), the gain the chest far behind (5.5
+# against 19.6) and then two more fused channels (upper arm + forearm, thigh + shin). On round 8's
+# 64² streaming rig the two channels with the largest gain were forearm + hand and shin + foot on
+# each of three batches of fresh characters; by blame, a large part was first or second on five of
+# six batches (round 10 of the results). In
+# 10-minute streaming runs, ranking the splits by gain and teaching the copy its half raised part
+# mIoU on five of seven paired seeds (mean 0.696 vs 0.653) and the grouped channels from 3.45 to
+# 2.85 per character (round 10 of the results), so
+# the `parts` recipe does both in the stream (`reseed_source="gain"`, `reseed_teach` 10); on one
+# character's poses, where every re-seeding event is at full size, the gains cost too many steps and
+# the recipe keeps the blamed error there.
 
 # %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
@@ -226,8 +269,9 @@ for teach in (0, 10):
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.
 # - Locking the mask head (and, separately, Network B) are options of the trainer
 #   (`lock_mask_epochs`, `lock_b_epochs`); the tables above say what they did in this budget.
-# - Single channels die too; re-seeding them as splits of the worst-fitting channel keeps all of
-#   them in use (`reseed_every`).
+# - Single channels die too; re-seeding them as splits of another channel keeps all of them in use
+#   (`reseed_every`); in the stream the recipe splits the channel that gains most from it and teaches
+#   the copy its half (`reseed_source="gain"`, `reseed_teach`).
 #
 # ## Exercises
 # 1. Raise `EPOCHS` and watch whether the unlocked run's share climbs towards 1.

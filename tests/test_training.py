@@ -141,13 +141,18 @@ def test_fixed_dataset_split_and_load_run(tmp_path):
 
 
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
-def test_two_cpu_ranks_hold_identical_parameters(tmp_path):
+@pytest.mark.parametrize("options", [{}, {"reseed_every": 2, "reseed_share": 0.3, "reseed_source": "gain", "gain_steps": 1,
+                                          "gain_samples": 2, "reseed_teach": 2,
+                                          "teach_keypoints": True}], ids=["plain", "taught-splits"])
+def test_two_cpu_ranks_hold_identical_parameters(tmp_path, options):
     script = tmp_path / "ddp.py"
     script.write_text(f"""
 import sys, torch, deeprig_lite
 from deeprig_lite import training
-cfg = training.TrainConfig(epochs=1, seed=1, **{SMALL!r})
+cfg = training.TrainConfig(epochs=1, seed=1, **{SMALL!r}, **{options!r})
 res = training.train(cfg, sys.argv[1], quiet=True)
+if {bool(options)!r}:  # the re-seeding happened, with its teaching
+    assert any("reseeded" in line for line in open(sys.argv[1] + "/steps.jsonl"))
 rank = torch.distributed.get_rank()
 flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
 torch.save(flat, sys.argv[1] + f"/params_{{rank}}.pt")
@@ -237,6 +242,8 @@ def test_a_training_run_teaches_the_split_from_the_weights_the_channel_was_judge
     seen, split = [], training.split_targets
 
     def spy(weights, fg, pairs):
+        if any(new >= weights.shape[1] for new, _ in pairs):  # split_gains' candidate cuts (the far half as channel m)
+            return split(weights, fg, pairs)
         won = (procedure.hard_weights(weights) * fg).sum((2, 3))  # (B, m) pixels won, as channel_fit judges them
         seen.append([(float((won[:, new] / won.sum(1)).mean()), int(won[:, src].sum())) for new, src in pairs])
         return split(weights, fg, pairs)
@@ -535,8 +542,93 @@ def test_teaching_a_split_moves_whole_superpixels_when_network_a_pools():
     assert (lab[(parts >= 0) & ~arm] == 0).all()  # and the body with its channel
 
 
+def test_a_reseeded_copys_keypoint_is_taught_to_the_centre_of_its_half():
+    from deeprig_lite import characters, networks, transforms
+
+    S = 32
+    d = characters.generate(4, characters.CharacterConfig(size=S, n=1), seed=3)
+    names = d["part_names"]
+    hand = names.index("l_hand")
+    target = d["parts"].clone()  # (4, S, S) the copy (channel 3) is to take the left hand ...
+    where = target == hand
+    target[where] = 3
+    torch.manual_seed(0)
+    net = networks.KeypointNetworkB(networks.NetworkBConfig(m=4, n=1, design="keypoints"))
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    with torch.no_grad():
+        kp0 = net.keypoints(d["bind"])[0]  # (4, 4, 2)
+    xy = transforms.pixel_grid(S, S)
+    centre = torch.einsum("bhw,hwc->bc", where.float(), xy) / where.sum((1, 2))[:, None]
+    centre = (2 * centre + 1) / S - 1  # (4, 2) normalised: where the hand is in each bind image
+    err = training.teach_keypoints(net, d["bind"], target, where, [3], steps=300, lr=3e-2)
+    with torch.no_grad():
+        kp = net.keypoints(d["bind"])[0]
+    # towards the hand (an untrained network's features place it only roughly: 0.86 -> 0.56 normalised units)
+    assert (kp[:, 3] - centre).norm(dim=-1).mean() < 0.75 * (kp0[:, 3] - centre).norm(dim=-1).mean()
+    assert err == pytest.approx(float((kp[:, 3] - centre).square().sum(-1).mean()), rel=0.5)
+    torch.testing.assert_close(kp[:, :3], kp0[:, :3])  # the other joints' keypoints do not move ...
+    changed = [k for k, v in net.state_dict().items() if not torch.equal(v, before[k])]
+    assert changed == ["out.weight", "out.bias"], changed  # ... only the output layer's row of the copy's heatmap learned
+    rows = torch.ones(net.out.weight.shape[0], dtype=torch.bool)
+    rows[3] = False
+    assert torch.equal(net.out.weight[rows], before["out.weight"][rows]) and torch.equal(net.out.bias[rows], before["out.bias"][rows])
+
+
+def test_split_gains_pick_the_channel_that_holds_two_parts_moving_apart():
+    from deeprig_lite import characters, procedure, skinning, transforms
+
+    S = 32
+    d = characters.generate(4, characters.CharacterConfig(size=S, n=3), seed=5)
+    names = d["part_names"]
+    w = characters.idealised_weights(d["parts"])  # (4, 15, S, S) the true parts ...
+    truth = transforms.invert(d["target_transforms"])  # (4, 3, 15, 2, 3)
+    targets = skinning.render_eq32(d["bind"], w, truth, composite="normalized")  # ... reproduce these targets exactly
+    shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
+    w[:, shin] += w[:, foot]  # the foot carried by the shin's channel and transform
+    w[:, foot] = 0.5 * w[:, chest]  # the foot's channel a second channel of the chest, moving with it
+    w[:, chest] *= 0.5
+    tinv = truth.clone()
+    tinv[:, :, foot] = truth[:, :, chest]
+    stack = torch.cat([d["bind"][:, None], targets], 1)
+    out = procedure.ProcedureOutput(None, w, tinv, None, None)
+    gain = training.split_gains(out, stack, steps=5, lr=0.01, samples=4, composite="normalized", size=0)
+    assert gain.shape == (15,) and int(gain.argmax()) == shin, gain
+    assert gain[shin] > 0.1 and (gain[torch.arange(15) != shin] < 0.3 * gain[shin]).all(), gain  # a shared chest gains nothing
+    # pooled to a smaller side and on fewer samples: the same shapes, finite
+    assert torch.isfinite(training.split_gains(out, stack, steps=2, samples=2, composite="normalized", size=16)).all()
+    # only the free joints are refined
+    free = torch.zeros(4, 15, dtype=torch.bool)
+    free[:, shin] = True
+    moved = procedure.refine_transforms(d["bind"], w, tinv, targets, 3, 0.01, "normalized", free=free)
+    assert torch.equal(moved[:, :, ~free[0]], tinv[:, :, ~free[0]]) and not torch.equal(moved[:, :, shin], tinv[:, :, shin])
+
+
+def test_a_training_run_splits_by_gain(tmp_path, monkeypatch):
+    gains, calls = [], []  # the gains computed, and per re-seeding call (the scores it ranked sources by, the gains just computed)
+    split_gains, reseed = training.split_gains, training.reseed_dead_channels
+
+    def spy_gains(*args, **kwargs):
+        gains.append(split_gains(*args, **kwargs))
+        return gains[-1]
+
+    def spy_reseed(rig, opt, share, blame, *args, **kwargs):
+        calls.append((blame.clone(), gains[-1] if gains and len(gains) > sum(g is not None for _, g in calls) else None))
+        return reseed(rig, opt, share, blame, *args, **kwargs)
+
+    monkeypatch.setattr(training, "split_gains", spy_gains)
+    monkeypatch.setattr(training, "reseed_dead_channels", spy_reseed)
+    cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.1, reseed_source="gain", gain_steps=2, gain_samples=2,
+                               **{**SMALL, "m": 8})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    events = [e for e in _losses(tmp_path / "run") if "reseeded" in e]
+    assert gains and len(gains) == len(events)  # the gains are computed when a split is due, and only then ...
+    assert all(torch.equal(blame, g) for blame, g in calls if g is not None)  # ... and the sources are ranked by them
+
+
 @pytest.mark.parametrize("field, value, msg", [
     ("composite", "over", "composite must be one of"),
+    ("gain_steps", 0, "gain_steps and gain_samples must be >= 1"),
+    ("gain_size", -1, "gain_size >= 0"),
     ("hard_from", 0.0, "hard_from and reseed_until"),
     ("reseed_until", 1.5, "hard_from and reseed_until"),
     ("edge_sigma", 0.0, "edge_sigma > 0"),
