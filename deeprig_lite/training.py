@@ -438,7 +438,8 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
                          waiting: list = (), source: str = "blame", avoid: list = ()) -> list:
     """Restart up to `max_new` dead channels (share < `min_share`, then the `redundant` ones) as noisy
     copies of the channels with the largest `blame` (the blamed error of `channel_fit`, or any score:
-    with `source="gain"` the caller passes `split_gains`), in Network A's output
+    with `source="gain"` the caller passes `split_gains`, or a function returning one, called only when
+    a channel is to be re-seeded), in Network A's output
     layer and Network B's per-joint outputs. Growing: the `join` channels come first (beyond
     `max_new`), the `waiting` ones are neither restarted nor copied. `source="mass"` copies the
     channels with the largest share instead of the largest blame; `avoid` are not copied.
@@ -446,6 +447,10 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     skip = {int(j) for j in (*join, *waiting)}
     dead = [int(j) for j in torch.argsort(share) if share[j] < min_share and int(j) not in skip]
     dead = [int(j) for j in join] + (dead + [int(j) for j in redundant if int(j) not in dead and int(j) not in skip])[:max_new]
+    if not dead:
+        return []
+    if callable(blame):  # a score that costs something (split_gains): computed only now that a split is due
+        blame = blame()
     order = torch.argsort(share if source == "mass" else blame, descending=True)
     alive = [int(j) for j in order if share[j] >= min_share and int(j) not in dead and int(j) not in skip and int(j) not in avoid]
     pairs = list(zip(dead, alive))
@@ -540,24 +545,29 @@ def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Ten
     instead of sharing them, and no other channel's weights change. (Taught through the whole of
     Network A instead, 10 steps at 1e-3 re-labelled 67 % of the other channels' pixels: a fresh Adam
     moves every parameter by about lr per step.) Returns the last cross-entropy."""
-    out = net_a.weights_out
-    rows = torch.zeros(out.weight.shape[0], dtype=torch.bool, device=out.weight.device)
-    rows[list(channels)] = True
-    opt = torch.optim.Adam([out.weight, out.bias], lr=lr)
-    ce = torch.zeros(())
     m = net_a.config.m
     with torch.no_grad():
         feats = net_a.features(bind)  # (B, c, h2, w2) what the output layer reads: fixed while only it learns
+    return _train_rows(net_a.weights_out, channels, lambda: F.cross_entropy(
+        net_a.weight_logits(net_a.output_logits(feats, bind.shape[-2:])[:, :m], bind), target, reduction="none")[mask].mean(), steps, lr)
+
+
+def _train_rows(layer: nn.Module, rows: list, loss_fn, steps: int, lr: float) -> float:
+    """`steps` Adam steps (an optimiser of its own) on `loss_fn()` that change only the output `rows` of
+    `layer`'s weight and bias (Adam leaves a row with zero gradients where it is). Returns the last loss."""
+    learn = torch.zeros(layer.weight.shape[0], dtype=torch.bool, device=layer.weight.device)
+    learn[list(rows)] = True
+    opt = torch.optim.Adam([layer.weight, layer.bias], lr=lr)
+    loss = torch.zeros(())
     for _ in range(steps):
-        ce = F.cross_entropy(net_a.weight_logits(net_a.output_logits(feats, bind.shape[-2:])[:, :m], bind), target,
-                             reduction="none")[mask].mean()
+        loss = loss_fn()
         opt.zero_grad(set_to_none=True)
-        ce.backward()
-        out.weight.grad[~rows] = 0  # only the copies' rows learn (Adam leaves a row with zero gradients where it is)
-        out.bias.grad[~rows] = 0
+        loss.backward()
+        layer.weight.grad[~learn] = 0
+        layer.bias.grad[~learn] = 0
         opt.step()
     opt.zero_grad(set_to_none=True)
-    return float(ce.detach())
+    return float(loss.detach())
 
 
 def teach_keypoints(net_b, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,
@@ -569,9 +579,6 @@ def teach_keypoints(net_b, bind: torch.Tensor, target: torch.Tensor, mask: torch
     part it is to hold instead of with its source's keypoint; no other row changes. The heatmap reads
     each image alone, so a keypoint taught on the bind images finds the part in the targets too.
     Returns the last mean squared distance (normalised units)."""
-    out = net_b.out
-    rows = torch.zeros(out.weight.shape[0], dtype=torch.bool, device=out.weight.device)
-    rows[list(channels)] = True  # rows j < m are the heatmaps (r · m + j, r = 0)
     B, _, H, W = bind.shape
     xy = transforms.pixel_grid(H, W, bind.dtype, bind.device)  # (S, S, 2)
     half = torch.stack([(target == j) & mask for j in channels], 1).to(bind.dtype)  # (B, k, S, S)
@@ -579,18 +586,11 @@ def teach_keypoints(net_b, bind: torch.Tensor, target: torch.Tensor, mask: torch
     centre = torch.einsum("bkhw,hwc->bkc", half, xy) / count.clamp_min(1)[..., None]
     centre = (2 * centre + 1) / torch.tensor([W, H], dtype=bind.dtype, device=bind.device) - 1  # (B, k, 2) normalised
     held = count > 0  # (B, k) samples where the copy has a half to go to
-    opt = torch.optim.Adam([out.weight, out.bias], lr=lr)
-    err = torch.zeros(())
-    for _ in range(steps):
-        kp = net_b.keypoints(bind)[0][:, list(channels)]  # (B, k, 2)
-        err = (kp - centre).square().sum(-1)[held].mean()
-        opt.zero_grad(set_to_none=True)
-        err.backward()
-        out.weight.grad[~rows] = 0
-        out.bias.grad[~rows] = 0
-        opt.step()
-    opt.zero_grad(set_to_none=True)
-    return float(err.detach()) if held.any() else 0.0
+    if not held.any():
+        return 0.0
+    # rows j < m of the output layer are the heatmaps (r · m + j, r = 0)
+    return _train_rows(net_b.out, channels, lambda: (net_b.keypoints(bind)[0][:, list(channels)] - centre).square().sum(-1)[held].mean(),
+                       steps, lr)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -977,12 +977,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                         before = probe_log[step]
                         trend = min(1.0, before / probe_log.get(step - cfg.reseed_trial, before))
                         saved = {"before": before, "expected": before * trend, "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
-                if cfg.reseed_source == "gain" and ((share < cfg.reseed_share).any() or redundant or join):  # a split is due
-                    blame = split_gains(train_out, stack, cfg.gain_steps, samples=cfg.gain_samples, composite=rig.composite,
-                                        size=cfg.gain_size)
-                    if distributed:
-                        dist.all_reduce(blame)
-                pairs = reseed_dead_channels(rig, opt, share.cpu(), blame.cpu(), cfg.reseed_share, seed=cfg.seed * 7919 + step,
+                score = blame.cpu()
+                if cfg.reseed_source == "gain":  # the split gains, computed only when a split is due (reseed_dead_channels calls it)
+                    def score():
+                        gains = split_gains(train_out, stack, cfg.gain_steps, samples=cfg.gain_samples, composite=rig.composite,
+                                            size=cfg.gain_size)
+                        if distributed:
+                            dist.all_reduce(gains)
+                        return gains.cpu()
+                pairs = reseed_dead_channels(rig, opt, share.cpu(), score, cfg.reseed_share, seed=cfg.seed * 7919 + step,
                                              redundant=redundant, join=join, waiting=waiting, source=cfg.reseed_source, avoid=tabu)
                 merged = [(d, k) for d, k in pairs if d in redundant]
                 if saved and merged:

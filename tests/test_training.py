@@ -612,8 +612,11 @@ def test_a_training_run_splits_by_gain(tmp_path, monkeypatch):
         return gains[-1]
 
     def spy_reseed(rig, opt, share, blame, *args, **kwargs):
-        calls.append((blame.clone(), gains[-1] if gains and len(gains) > sum(g is not None for _, g in calls) else None))
-        return reseed(rig, opt, share, blame, *args, **kwargs)
+        def score():  # what the re-seeding ranks the sources by, when it asks for it
+            value = blame() if callable(blame) else blame
+            calls.append((value.clone(), gains[-1] if gains and len(gains) > sum(g is not None for _, g in calls) else None))
+            return value
+        return reseed(rig, opt, share, score, *args, **kwargs)
 
     monkeypatch.setattr(training, "split_gains", spy_gains)
     monkeypatch.setattr(training, "reseed_dead_channels", spy_reseed)
