@@ -214,6 +214,11 @@ class NetworkA(nn.Module):
             self._segments_cache = (bind.detach().clone(), self.config.segments, seg)
         return seg
 
+    def use_segments(self, bind: torch.Tensor, segments: torch.Tensor) -> None:
+        """Take `bind_segments(bind, config.segments)` computed elsewhere (training makes the next batch's
+        on a thread): the next pass over these bind images reuses them."""
+        self._segments_cache = (bind.detach().clone(), self.config.segments, segments.to(bind.device))
+
     def mask_parameters(self):
         """Parameters that only feed the mask output (locked by staggered training, §3.4.2)."""
         return list(self.mask_out.parameters()) if self.mask_out is not None else []

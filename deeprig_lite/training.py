@@ -10,7 +10,8 @@ metrics when the data has ground truth), `steps.jsonl` (the loss of every step),
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a
 stream of fresh Dataset A characters (an "epoch" is `steps_per_epoch` steps) with a fixed held-out
 set of characters the model never trains on. Every batch is a pure function of (seed, rank, step),
-so a run killed at any point and resumed from its last checkpoint reproduces the same losses.
+so a run killed at any point and resumed from its last checkpoint reproduces the same losses; the next
+step's batch is made on a thread while a step trains (`prefetch`), which changes nothing but the time.
 
 Our additions for part discovery (results/rig_quality.md has the measurements): re-seeding dead channels
 (`reseed_every`: a channel that holds no pixels gets no gradient, so it is restarted as a noisy copy of
@@ -19,7 +20,8 @@ channels that move alike, `reseed_weakest` the channel whose removal costs least
 `reseed_trial` it is kept only if a probe stack's loss some steps later beats its recent trend, as
 split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges "dead" on the pixels a
 channel wins, `reseed_teach` starts the copy on the far half of its source's region by training its row
-of Network A's output layer alone — and with `teach_keypoints` the copy's keypoint —,
+of Network A's output layer alone — and with `teach_keypoints` the copy's keypoint, with `reseed_hold`
+again and again for some steps on the pair's joint region —,
 `reseed_source="gain"` splits the channel whose far half gains most from a transform of its own), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
 falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
@@ -67,7 +69,7 @@ RECIPES = {
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
-                   reseed_teach=0),
+                   reseed_teach=0, ema=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -76,26 +78,29 @@ RECIPES = {
     # larger than 32² train at 32² for the first half of the run (a size curriculum; for the stream only, see FOR_FILES);
     # Network A's logits are averaged over the bind image's superpixels (Felzenszwalb, scale 5), and a channel is dead
     # when it wins (argmax) less than 1 % of the pixels; in the stream, the channel split is the one whose far half gains
-    # most from a transform of its own (split_gains), and the copy is taught that half (teach_split; for the stream only)
+    # most from a transform of its own (split_gains), and the copy is taught that half (teach_split; for the stream only);
+    # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
-                  reseed_teach=10),
+                  reseed_teach=10, ema=0.98),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
-                 "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach")
+                 "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
+                 "ema")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
 # in the 10-minute benchmark, round 5); splits ranked by gain, with every event at 64², cost 31 % of the steps and
-# 0.15 of part mIoU on character 0 (round 10)
-FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0)}
+# 0.15 of part mIoU on character 0 (round 10); the average of the weights (ema) was measured in the stream only (round 11)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
-                        "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0}
+                        "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
+                        "ema": 0.0}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -149,6 +154,8 @@ class TrainConfig:
     reseed_teach: int | None = None  # steps on the copy's output row of Network A that start it on the far half of its source's
     # region (0 = off) ...
     teach_keypoints: bool = False  # ... and as many on the copy's heatmap row of the keypoint Network B, its keypoint to that half
+    reseed_hold: int = 0  # for this many steps after a taught split, the pair's region (the pixels either wins) is cut and taught
+    reseed_hold_every: int = 10  # ... again every this many steps, so that the split holds while Network B learns the copy's motion
     grow_from: int = 0  # growing: start with this many channels, switch the others on as splits of the worst-fitting one ... (0 = off)
     grow_until: float = 0.5  # ... at re-seeding events, all of them in use by this fraction of the run
     reseed_weakest: float = 0.0  # with no dead channel, also re-seed the one whose removal costs < this share of the loss (0 = off)
@@ -181,6 +188,9 @@ class TrainConfig:
     lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final over the last 30 % of the run (1 = constant)
     small_size: int | None = None  # size curriculum: images larger than this side (pixels) train at it first ... (0 = off)
     small_until: float | None = None  # ... until this fraction of the run (by steps or time); the test set stays full size
+    ema: float | None = None  # the rig evaluated and saved is an exponential moving average of the parameters, this decay per
+    # step, kept from the end of re-seeding (reseed_until) on (0 = off; None: the recipe's)
+    prefetch: bool = True  # make the next batch on a thread while a step trains (the same batches; False: on the main thread)
     checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
     snapshot: bool = True  # per-epoch snapshot images
     device: str | None = None  # None: CUDA when present
@@ -246,6 +256,11 @@ class TrainConfig:
             raise ValueError(f"extra_channels must be >= 0; pruning them needs 0 <= prune_start < prune_until <= reseed_until, "
                              f"re-seeding on (reseed_every > 0) and no growing (grow_from 0), got {self.extra_channels}, "
                              f"{self.prune_start}, {self.prune_until}, {self.reseed_until}, {self.reseed_every}, {self.grow_from}")
+        if not 0 <= self.ema < 1:
+            raise ValueError(f"ema (a decay per step) must be in [0, 1), got {self.ema}")
+        if self.reseed_hold < 0 or self.reseed_hold_every < 1 or (self.reseed_hold and not self.reseed_teach):
+            raise ValueError(f"reseed_hold must be >= 0, reseed_hold_every >= 1, and holding a split needs reseed_teach > 0, got "
+                             f"{self.reseed_hold}, {self.reseed_hold_every}, {self.reseed_teach}")
         if self.edge_smooth < 0 or self.edge_sigma <= 0 or self.reseed_weakest < 0 or self.reseed_teach < 0:
             raise ValueError(f"edge_smooth, reseed_weakest and reseed_teach must be >= 0 and edge_sigma > 0, got {self.edge_smooth}, "
                              f"{self.reseed_weakest}, {self.reseed_teach}, {self.edge_sigma}")
@@ -472,15 +487,19 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     return pairs
 
 
-def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list) -> tuple:
+def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: bool = False) -> tuple:
     """Where each re-seeded pair `(new, source)` should start: the source's pixels (its argmax region,
     inside the character) cut across their principal axis at their centroid, the half farther from
     the character's centre going to the new channel — a limb's region splits at its middle, between
-    its proximal and distal parts (principal-direction divisive partitioning, Boley 1998).
+    its proximal and distal parts (principal-direction divisive partitioning, Boley 1998). With
+    `union` the region is the pixels either channel of the pair wins (a split held in place).
     weights `(B, m, S, S)`, fg `(B, 1, S, S)` -> target labels `(B, S, S)` and the mask of the pixels
     they constrain `(B, S, S)`."""
     B, m, H, W = weights.shape
     lab = weights.argmax(1)  # (B, S, S)
+    if union:
+        for new, src in pairs:
+            lab = torch.where(lab == new, src, lab)
     inside = fg[:, 0] > 0.5
     xy = transforms.pixel_grid(H, W, weights.dtype, weights.device)  # (S, S, 2)
     body = (inside[..., None] * xy).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)[:, None]  # (B, 2) the character's centre
@@ -640,10 +659,16 @@ class _Data:
             self.has_gt = True
             self.meta = {"generator": "dataset_a (streaming)", "params": self.char_cfg.to_dict()}
 
-    def batch(self, step: int, progress: float = 1.0) -> dict:
-        """The batch of global step `step` (0-based) for this rank; `progress` (0-1) drives the size curriculum."""
+    def small_side(self, progress: float) -> int:
+        """The side the size curriculum trains at, at this `progress` (0: the data's own)."""
         cfg = self.cfg
-        small = cfg.small_size if cfg.small_size and cfg.small_size < self.size and progress < cfg.small_until else 0
+        return cfg.small_size if cfg.small_size and cfg.small_size < self.size and progress < cfg.small_until else 0
+
+    def batch(self, step: int, progress: float = 1.0, small: int | None = None) -> dict:
+        """The batch of global step `step` (0-based) for this rank; `progress` (0-1) drives the size curriculum
+        (or `small`, the side it gives, `small_side`)."""
+        cfg = self.cfg
+        small = self.small_side(progress) if small is None else small
         if cfg.data:
             epoch, k = divmod(step, self.steps_per_epoch)
             perm = np.random.default_rng([cfg.seed, self.rank, epoch]).permutation(len(self.train))
@@ -662,6 +687,42 @@ class _Data:
                 c["size"] = small
             return characters.generate(cfg.batch_size, characters.CharacterConfig(**c), seed=self.stream.batch_seed(step))
         return self.stream.batch(step)
+
+
+class _Prefetch:
+    """The next step's batch made on a thread while this step trains. A streamed batch is drawn and
+    rendered on the CPU, and its superpixels found there too (at 64², 42 and 22 ms of a 220 ms step on two
+    threads; most of it overlaps the step's convolutions: results/rig_quality.md, round 11). A batch is a
+    pure function of its step and side, so what training sees is the same, made ahead or not; a batch
+    made for another side than the step needs (the size curriculum switched) is made again."""
+
+    def __init__(self, data: "_Data", segments: float = 0.0, ahead: bool = True):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.data, self.segments = data, segments
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="deeprig-batch") if ahead else None
+        self.pending = None  # ((step, side), future)
+
+    def _make(self, step: int, small: int) -> dict:
+        b = self.data.batch(step, small=small)
+        if self.segments:
+            b["segments"] = networks.bind_segments(b["bind"], self.segments)
+        return b
+
+    def get(self, step: int, progress: float) -> dict:
+        """The batch of `step` at `progress`; starts making the one of `step + 1` (at the same side)."""
+        key = (step, self.data.small_side(progress))
+        if self.pool is None:
+            return self._make(*key)
+        hit = self.pending is not None and self.pending[0] == key
+        b = self.pending[1].result() if hit else self._make(*key)
+        self.pending = ((step + 1, key[1]), self.pool.submit(self._make, step + 1, key[1]))
+        return b
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pending = None
 
 
 def stack_of(batch: dict) -> torch.Tensor:
@@ -706,7 +767,7 @@ def checkpoint_channels(ck: dict) -> int:
 
 
 def load_run(run_dir, device="cpu"):
-    """`(rig, config)` of a trained run (last checkpoint), in eval mode."""
+    """`(rig, config)` of a trained run (last checkpoint; its moving average of the weights where it kept one), in eval mode."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
@@ -715,7 +776,7 @@ def load_run(run_dir, device="cpu"):
     cfg = TrainConfig(**{k: v for k, v in saved.items() if k in {f.name for f in fields(TrainConfig)}})
     ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     rig = Rig(cfg, in_channels=ck.get("in_channels", 4), channels=checkpoint_channels(ck))
-    rig.load_state_dict(ck["model"])
+    rig.load_state_dict(ck.get("ema_model") or ck["model"])  # the moving average of the weights where the run kept one
     return rig.to(device).eval(), cfg
 
 
@@ -861,13 +922,27 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         total = min(total, cfg.max_steps)
     test_stack = stack_of(data.test).to(device)
 
+    # the moving average of the parameters (ema), from the end of re-seeding on: None until it starts
+    ema_params = [ck["ema_model"][name].clone() for name, _ in rig.named_parameters()] if ck and ck.get("ema_model") else None
+
+    def averaged():
+        """The rig to evaluate and keep: the moving average of the parameters once it has started, else the rig."""
+        if ema_params is None:
+            return rig
+        avg = copy.deepcopy(rig)
+        with torch.no_grad():
+            for p, e in zip(avg.parameters(), ema_params):
+                p.copy_(e)
+        return avg
+
     def save(step_now):
         if not is_main:
             return
         _atomic_torch_save({
             "model": rig.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-            "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch,
+            "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch, "holds": holds,
+            "ema_model": averaged().state_dict() if ema_params is not None else None,
         }, ckpt_path)
 
     def set_locks(epoch):
@@ -903,6 +978,27 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         rig.train(was)
         return float(loss_now)
 
+    # the next batch is made on a thread (the stream's superpixels too: one character's file needs them once, NetworkA keeps them)
+    fetch = _Prefetch(data, cfg.a_segments if not cfg.data and cfg.a_segments else 0.0, ahead=cfg.prefetch)
+    # held splits (reseed_hold): copy -> (its source, the step until which the pair is taught again)
+    holds = {int(d): tuple(v) for d, v in (ck or {}).get("holds", {}).items()}
+
+    def teach(pairs, union=False, keypoints=False):
+        """Teach the copies of `pairs` their half of their source's region (`union`: of the pair's) on this step's batch."""
+        with torch.no_grad():
+            target, where = split_targets(train_out.weights, procedure.bind_foreground(stack), pairs, union=union)
+        with torch.enable_grad():
+            teach_split(rig.net_a, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
+            taught = [rig.net_a.weights_out]
+            if keypoints and isinstance(rig.net_b, networks.KeypointNetworkB):
+                teach_keypoints(rig.net_b, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
+                taught.append(rig.net_b.out)
+        if distributed:  # each rank taught the copies on its own batch: they go on with the mean (the other rows are equal)
+            with torch.no_grad():
+                for param in (p for layer in taught for p in (layer.weight, layer.bias)):
+                    dist.all_reduce(param)
+                    param /= world
+
     last_good = step
     while step < total:
         epoch = step // spe
@@ -911,17 +1007,23 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         progress = step / total
         if cfg.max_minutes is not None:
             progress = max(progress, (seconds_before + time.perf_counter() - t_start) / (60 * cfg.max_minutes))
-        batch = data.batch(step, progress)
+        batch = fetch.get(step, progress)
         stack = stack_of(batch).to(device)
+        if "segments" in batch:
+            rig.net_a.use_segments(stack[:, 0], batch["segments"])
         blur = cfg.coarse_to_fine * max(0.0, 1 - progress / 0.7) if cfg.coarse_to_fine else 0.0
         sharpen = cfg.sharpen * min(1.0, max(0.0, (progress - 0.2) / 0.4))
         lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - 0.7) / 0.3))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        rig.net_a.pool_in_training = progress >= cfg.a_segments_from
+        # (a step that starts after the time budget, once the last epoch's evaluation took it there, has progress > 1:
+        # hard_from and a_segments_from at 1 mean "never in training", so they are not reached by it)
+        rig.net_a.pool_in_training = progress >= cfg.a_segments_from and cfg.a_segments_from < 1
+        hard = progress >= cfg.hard_from and cfg.hard_from < 1
         model.train()
-        loss, terms, train_out = model(stack, blur=blur, generator=g, sharpen=sharpen, hard=progress >= cfg.hard_from, **loss_options)
+        loss, terms, train_out = model(stack, blur=blur, generator=g, sharpen=sharpen, hard=hard, **loss_options)
         if not torch.isfinite(loss):
             bar.close()
+            fetch.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "
                                 f"(step {last_good}) is kept in {ckpt_path}")
         opt.zero_grad(set_to_none=True)
@@ -935,6 +1037,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             if probe is None:
                 probe = torch.cat([stack_of(data.batch(k)) for k in range(4)]).to(device)  # 4 training batches, full size
             probe_log[step] = probe_loss(probe)
+        pairs = []
         if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until and trial is None:
             with torch.no_grad():
                 share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
@@ -991,23 +1094,21 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 if saved and merged:
                     trial = {**saved, "start": step, "until": step + cfg.reseed_trial, "pairs": merged}
             if pairs and cfg.reseed_teach:
-                with torch.no_grad():  # the source's region as it was before the re-seeding (its copy shares it now)
-                    target, where = split_targets(train_out.weights, procedure.bind_foreground(stack), pairs)
-                with torch.enable_grad():
-                    teach_split(rig.net_a, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
-                    taught = [rig.net_a.weights_out]
-                    if cfg.teach_keypoints and isinstance(rig.net_b, networks.KeypointNetworkB):
-                        teach_keypoints(rig.net_b, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
-                        taught.append(rig.net_b.out)
-                if distributed:  # each rank taught the copies on its own batch: they go on with the mean (the other rows are equal)
-                    with torch.no_grad():
-                        for param in (p for layer in taught for p in (layer.weight, layer.bias)):
-                            dist.all_reduce(param)
-                            param /= world
+                teach(pairs, keypoints=cfg.teach_keypoints)  # from the source's region as it was before (its copy shares it now)
             if pairs:
                 terms["reseeded"] = pairs
+                for d, k in pairs:  # held splits (reseed_hold): a re-seeded channel's old pairs end
+                    holds = {a: v for a, v in holds.items() if d not in (a, v[0]) and k != a}
+                    if cfg.reseed_hold:
+                        holds[d] = (k, step + cfg.reseed_hold)
             if cfg.extra_channels and rig.net_a.config.m > cfg.m and int(rig.net_a.active.sum()) == cfg.m:
                 keep_channels(rig, opt, [int(j) for j in torch.nonzero(rig.net_a.active).flatten()])  # the rig has its m channels now
+                holds = {}  # (numbered anew)
+        held = [(d, k) for d, (k, until) in holds.items() if step < until and step % cfg.reseed_hold_every == 0
+                and not any(d == p for p, _ in pairs)]
+        if held:  # the splits made in the last reseed_hold steps, cut and taught again on this step's batch
+            teach(held, union=True)
+            terms["held"] = held
         if trial is not None and step >= trial["until"]:  # judge the merge move: kept only if it beat the probe's trend
             after = probe_log[step] if step in probe_log else probe_loss(probe)
             kept = after < trial["expected"]
@@ -1022,6 +1123,14 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             terms["merge_trial"] = {"pairs": trial["pairs"], "before": trial["before"], "expected": trial["expected"], "after": after,
                                     "kept": kept}
             trial = None
+        # the average starts when re-seeding has ended (and no merge move is on trial: undoing one does not undo an average)
+        if cfg.ema and trial is None and (progress >= cfg.reseed_until or not cfg.reseed_every):
+            with torch.no_grad():
+                if ema_params is None:
+                    ema_params = [p.detach().clone() for p in rig.parameters()]
+                else:
+                    for e, p in zip(ema_params, rig.parameters()):
+                        e.lerp_(p.detach(), 1 - cfg.ema)
         epoch_losses.append(terms["recon"])
         if is_main:
             with open(out_dir / "steps.jsonl", "a") as f:
@@ -1039,9 +1148,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             out_of_time = bool(flag.item())
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:
-            rig.eval()
+            final = averaged().eval()  # what the run would keep if it stopped now
             with torch.no_grad():
-                out = rig.procedure(test_stack)
+                out = final.procedure(test_stack)
                 test_loss = float(procedure.l2(out.output, test_stack[:, 1:]))
                 alpha = test_stack[:, 0, 3] if in_ch == 4 and cfg.background == "none" else (
                     out.mask[:, 0] if out.mask is not None else torch.ones_like(test_stack[:, 0, 0]))
@@ -1049,7 +1158,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                        "test_loss": test_loss, **collapse_metrics(out.weights, alpha),
                        "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[-1]["lr"]}
                 if evaluate_fn is not None and data.has_gt:
-                    rec.update(evaluate_fn(rig, data.test))
+                    rec.update(evaluate_fn(final, data.test))
             history.append(rec)
             epoch_losses = []
             if is_main:
@@ -1066,9 +1175,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             stopped = f"max_minutes={cfg.max_minutes} reached"
             break
     bar.close()
+    fetch.close()
     if step >= total and cfg.max_steps is not None and total == cfg.max_steps:
         stopped = f"max_steps={cfg.max_steps} reached"
     save(step)
     if distributed:
         dist.barrier()
-    return {"history": history, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": rig}
+    return {"history": history, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": averaged()}

@@ -205,9 +205,10 @@ for teach in (0, 10):
 
 # %% [markdown]
 # Untaught, the two copies do not split the region: one of them takes all of it (in our full-size run
-# of this notebook the copy of a forearm + hand channel took 1.00 of both halves; taught, 0.98 of its
-# own and 0.06 of the source's, and 1.9 % of the other pixels against 2.1 % untaught), and the other
-# is dead again at the next count. On round 8's streaming rig at 64² the copy took 0.87 of its half and 0.05 of the other,
+# of this notebook the copy of the pelvis channel took 1.00 of both halves; taught, 0.87 of its own
+# and 0.30 of the source's, and 10.6 % of the other pixels against 6.4 % untaught; in the run before
+# the recipe kept the average of the weights, the copy of a forearm + hand channel took 0.98 of its
+# own half and 0.06 of the other), and the other is dead again at the next count. On round 8's streaming rig at 64² the copy took 0.87 of its half and 0.05 of the other,
 # on 32 other characters 3.5 % of the pixels, and no other pixel changed; through the whole of Network
 # A (as the option first did) 10 steps re-labelled 67 % of the other channels' pixels — a fresh Adam
 # moves every parameter by about its learning rate per step. In 10-minute streaming runs the taught
@@ -243,9 +244,11 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
     print(f"{name:>12}: " + ", ".join(f"{j} ({holds(j)}, {float(score[j]):.3g})" for j in alive[:4]))
 
 # %% [markdown]
-# In our full-size run both put the right forearm + hand first; behind it the blamed error lists the
-# chest, the pelvis and the head (40.7, 31.3, 24 against 48.7), the gain the chest far behind (5.5
-# against 19.6) and then two more fused channels (upper arm + forearm, thigh + shin). On round 8's
+# In our full-size run the blamed error puts the pelvis first (40.1), then the fused right upper arm +
+# forearm (35.4), the chest and the head (26.2, 25.5); the gain puts that fused channel first (8.8),
+# then the left hand (5.9) and the other fused upper arm + forearm (4.79), the pelvis far behind
+# (3.44). (Before the recipe kept the average of the weights, both put a fused forearm + hand first,
+# and the blamed error the chest, the pelvis and the head next.) On round 8's
 # 64² streaming rig the two channels with the largest gain were forearm + hand and shin + foot on
 # each of three batches of fresh characters; by blame, a large part was first or second on five of
 # six batches (round 10 of the results). In

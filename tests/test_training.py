@@ -241,9 +241,9 @@ def test_a_training_run_teaches_the_split_from_the_weights_the_channel_was_judge
 
     seen, split = [], training.split_targets
 
-    def spy(weights, fg, pairs):
+    def spy(weights, fg, pairs, **kw):
         if any(new >= weights.shape[1] for new, _ in pairs):  # split_gains' candidate cuts (the far half as channel m)
-            return split(weights, fg, pairs)
+            return split(weights, fg, pairs, **kw)
         won = (procedure.hard_weights(weights) * fg).sum((2, 3))  # (B, m) pixels won, as channel_fit judges them
         seen.append([(float((won[:, new] / won.sum(1)).mean()), int(won[:, src].sum())) for new, src in pairs])
         return split(weights, fg, pairs)
@@ -254,6 +254,47 @@ def test_a_training_run_teaches_the_split_from_the_weights_the_channel_was_judge
     assert seen and all(pairs for pairs in seen)
     # the weights from before the copy: the new channel still wins (almost) nothing, the source its whole region
     assert all(share < 0.02 and src_pixels > 0 for pairs in seen for share, src_pixels in pairs), seen
+
+
+def test_a_held_split_cuts_the_pair_s_whole_region_again():
+    fg = torch.zeros(1, 1, 16, 16)
+    fg[0, 0, 2:14, 6:10] = 1  # a vertical bar: the character (the far half is the one away from its centre)
+    fg[0, 0, 2:4, 2:14] = 1  # ... with a crossbar at the top, so that the bar's lower half is the far one
+    whole = torch.full((1, 3, 16, 16), 0.1)
+    whole[0, 0][fg[0, 0] > 0] = 1.0  # channel 0 wins the whole character
+    target, mask = training.split_targets(whole, fg, [(2, 0)])
+    assert (target[mask] == 2).any() and (target[mask] == 0).any()
+    drifted = whole.clone()
+    drifted[0, 2, 8:14] = 2.0  # the copy (2) has taken some rows, another order than the cut's: the pair is cut again as one region
+    drifted[0, 2, 2:4] = 2.0
+    held, held_mask = training.split_targets(drifted, fg, [(2, 0)], union=True)
+    assert torch.equal(held_mask, mask) and torch.equal(held[mask], target[mask])
+    plain, _ = training.split_targets(drifted, fg, [(2, 0)])  # without union only the source's (now smaller) region is cut
+    assert not torch.equal(plain[mask], target[mask])
+
+
+def test_a_training_run_holds_its_splits_for_reseed_hold_steps(tmp_path, monkeypatch):
+    unions, split = [], training.split_targets
+
+    def spy(weights, fg, pairs, union=False):
+        if union:
+            unions.append(list(pairs))
+        return split(weights, fg, pairs, union=union)
+
+    monkeypatch.setattr(training, "split_targets", spy)
+    cfg = training.TrainConfig(epochs=6, reseed_every=8, reseed_share=0.3, reseed_won=True, reseed_teach=2, reseed_hold=5,
+                               reseed_hold_every=2, reseed_source="blame", **{**SMALL, "m": 8})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    log = _losses(tmp_path / "run")
+    events = {r["step"]: [tuple(p) for p in r["reseeded"]] for r in log if "reseeded" in r}
+    held = {r["step"]: [tuple(p) for p in r["held"]] for r in log if "held" in r}
+    assert events and held and len(unions) == len(held)
+    for step, pairs in held.items():  # every held pair was made by the last event, at most 5 steps before, on every other step
+        made = max(e for e in events if e < step)
+        assert step - made < 5 and step % 2 == 0 and set(pairs) <= set(events[made])
+    assert all(any(s in held for s in (e + 2, e + 4)) for e in events if e + 4 <= log[-1]["step"])
+    with pytest.raises(ValueError, match="needs reseed_teach"):
+        training.TrainConfig(reseed_hold=10, reseed_teach=0).resolved()
 
 
 def test_a_training_run_reseeds_the_weakest_channel_when_none_is_dead(tmp_path):
@@ -276,7 +317,7 @@ def test_a_merge_move_on_trial_is_undone_when_the_probe_loss_rises(tmp_path, mon
                 p.add_(torch.randn(p.shape, generator=torch.Generator().manual_seed(0)))
         return pairs
 
-    base = dict(epochs=10, reseed_every=8, reseed_share=0.0, reseed_weakest=10.0, **{**SMALL, "m": 8})
+    base = dict(epochs=10, reseed_every=8, reseed_share=0.0, reseed_weakest=10.0, ema=0.0, **{**SMALL, "m": 8})  # the raw rigs compared
     training.train(training.TrainConfig(max_steps=8, **{**base, "reseed_every": 0}), tmp_path / "stopped", quiet=True)
     training.train(training.TrainConfig(max_steps=11, reseed_trial=3, **base), tmp_path / "kept", quiet=True)
     monkeypatch.setattr(training, "reseed_dead_channels", wrecking)
@@ -379,6 +420,99 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     torch.testing.assert_close(small["bind"].mean((2, 3)), full["bind"].mean((2, 3)), atol=0.02, rtol=0)
     with pytest.raises(ValueError, match="small_size must be >= 16"):
         training.TrainConfig(**{**SMALL, "small_size": 8, "small_until": 0.5}).resolved()
+
+
+def test_batches_made_ahead_on_a_thread_are_the_batches_made_on_demand(tmp_path):
+    from deeprig_lite import networks
+
+    cfg = training.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
+    data = training._Data(cfg)
+    fetch = training._Prefetch(data, segments=5.0)
+    try:
+        for step, progress in [(0, 0.1), (1, 0.2), (2, 0.6), (3, 0.7), (5, 0.8)]:  # the side switches at step 2; step 4 is skipped
+            b = fetch.get(step, progress)
+            want = data.batch(step, progress)
+            assert b["bind"].shape[-1] == (16 if progress < 0.5 else 32)
+            for k in ("bind", "targets", "parts"):
+                assert torch.equal(b[k], want[k]), (step, k)
+            assert torch.equal(b["segments"], networks.bind_segments(want["bind"], 5.0))
+    finally:
+        fetch.close()
+    # a whole run: the same parameters and losses, with the batches made ahead or on the main thread
+    runs = {}
+    for ahead in (True, False):
+        res = training.train(training.TrainConfig(max_steps=10, reseed_every=4, prefetch=ahead, **{**SMALL, "size": 32, "small_size": 16,
+                                                                                                     "small_until": 0.5}),
+                             tmp_path / str(ahead), quiet=True)
+        runs[ahead] = (res["rig"].state_dict(), [r["loss"] for r in _losses(tmp_path / str(ahead))])
+    assert runs[True][1] == runs[False][1]
+    for k, v in runs[True][0].items():
+        assert torch.equal(v, runs[False][0][k]), k
+
+
+def test_a_step_past_the_time_budget_does_not_switch_on_what_1_means_never(tmp_path, monkeypatch):
+    from deeprig_lite import procedure
+
+    seen, loss = [], procedure.training_loss
+
+    def spy(net_a, *args, **kw):
+        seen.append((kw["hard"], net_a.pool_in_training))
+        return loss(net_a, *args, **kw)
+
+    monkeypatch.setattr(procedure, "training_loss", spy)
+    # a budget the first step already runs past (its progress by time is far above 1), as the last step of a
+    # run does when the last epoch's evaluation took the run past its budget (a benchmark run lost 0.15 of part mIoU to it)
+    training.train(training.TrainConfig(max_minutes=1e-9, a_segments=5.0, a_segments_from=1.0, **SMALL), tmp_path / "never", quiet=True)
+    assert seen == [(False, False)]
+    seen.clear()
+    training.train(training.TrainConfig(max_minutes=1e-9, a_segments=5.0, a_segments_from=0.5, hard_from=0.5, **SMALL), tmp_path / "late",
+                   quiet=True)
+    assert seen == [(True, True)]
+
+
+def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_seeding(tmp_path, monkeypatch):
+    from deeprig_lite import procedure
+
+    raw, loss = [], procedure.training_loss
+
+    def spy(net_a, net_b, *args, **kw):  # the raw parameters as each step starts: where the step before left them
+        raw.append({**{f"net_a.{k}": v.clone() for k, v in net_a.state_dict().items()}, **{f"net_b.{k}": v.clone() for k, v in net_b.state_dict().items()}})
+        return loss(net_a, net_b, *args, **kw)
+
+    monkeypatch.setattr(procedure, "training_loss", spy)
+    base = dict(reseed_every=2, reseed_until=0.5, ema=0.6, **{**SMALL, "steps_per_epoch": 1})
+    res = training.train(training.TrainConfig(epochs=10, **base), tmp_path / "run", quiet=True)
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    raw.append(ck["model"])  # raw[k]: the parameters after step k
+    assert len(raw) == 11
+    names = [n for n, _ in res["rig"].named_parameters()]
+
+    def average(first, last, start):
+        want = {n: start[n] for n in names}
+        for k in range(first, last + 1):
+            want = {n: 0.6 * want[n] + 0.4 * raw[k][n] for n in names}
+        return want
+
+    # re-seeding ends at half the run: the average starts from the parameters after step 6 (which began at progress 0.5)
+    # and takes 0.4 of every later step's
+    want = average(7, 10, raw[6])
+    for n in names:
+        torch.testing.assert_close(res["rig"].state_dict()[n], want[n])
+    assert not torch.equal(res["rig"].state_dict()[names[0]], raw[10][names[0]])  # ... which is not the raw rig, kept for resuming
+    loaded, _ = training.load_run(tmp_path / "run")
+    for n, v in loaded.state_dict().items():
+        assert torch.equal(v, res["rig"].state_dict()[n]), n
+    # resumed for two more steps: the average goes on from the one saved
+    raw.clear()
+    again = training.train(training.TrainConfig(epochs=12, **base), tmp_path / "run", resume=True, quiet=True)
+    raw[0:0] = [None] * 10  # the spy's records: raw[10] and raw[11], the parameters after steps 10 and 11
+    raw.append(torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["model"])
+    want = average(11, 12, want)
+    for n in names:
+        torch.testing.assert_close(again["rig"].state_dict()[n], want[n])
+    assert training.TrainConfig(recipe="parts").resolved().ema == 0.98 and training.TrainConfig(recipe="parts", data="x.npz").resolved().ema == 0
+    with pytest.raises(ValueError, match="ema"):
+        training.TrainConfig(ema=1.0).resolved()
 
 
 def test_learning_rate_falls_over_the_last_30_percent_when_asked(tmp_path):
