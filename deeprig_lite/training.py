@@ -923,16 +923,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     test_stack = stack_of(data.test).to(device)
 
     # the moving average of the parameters (ema), from the end of re-seeding on: None until it starts
-    ema_params = [ck["ema_model"][name].clone() for name, _ in rig.named_parameters()] if ck and ck.get("ema_model") else None
+    # (by parameter name, so that the rig's state dict with these in place is the averaged rig's)
+    ema = {name: ck["ema_model"][name].clone() for name, _ in rig.named_parameters()} if ck and ck.get("ema_model") else None
 
     def averaged():
         """The rig to evaluate and keep: the moving average of the parameters once it has started, else the rig."""
-        if ema_params is None:
+        if ema is None:
             return rig
         avg = copy.deepcopy(rig)
-        with torch.no_grad():
-            for p, e in zip(avg.parameters(), ema_params):
-                p.copy_(e)
+        avg.load_state_dict({**rig.state_dict(), **ema})
         return avg
 
     def save(step_now):
@@ -942,7 +941,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             "model": rig.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch, "holds": holds,
-            "ema_model": averaged().state_dict() if ema_params is not None else None,
+            "ema_model": {**rig.state_dict(), **ema} if ema is not None else None,
         }, ckpt_path)
 
     def set_locks(epoch):
@@ -979,7 +978,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         return float(loss_now)
 
     # the next batch is made on a thread (the stream's superpixels too: one character's file needs them once, NetworkA keeps them)
-    fetch = _Prefetch(data, cfg.a_segments if not cfg.data and cfg.a_segments else 0.0, ahead=cfg.prefetch)
+    fetch = _Prefetch(data, 0.0 if cfg.data else cfg.a_segments, ahead=cfg.prefetch)
     # held splits (reseed_hold): copy -> (its source, the step until which the pair is taught again)
     holds = {int(d): tuple(v) for d, v in (ck or {}).get("holds", {}).items()}
 
@@ -1126,11 +1125,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         # the average starts when re-seeding has ended (and no merge move is on trial: undoing one does not undo an average)
         if cfg.ema and trial is None and (progress >= cfg.reseed_until or not cfg.reseed_every):
             with torch.no_grad():
-                if ema_params is None:
-                    ema_params = [p.detach().clone() for p in rig.parameters()]
+                if ema is None:
+                    ema = {name: p.detach().clone() for name, p in rig.named_parameters()}
                 else:
-                    for e, p in zip(ema_params, rig.parameters()):
-                        e.lerp_(p.detach(), 1 - cfg.ema)
+                    for name, p in rig.named_parameters():
+                        ema[name].lerp_(p.detach(), 1 - cfg.ema)
         epoch_losses.append(terms["recon"])
         if is_main:
             with open(out_dir / "steps.jsonl", "a") as f:
