@@ -182,6 +182,8 @@ def _cmd_train(args) -> int:
     except (ValueError, training.TrainingError) as e:
         raise UserError(str(e)) from e
     h = res["history"][-1] if res["history"] else {}
+    if os.environ.get("RANK", "0") != "0":  # under torchrun the first process speaks for all
+        return 0
     print(f"{res['stopped']} after {res['step']} steps: test loss {h.get('test_loss', float('nan')):.5f}, "
           f"part mIoU {h.get('part_miou', float('nan')):.3f}; run in {args.out}")
     return 0
@@ -310,14 +312,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", help="dataset .npz (Dataset A or B)")
     t.add_argument("--stream", action="store_true", help="fresh Dataset A characters every batch instead of a file")
     t.add_argument("--out", required=True, help="run directory")
-    t.add_argument("--m", type=int, default=15, help="weight channels / joints (default 15)")
+    t.add_argument("--m", "--channels", dest="m", type=int, default=15,
+                   help="weight channels / joints (default 15; --channels under torchrun, which reads --m as its own)")
     t.add_argument("--recipe", default=DEFAULT_RECIPE, choices=sorted(RECIPES), help=f"training recipe (default {DEFAULT_RECIPE})")
     t.add_argument("--max-minutes", type=float, help="stop cleanly after this many minutes")
     t.add_argument("--max-steps", type=int, help="stop cleanly after this many steps")
     t.add_argument("--epochs", type=int, default=500)
     t.add_argument("--steps-per-epoch", type=int, help="streaming: steps per epoch (default 50)")
     t.add_argument("--size", type=int, default=64, help="streaming: image side (default 64)")
-    t.add_argument("--n", type=int, default=4, help="streaming: targets per sample (default 4)")
+    t.add_argument("--n", "--targets", dest="n", type=int, default=4,
+                   help="streaming: targets per sample (default 4; --targets under torchrun)")
     t.add_argument("--alpha", type=float, help="streaming: pose range in degrees")
     t.add_argument("--coupling", type=float, help="streaming: coupling in [0, 1]")
     t.add_argument("--lr", type=float)

@@ -69,7 +69,7 @@ RECIPES = {
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
-                   reseed_teach=0, ema=0.0),
+                   reseed_teach=0, ema=0.0, reseed_until=0.8),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -79,28 +79,30 @@ RECIPES = {
     # Network A's logits are averaged over the bind image's superpixels (Felzenszwalb, scale 5), and a channel is dead
     # when it wins (argmax) less than 1 % of the pixels; in the stream, the channel split is the one whose far half gains
     # most from a transform of its own (split_gains), and the copy is taught that half (teach_split; for the stream only);
-    # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98)
+    # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98);
+    # on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
-                  reseed_teach=10, ema=0.98),
+                  reseed_teach=10, ema=0.98, reseed_until=0.8),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
-                 "ema")
+                 "ema", "reseed_until")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
 # in the 10-minute benchmark, round 5); splits ranked by gain, with every event at 64², cost 31 % of the steps and
-# 0.15 of part mIoU on character 0 (round 10); the average of the weights (ema) was measured in the stream only (round 11)
-FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0)}
+# 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on four
+# characters by 0.032 on average (round 12), and the average of the weights lowered it there by 0.008-0.015 (round 12)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
-                        "ema": 0.0}
+                        "ema": 0.0, "reseed_until": 0.8}
 
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
@@ -150,7 +152,7 @@ class TrainConfig:
     reseed_every: int | None = None  # steps between re-seeding dead channels as splits of the worst-fitting one (0 = off)
     reseed_share: float = 0.01  # a channel holding less than this share of the characters' weight mass is dead
     reseed_won: bool | None = None  # judge that share on the pixels each channel wins (argmax) rather than on weight mass
-    reseed_until: float = 0.8  # re-seeding stops at this fraction of the run
+    reseed_until: float | None = None  # re-seeding stops at this fraction of the run (None: the recipe's)
     reseed_teach: int | None = None  # steps on the copy's output row of Network A that start it on the far half of its source's
     # region (0 = off) ...
     teach_keypoints: bool = False  # ... and as many on the copy's heatmap row of the keypoint Network B, its keypoint to that half
@@ -1006,6 +1008,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         progress = step / total
         if cfg.max_minutes is not None:
             progress = max(progress, (seconds_before + time.perf_counter() - t_start) / (60 * cfg.max_minutes))
+            if distributed:  # the ranks' clocks differ: all follow the furthest, or one re-seeds (a collective) while another does not
+                shared = torch.tensor([progress], dtype=torch.float64, device=device)
+                dist.all_reduce(shared, op=dist.ReduceOp.MAX)
+                progress = float(shared)
         batch = fetch.get(step, progress)
         stack = stack_of(batch).to(device)
         if "segments" in batch:

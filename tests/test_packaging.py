@@ -89,3 +89,13 @@ def test_scripts_and_notebooks_import_deeprig_lite_before_torch():
         ours_at = [i for i, line in enumerate(lines) if re.match(r"^(import deeprig_lite|from deeprig_lite)", line)]
         if torch_at:
             assert ours_at and ours_at[0] < torch_at[0], f"{f.name}: import deeprig_lite before torch"
+
+
+def test_train_takes_channels_and_targets_for_torchrun():
+    # torchrun reads --m / --n as abbreviations of its own options; the long names pass through it
+    from deeprig_lite import cli
+
+    p = cli.build_parser()
+    a = p.parse_args(["train", "--stream", "--out", "r", "--channels", "5", "--targets", "2"])
+    b = p.parse_args(["train", "--stream", "--out", "r", "--m", "7", "--n", "3"])
+    assert (a.m, a.n, b.m, b.n) == (5, 2, 7, 3)

@@ -167,6 +167,31 @@ torch.save(flat, sys.argv[1] + f"/params_{{rank}}.pt")
     assert json.loads((out / "config.json").read_text())["world_size"] == 2
 
 
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
+def test_ranks_with_different_clocks_follow_one_schedule_under_a_time_budget(tmp_path):
+    # rank 1's clock runs 3x fast: by its own progress it would stop re-seeding (a collective) while rank 0 still re-seeds
+    script = tmp_path / "clock.py"
+    script.write_text(f"""
+import os, sys, time, torch, deeprig_lite
+from deeprig_lite import training
+if os.environ["RANK"] == "1":
+    real = time.perf_counter
+    t0 = real()
+    time.perf_counter = lambda: t0 + 3 * (real() - t0)
+cfg = training.TrainConfig(epochs=10_000, seed=1, max_minutes=0.3, reseed_every=2, reseed_until=0.5, ema=0.9, **{SMALL!r})
+res = training.train(cfg, sys.argv[1], quiet=True)
+flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
+torch.save((flat, res["step"]), sys.argv[1] + f"/params_{{os.environ['RANK']}}.pt")
+""")
+    out = tmp_path / "clock"
+    env = {**os.environ, "DEEPRIG_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29534",
+                        str(script), str(out)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (p0, s0), (p1, s1) = torch.load(out / "params_0.pt"), torch.load(out / "params_1.pt")
+    assert s0 == s1 > 10 and torch.equal(p0, p1)  # the same steps, the same averaged rig
+
+
 def test_weight_entropy_is_zero_for_hard_weights_and_log_m_for_uniform_ones():
     from deeprig_lite import procedure
 
@@ -393,6 +418,9 @@ def test_recipes_fill_only_what_was_not_given():
     thesis = training.TrainConfig(recipe="thesis").resolved()
     assert (thesis.lr, thesis.b_design, thesis.reseed_every) == (2.2e-4, "regress", 0)
     assert training.TrainConfig(recipe="thesis", lr=1e-3).resolved().lr == 1e-3
+    # re-seeding ends at 80 % of a streamed run, at half of a run on one character's file, where it is told
+    assert [training.TrainConfig(recipe="parts", data=d, reseed_until=u).resolved().reseed_until
+            for d, u in ((None, None), ("x.npz", None), ("x.npz", 0.9))] == [0.8, 0.5, 0.9]
     with pytest.raises(ValueError, match="call resolved"):
         training.TrainConfig().validate()
 
