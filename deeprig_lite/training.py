@@ -95,8 +95,8 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
 # in the 10-minute benchmark, round 5); splits ranked by gain, with every event at 64², cost 31 % of the steps and
-# 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on four
-# characters by 0.032 on average (round 12), and the average of the weights lowered it there by 0.008-0.015 (round 12)
+# 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on five
+# characters by 0.033 on average, and the average of the weights (ema) lowered it there by 0.011 (round 12)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
