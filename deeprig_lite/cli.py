@@ -182,7 +182,7 @@ def _cmd_train(args) -> int:
     except (ValueError, training.TrainingError) as e:
         raise UserError(str(e)) from e
     h = res["history"][-1] if res["history"] else {}
-    if os.environ.get("RANK", "0") != "0":  # under torchrun the first process speaks for all
+    if training._dist_info()[0] != 0:  # under torchrun the first process speaks for all
         return 0
     print(f"{res['stopped']} after {res['step']} steps: test loss {h.get('test_loss', float('nan')):.5f}, "
           f"part mIoU {h.get('part_miou', float('nan')):.3f}; run in {args.out}")

@@ -140,29 +140,34 @@ def test_fixed_dataset_split_and_load_run(tmp_path):
     assert c.size == 16 and c.n == 2 and not rig.training
 
 
+def _train_on_two_ranks(tmp_path, config: str, port: int, prelude: str = "", timeout: int = 300):
+    """Train `TrainConfig(<config>)` under torch.distributed.run on two CPU ranks (after `prelude`, in each rank's process);
+    returns the run directory and each rank's `(flat parameters of the rig kept, last step)`."""
+    script = tmp_path / "ddp.py"
+    script.write_text(f"""
+import os, sys, time, torch, deeprig_lite
+from deeprig_lite import training
+{prelude}
+res = training.train(training.TrainConfig({config}), sys.argv[1], quiet=True)
+flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
+torch.save((flat, res["step"]), sys.argv[1] + f"/params_{{os.environ['RANK']}}.pt")
+""")
+    out = tmp_path / "ddp"
+    env = {**os.environ, "DEEPRIG_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
+                        str(script), str(out)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out, [torch.load(out / f"params_{rank}.pt") for rank in (0, 1)]
+
+
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
 @pytest.mark.parametrize("options", [{}, {"reseed_every": 2, "reseed_share": 0.3, "reseed_source": "gain", "gain_steps": 1,
                                           "gain_samples": 2, "reseed_teach": 2,
                                           "teach_keypoints": True}], ids=["plain", "taught-splits"])
 def test_two_cpu_ranks_hold_identical_parameters(tmp_path, options):
-    script = tmp_path / "ddp.py"
-    script.write_text(f"""
-import sys, torch, deeprig_lite
-from deeprig_lite import training
-cfg = training.TrainConfig(epochs=1, seed=1, **{SMALL!r}, **{options!r})
-res = training.train(cfg, sys.argv[1], quiet=True)
-if {bool(options)!r}:  # the re-seeding happened, with its teaching
-    assert any("reseeded" in line for line in open(sys.argv[1] + "/steps.jsonl"))
-rank = torch.distributed.get_rank()
-flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
-torch.save(flat, sys.argv[1] + f"/params_{{rank}}.pt")
-""")
-    out = tmp_path / "ddp"
-    env = {**os.environ, "DEEPRIG_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
-                        str(script), str(out)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    p0, p1 = torch.load(out / "params_0.pt"), torch.load(out / "params_1.pt")
+    out, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{SMALL!r}, **{options!r}", port=29533)
+    if options:  # the re-seeding happened, with its teaching
+        assert any("reseeded" in line for line in open(out / "steps.jsonl"))
     assert torch.equal(p0, p1)
     assert json.loads((out / "config.json").read_text())["world_size"] == 2
 
@@ -170,25 +175,13 @@ torch.save(flat, sys.argv[1] + f"/params_{{rank}}.pt")
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
 def test_ranks_with_different_clocks_follow_one_schedule_under_a_time_budget(tmp_path):
     # rank 1's clock runs 3x fast: by its own progress it would stop re-seeding (a collective) while rank 0 still re-seeds
-    script = tmp_path / "clock.py"
-    script.write_text(f"""
-import os, sys, time, torch, deeprig_lite
-from deeprig_lite import training
-if os.environ["RANK"] == "1":
+    fast_clock = """if os.environ["RANK"] == "1":
     real = time.perf_counter
     t0 = real()
-    time.perf_counter = lambda: t0 + 3 * (real() - t0)
-cfg = training.TrainConfig(epochs=10_000, seed=1, max_minutes=0.3, reseed_every=2, reseed_until=0.5, ema=0.9, **{SMALL!r})
-res = training.train(cfg, sys.argv[1], quiet=True)
-flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
-torch.save((flat, res["step"]), sys.argv[1] + f"/params_{{os.environ['RANK']}}.pt")
-""")
-    out = tmp_path / "clock"
-    env = {**os.environ, "DEEPRIG_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29534",
-                        str(script), str(out)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
-    (p0, s0), (p1, s1) = torch.load(out / "params_0.pt"), torch.load(out / "params_1.pt")
+    time.perf_counter = lambda: t0 + 3 * (real() - t0)"""
+    _, ((p0, s0), (p1, s1)) = _train_on_two_ranks(
+        tmp_path, f"epochs=10_000, seed=1, max_minutes=0.3, reseed_every=2, reseed_until=0.5, ema=0.9, **{SMALL!r}", port=29534,
+        prelude=fast_clock, timeout=120)
     assert s0 == s1 > 10 and torch.equal(p0, p1)  # the same steps, the same averaged rig
 
 
