@@ -53,17 +53,20 @@ def main(argv=None):
     result = {"threads": torch.get_num_threads(), "copy_bandwidth_gbs": round(bw / 1e9, 2)}
     for S in args.sizes:
         bind, weights, T = make_inputs(S, B, n, m, C, requires_grad=True)
-        tinv = transforms.invert(T)
+        tinv = transforms.invert(T).requires_grad_(True)  # (training needs the gradient of all three)
+        # one character shared by the batch (the per-character regime): bind and weights of batch 1
+        bind1, weights1 = bind[:1].detach().clone().requires_grad_(True), weights[:1].detach().clone().requires_grad_(True)
         for layout in skinning.EQ32_LAYOUTS:
+            for shared, (b, w) in ((False, (bind, weights)), (True, (bind1, weights1))):
 
-            def fwdbwd():
-                out = skinning.render_eq32(bind, weights, tinv, layout=layout)
-                out.square().mean().backward()
+                def fwdbwd():
+                    out = skinning.render_eq32(b, w, tinv, layout=layout)
+                    out.square().mean().backward()
 
-            ms = timeit(fwdbwd, args.repeats)
-            print(f"S={S:4d} Eq. 3.2 {layout:10s} fwd+bwd {ms:8.2f} ms")
-            if layout == "loop":
-                result[f"eq32_fwdbwd_ms_{S}"] = round(ms, 2)
+                ms = timeit(fwdbwd, args.repeats)
+                print(f"S={S:4d} Eq. 3.2 {layout:10s} fwd+bwd {ms:8.2f} ms" + (" (one bind image shared by the batch)" if shared else ""))
+                if layout == "stacked":  # the default
+                    result[f"eq32_fwdbwd_ms_{S}" + ("_shared" if shared else "")] = round(ms, 2)
         with torch.no_grad():
             fwd = timeit(lambda: skinning.render_eq32(bind, weights, tinv, check=False), args.repeats)
             lbs = timeit(lambda: skinning.render_lbs(bind, weights, T, supersample=1), args.repeats)

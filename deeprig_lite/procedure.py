@@ -105,7 +105,7 @@ def gumbel_sample(weights: torch.Tensor, tau: float, generator=None) -> torch.Te
     return torch.softmax((weights.clamp_min(1e-9).log() + gumbel) / tau, 1)
 
 
-def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "loop",
+def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "stacked",
                 composite: str = "sum", hard: bool = False, refine: int = 0, refine_lr: float = 0.02,
                 refine_detach: bool = False, sample: float = 0.0, generator=None) -> ProcedureOutput:
     """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
@@ -123,32 +123,36 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
     _check_stack(stack)
     bind = stack[:, 0]  # (B, C, S, S)
     B = bind.shape[0]
-    if hints is None and B > 1 and torch.equal(bind, bind[:1].expand_as(bind)):
-        # one character's bind image in every sample (the per-character regime): Network A runs once; the expanded
+    shared = hints is None and B > 1 and torch.equal(bind, bind[:1].expand_as(bind))
+    if shared:
+        # one character's bind image in every sample (the per-character regime): Network A runs once, and the
+        # renderer masks and samples its layers once (skinning.render_eq32 with a batch of 1); the expanded
         # weights carry the same values and the same gradient (the sum over the batch) as B runs would
         a = net_a(bind[:1])
-        a = tuple(x.expand(B, *x.shape[1:]) for x in a) if isinstance(a, tuple) else a.expand(B, *a.shape[1:])
     else:
         a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
     weights, mask = a if isinstance(a, tuple) else (a, None)
     tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
     w = hard_weights(weights) + weights - weights.detach() if hard else weights  # straight-through
-    if sample > 0:
-        w = gumbel_sample(w, sample, generator)
+    if sample > 0:  # (a sample per sample of the batch)
+        w = gumbel_sample(w.expand(B, *w.shape[1:]), sample, generator)
     if refine:
         if mask is not None:
             raise ValueError("refine does not support Network A's mask head")
-        tinv_net, tinv = tinv, refine_transforms(bind, w, tinv, stack[:, 1:], refine, refine_lr, composite)
+        tinv_net, tinv = tinv, refine_transforms(bind, w.expand(B, *w.shape[1:]), tinv, stack[:, 1:], refine, refine_lr, composite)
         if refine_detach:
             tinv = tinv.detach()
+    src = bind[:1] if shared else bind  # (B or 1, C, S, S)
     if mask is None:
-        output = skinning.render_eq32(bind, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
+        output = skinning.render_eq32(src, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
     else:
-        layer = torch.cat([bind[:, :3] * mask, mask], 1)  # the character: colour and coverage
+        layer = torch.cat([src[:, :3] * mask, mask], 1)  # the character: colour and coverage
         moved = skinning.render_eq32(layer, w, tinv, layout=layout, check=False, composite=composite)  # (B, n, 4, S, S)
         background = stack.median(dim=1).values[:, None]  # (B, 1, C, S, S) static-background estimate
         colour = moved[:, :, :3] + (1 - moved[:, :, 3:4]) * background[:, :, :3]
         output = torch.cat([colour, background[:, :, 3:].expand_as(moved[:, :, 3:])], 2) if stack.shape[2] == 4 else colour
+    if shared:
+        weights, mask = weights.expand(B, *weights.shape[1:]), mask.expand(B, *mask.shape[1:]) if mask is not None else None
     return ProcedureOutput(output, weights, tinv, mask, tinv_net if refine else None)
 
 

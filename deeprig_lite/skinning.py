@@ -12,6 +12,7 @@ weights (one channel per joint, defined on the bind image), `T`/`tinv (B, n, m, 
 per target pose and joint, the output stack `(B, n, C, H, W)`.
 """
 
+import functools
 import math
 
 import torch
@@ -30,7 +31,8 @@ def _check_image(bind: torch.Tensor, name: str = "bind") -> None:
         raise ValueError(f"{name} must be (B, C, H, W), got shape {tuple(bind.shape)}")
 
 
-def _check_inputs(bind: torch.Tensor, weights: torch.Tensor, T: torch.Tensor, tname: str) -> None:
+def _check_inputs(bind: torch.Tensor, weights: torch.Tensor, T: torch.Tensor, tname: str, shared: bool = False) -> None:
+    """`shared`: bind and weights may also have a batch of 1, shared by all of T's samples."""
     _check_image(bind)
     if not isinstance(weights, torch.Tensor) or weights.ndim != 4:
         shape = tuple(weights.shape) if isinstance(weights, torch.Tensor) else type(weights).__name__
@@ -39,10 +41,11 @@ def _check_inputs(bind: torch.Tensor, weights: torch.Tensor, T: torch.Tensor, tn
         shape = tuple(T.shape) if isinstance(T, torch.Tensor) else type(T).__name__
         raise ValueError(f"{tname} must be (B, n, m, 2, 3), got {shape}")
     B, C, H, W = bind.shape
-    if weights.shape[0] != B or T.shape[0] != B:
-        raise ValueError(
-            f"batch sizes differ: bind {B}, weights {weights.shape[0]}, {tname} {T.shape[0]}"
-        )
+    if shared and {bind.shape[0], weights.shape[0]} <= {1, T.shape[0]}:
+        pass
+    elif weights.shape[0] != B or T.shape[0] != B:
+        one = " (bind and weights may also have a batch of 1, shared by all of them)" if shared else ""
+        raise ValueError(f"batch sizes differ: bind {B}, weights {weights.shape[0]}, {tname} {T.shape[0]}{one}")
     if weights.shape[-2:] != (H, W):
         raise ValueError(f"weights are {tuple(weights.shape[-2:])} pixels but bind is {(H, W)}")
     if T.shape[2] != weights.shape[1]:
@@ -116,11 +119,26 @@ COMPOSITES = ("sum", "normalized")
 EQ32_LAYOUTS = ("loop", "stacked", "replicated")
 
 
+@functools.lru_cache(maxsize=16)
+def _base_grid(H: int, W: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """`(H·W, 3)`: every pixel centre's `(x, y, 1)` in `affine_grid`'s normalised space (align_corners=False)."""
+    x = (2 * torch.arange(W, dtype=dtype, device=device) + 1) / W - 1
+    y = (2 * torch.arange(H, dtype=dtype, device=device) + 1) / H - 1
+    return torch.stack([x.expand(H, W), y[:, None].expand(H, W), torch.ones(H, W, dtype=dtype, device=device)], -1).reshape(H * W, 3)
+
+
+def sampling_grid(theta: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """`F.affine_grid(theta, (N, ·, H, W), align_corners=False)` as one matrix product with a cached base
+    grid: normalised `theta (N, 2, 3)` -> `(N, H, W, 2)`. (affine_grid builds its base grid anew at every
+    call: that and its batched product were a third of the renderer's time at 64², benchmarks/bench_skinning.py.)"""
+    return torch.matmul(_base_grid(H, W, theta.dtype, theta.device), theta.transpose(1, 2)).view(-1, H, W, 2)
+
+
 def render_eq32(
     bind: torch.Tensor,
     weights: torch.Tensor,
     tinv: torch.Tensor,
-    layout: str = "loop",
+    layout: str = "stacked",
     weights_at: str = "source",
     check: bool = True,
     composite: str = "sum",
@@ -131,13 +149,18 @@ def render_eq32(
         out_n(v) = Σ_j (A · w_j)(T_nj⁻¹ v)
 
     bind `(B, C, H, W)`, weights `(B, m, H, W)`, tinv `(B, n, m, 2, 3)` pixel-space inverse
-    transforms -> output stack `(B, n, C, H, W)`. Differentiable in all three.
+    transforms -> output stack `(B, n, C, H, W)`. Differentiable in all three. bind and weights may
+    have a batch of 1, shared by the B samples of tinv (one character in every sample, the
+    per-character regime): the m layers are then masked and sampled from once, as one batch of 1
+    with B·n poses.
 
     layout (same result, different speed; see benchmarks/bench_skinning.py):
-      "loop"       a Python loop over the m joints, n poses stacked along the grid's height (fastest
-                   and leanest at 128² here, tied at 64²) — the default;
-      "stacked"    one grid_sample over B·m layers, poses stacked along the height;
-      "replicated" one grid_sample over B·n·m replicated layers (slowest, most memory).
+      "stacked"    (default) one grid_sample over the B·m layers, poses stacked along the grid's height
+                   (a training step at 64², 2 threads: 193-220 ms against 245 ms with "loop" on a
+                   stream of characters, 138-146 ms against 160-186 ms per character);
+      "loop"       a Python loop over the m joints, one grid_sample of B layers each (the leanest: in two
+                   one-thread processes at once, per character, 150 ms against 190 ms with "stacked");
+      "replicated" one grid_sample over B·n·m replicated layers (the most memory).
     weights_at:
       "source"     (default, Fig. 3-11) the weights mask the bind image before warping, so each
                    weight channel moves with its part;
@@ -153,7 +176,7 @@ def render_eq32(
                    better fit than a wrong partition.
     """
     if check:
-        _check_inputs(bind, weights, tinv, "tinv")
+        _check_inputs(bind, weights, tinv, "tinv", shared=True)
     if layout not in EQ32_LAYOUTS:
         raise ValueError(f"layout must be one of {EQ32_LAYOUTS}, got {layout!r}")
     if weights_at not in ("source", "target"):
@@ -162,26 +185,34 @@ def render_eq32(
         raise ValueError(f"composite must be one of {COMPOSITES}, got {composite!r}")
     if composite == "normalized" and bind.shape[1] != 4:
         raise ValueError(f"composite='normalized' needs premultiplied RGBA images (4 channels), got {bind.shape[1]}")
-    out = _eq32_sum(bind, weights, tinv, layout, weights_at)  # (B, n, C, H, W)
+    B, n, m = tinv.shape[:3]
+    C, H, W = bind.shape[1:]
+    if bind.shape[0] == 1 and weights.shape[0] == 1:  # one character for all B samples: a batch of 1 with B·n poses
+        out = _eq32_sum(bind, weights, tinv.reshape(1, B * n, m, 2, 3), layout, weights_at).view(B, n, C, H, W)
+    else:
+        out = _eq32_sum(bind.expand(B, C, H, W), weights.expand(B, m, H, W), tinv, layout, weights_at)  # (B, n, C, H, W)
     if composite == "normalized":
         out = out / out[:, :, 3:4].clamp_min(1.0)
     return out
 
 
 def _eq32_sum(bind, weights, tinv, layout, weights_at):
+    # (the layers must be in the standard layout: grid_sample on channels-last layers, which a channels-last
+    # Network A's weights would give, was 4x slower here)
+    bind, weights = bind.contiguous(), weights.contiguous()
     B, C, H, W = bind.shape
     n, m = tinv.shape[1], tinv.shape[2]
     theta = transforms.to_normalized(tinv.to(bind.dtype), H, W)  # (B, n, m, 2, 3)
 
     if weights_at == "target":
         # warp the plain bind image per joint, weight at the output pixel
-        grid = F.affine_grid(theta.reshape(-1, 2, 3), [B * n * m, C, H, W], align_corners=False)
+        grid = sampling_grid(theta.reshape(-1, 2, 3), H, W)  # (B*n*m, H, W, 2)
         src = bind[:, None, None].expand(B, n, m, C, H, W).reshape(B * n * m, C, H, W)
         warped = F.grid_sample(src, grid, align_corners=False).view(B, n, m, C, H, W)
         return (warped * weights[:, None, :, None]).sum(2)  # (B, n, C, H, W)
 
     if layout == "replicated":
-        grid = F.affine_grid(theta.reshape(-1, 2, 3), [B * n * m, C, H, W], align_corners=False)
+        grid = sampling_grid(theta.reshape(-1, 2, 3), H, W)
         layers = bind[:, None] * weights[:, :, None]  # (B, m, C, H, W)
         src = layers[:, None].expand(B, n, m, C, H, W).reshape(B * n * m, C, H, W)
         warped = F.grid_sample(src, grid, align_corners=False).view(B, n, m, C, H, W)
@@ -189,17 +220,16 @@ def _eq32_sum(bind, weights, tinv, layout, weights_at):
 
     # poses stacked along the grid's height: one grid per (B, m) covering n images
     if layout == "stacked":
-        th = theta.transpose(1, 2).reshape(B * m * n, 2, 3)  # (B*m*n, 2, 3), joints outer
-        grid = F.affine_grid(th, [B * m * n, C, H, W], align_corners=False).view(B * m, n * H, W, 2)
+        grid = sampling_grid(theta.transpose(1, 2).reshape(B * m * n, 2, 3), H, W).view(B * m, n * H, W, 2)  # joints outer
         layers = (bind[:, None] * weights[:, :, None]).reshape(B * m, C, H, W)  # (B*m, C, H, W)
         warped = F.grid_sample(layers, grid, align_corners=False)  # (B*m, C, n*H, W)
         out = warped.view(B, m, C, n, H, W).sum(1)  # (B, C, n, H, W)
     else:  # loop over joints
+        grids = sampling_grid(theta.permute(2, 0, 1, 3, 4).reshape(m * B * n, 2, 3), H, W).view(m, B, n * H, W, 2)
         out = None
-        for j in range(m):
+        for j, grid in enumerate(grids.unbind(0)):  # (unbind: one backward for all joints' grids, not one per joint)
             layer = bind * weights[:, j : j + 1]  # (B, C, H, W)
-            g = F.affine_grid(theta[:, :, j].reshape(B * n, 2, 3), [B * n, C, H, W], align_corners=False)
-            warped = F.grid_sample(layer, g.view(B, n * H, W, 2), align_corners=False)  # (B, C, n*H, W)
+            warped = F.grid_sample(layer, grid, align_corners=False)  # (B, C, n*H, W)
             out = warped if out is None else out + warped
         out = out.view(B, C, n, H, W)
     return out.permute(0, 2, 1, 3, 4)  # (B, n, C, H, W)

@@ -344,7 +344,7 @@ def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor, won: bool
     share = (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
     err = (out.output - stack[:, 1:]).square().sum(2)  # (B, n, S, S)
     theta = transforms.to_normalized(tinv, H, W).reshape(B * n * m, 2, 3).to(w.dtype)
-    grid = F.affine_grid(theta, [B * n * m, 1, H, W], align_corners=False)
+    grid = skinning.sampling_grid(theta, H, W)  # (B*n*m, H, W, 2)
     layer = (w * fg)[:, None].expand(B, n, m, H, W).reshape(B * n * m, 1, H, W)
     moved = F.grid_sample(layer, grid, align_corners=False).view(B, n, m, H, W)  # w_j(T_j⁻¹ v)
     return share, (moved * err[:, :, None]).sum((0, 1, 3, 4))

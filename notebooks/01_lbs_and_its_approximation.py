@@ -288,5 +288,5 @@ plt.show()
 # ## Exercises
 # 1. Change `angle` in section 4 to 170°. What width does LBS keep? Check it against cos(θ/2).
 # 2. In section 2, make the weights harder (`smooth=S / 200`) and watch the mean difference shrink.
-# 3. Time `skinning.render_eq32(..., layout="replicated")` against the default loop layout at 128².
+# 3. Time `skinning.render_eq32(..., layout="replicated")` and `layout="loop"` against the default stacked layout at 128².
 # 4. Why does Eq. 3.2 need $T^{-1}$ while exact LBS uses $T$? (Hint: who samples, who scatters?)

@@ -44,6 +44,37 @@ def test_layouts_agree():
         torch.testing.assert_close(sk.render_eq32(bind, weights, tinv, layout=layout), ref, atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("layout", sk.EQ32_LAYOUTS)
+def test_a_shared_bind_image_renders_and_backpropagates_as_its_copies(layout):
+    # one character in every sample (the per-character regime): bind and weights of batch 1 are
+    # sampled from once, with the same output and the same gradients as B copies of them
+    g = torch.Generator().manual_seed(3)
+    bind = torch.rand(1, 4, 16, 12, generator=g)
+    w1 = torch.softmax(torch.randn(1, 5, 16, 12, generator=g), 1).requires_grad_(True)
+    tinv = tf.rigid(torch.randn(3, 2, 5, generator=g), 3 * torch.randn(3, 2, 5, generator=g),
+                    3 * torch.randn(3, 2, 5, generator=g)).requires_grad_(True)
+    target = torch.rand(3, 2, 4, 16, 12, generator=g)
+    outs, grads = [], []
+    for b, w in ((bind, w1), (bind.expand(3, -1, -1, -1), w1.expand(3, -1, -1, -1))):
+        out = sk.render_eq32(b, w, tinv, layout=layout, composite="normalized")
+        (out - target).square().sum().backward()
+        outs.append(out.detach())
+        grads.append((w1.grad.clone(), tinv.grad.clone()))
+        w1.grad, tinv.grad = None, None
+    assert outs[0].shape == (3, 2, 4, 16, 12)
+    torch.testing.assert_close(outs[0], outs[1], atol=1e-5, rtol=0)
+    torch.testing.assert_close(grads[0][0], grads[1][0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(grads[0][1], grads[1][1], atol=1e-4, rtol=1e-4)
+    assert grads[0][0].abs().sum() > 0 and grads[0][1].abs().sum() > 0
+
+
+def test_sampling_grid_is_affine_grid():
+    g = torch.Generator().manual_seed(4)
+    theta = torch.randn(6, 2, 3, generator=g, dtype=torch.float64)
+    for H, W in ((5, 7), (16, 16)):
+        torch.testing.assert_close(sk.sampling_grid(theta, H, W), F.affine_grid(theta, [6, 1, H, W], align_corners=False))
+
+
 def _interior(weights, T, erode=2):
     """Output pixels that only one part reaches, and deep inside it (its eroded mask)."""
     tinv = tf.invert(T)
@@ -169,7 +200,7 @@ def test_bad_input_names_the_shape_or_value(fn):
     with pytest.raises(ValueError, match="m = 2 joints but weights have m = 3"):
         fn(bind, weights, tf.identity(2, 1, 2))
     with pytest.raises(ValueError, match="batch sizes differ"):
-        fn(bind[:1], weights, T)
+        fn(torch.rand(3, 4, 8, 8), weights, T)
     with pytest.raises(ValueError, match=r"weights are \(4, 4\) pixels but bind is \(8, 8\)"):
         fn(bind, weights[..., :4, :4], T)
     bad = weights.clone()
