@@ -41,9 +41,8 @@ def _check_inputs(bind: torch.Tensor, weights: torch.Tensor, T: torch.Tensor, tn
         shape = tuple(T.shape) if isinstance(T, torch.Tensor) else type(T).__name__
         raise ValueError(f"{tname} must be (B, n, m, 2, 3), got {shape}")
     B, C, H, W = bind.shape
-    if shared and {bind.shape[0], weights.shape[0]} <= {1, T.shape[0]}:
-        pass
-    elif weights.shape[0] != B or T.shape[0] != B:
+    same = weights.shape[0] == B and T.shape[0] == B
+    if not (same or (shared and {B, weights.shape[0]} <= {1, T.shape[0]})):
         one = " (bind and weights may also have a batch of 1, shared by all of them)" if shared else ""
         raise ValueError(f"batch sizes differ: bind {B}, weights {weights.shape[0]}, {tname} {T.shape[0]}{one}")
     if weights.shape[-2:] != (H, W):
@@ -130,7 +129,7 @@ def _base_grid(H: int, W: int, dtype: torch.dtype, device: torch.device) -> torc
 def sampling_grid(theta: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """`F.affine_grid(theta, (N, ·, H, W), align_corners=False)` as one matrix product with a cached base
     grid: normalised `theta (N, 2, 3)` -> `(N, H, W, 2)`. (affine_grid builds its base grid anew at every
-    call: that and its batched product were a third of the renderer's time at 64², benchmarks/bench_skinning.py.)"""
+    call: with its batched products, ~17 % of a 64² training step, results/rig_quality.md round 13.)"""
     return torch.matmul(_base_grid(H, W, theta.dtype, theta.device), theta.transpose(1, 2)).view(-1, H, W, 2)
 
 
@@ -156,10 +155,10 @@ def render_eq32(
 
     layout (same result, different speed; see benchmarks/bench_skinning.py):
       "stacked"    (default) one grid_sample over the B·m layers, poses stacked along the grid's height
-                   (a training step at 64², 2 threads: 193-220 ms against 245 ms with "loop" on a
-                   stream of characters, 138-146 ms against 160-186 ms per character);
+                   (a training step at 64², 2 threads: 193-221 ms against 244-246 ms with "loop" on
+                   a stream of characters, 139-146 ms against 160-186 ms per character);
       "loop"       a Python loop over the m joints, one grid_sample of B layers each (the leanest: in two
-                   one-thread processes at once, per character, 150 ms against 190 ms with "stacked");
+                   one-thread processes at once, per character, 146-156 ms against 185-194 ms with "stacked");
       "replicated" one grid_sample over B·n·m replicated layers (the most memory).
     weights_at:
       "source"     (default, Fig. 3-11) the weights mask the bind image before warping, so each
