@@ -274,6 +274,7 @@ def test_network_a_runs_once_on_one_characters_batch_with_the_same_values_and_gr
     out2 = pr.procedure_a(net_a, net_b, stack2)
     grads2 = torch.autograd.grad(pr.l2(out2.output, stack2[:, 1:]), list(net_a.parameters()))
     assert calls[-1] == 3
+    torch.testing.assert_close(out.output, out2.output, rtol=0, atol=1e-5)  # (the renderer sampled the shared layers once)
     for g1, g2 in zip(grads, grads2):
         torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
 
