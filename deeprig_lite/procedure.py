@@ -67,13 +67,14 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     the channel's weights and a shift δt (normalised units, so `lr` is in radians and half-images):
     `T⁻¹_ref = C(δ) ∘ T⁻¹`. bind `(B, C, S, S)`, weights `(B, m, S, S)`, tinv `(B, n, m, 2, 3)`,
     targets `(B, n, C, S, S)` -> `(B, n, m, 2, 3)`: the correction carries no gradient, `tinv`'s
-    own gradient passes through (the loss at the refined transforms trains both networks).
+    own gradient passes through (the loss at the refined transforms trains both networks). bind and
+    weights may have a batch of 1, shared by all B samples (`skinning.render_eq32`).
     free `(B, m)` bool: only these joints are corrected (None: all)."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     if steps == 0:
         return tinv
-    B, m, H, W = weights.shape
+    B, (H, W) = tinv.shape[0], weights.shape[-2:]
     w, t0 = weights.detach(), tinv.detach()
     centre = channel_centres(w)[:, None].expand(*tinv.shape[:3], 2)  # (B, n, m, 2)
     half = torch.tensor([W / 2, H / 2], dtype=w.dtype, device=w.device)
@@ -136,13 +137,13 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
     w = hard_weights(weights) + weights - weights.detach() if hard else weights  # straight-through
     if sample > 0:  # (a sample per sample of the batch)
         w = gumbel_sample(w.expand(B, *w.shape[1:]), sample, generator)
+    src = bind[:1] if shared else bind  # (B or 1, C, S, S): the renderer takes one character's bind image once
     if refine:
         if mask is not None:
             raise ValueError("refine does not support Network A's mask head")
-        tinv_net, tinv = tinv, refine_transforms(bind, w.expand(B, *w.shape[1:]), tinv, stack[:, 1:], refine, refine_lr, composite)
+        tinv_net, tinv = tinv, refine_transforms(src, w, tinv, stack[:, 1:], refine, refine_lr, composite)
         if refine_detach:
             tinv = tinv.detach()
-    src = bind[:1] if shared else bind  # (B or 1, C, S, S)
     if mask is None:
         output = skinning.render_eq32(src, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
     else:
