@@ -75,6 +75,9 @@ class NetworkAConfig:
     # in eval mode always, in training mode while `NetworkA.pool_in_training` (training's `a_segments_from` schedule)
 
 
+_SEGMENT_CACHE = 2  # bind-image batches whose superpixels NetworkA keeps
+
+
 def bind_segments(bind: torch.Tensor, scale: float = 5.0) -> torch.Tensor:
     """Superpixels of each bind image: `(B, C, S, S)` -> `(B, S, S)` int64 segment ids, numbered on
     from one image to the next (so the batch's ids are distinct), by Felzenszwalb & Huttenlocher's
@@ -138,7 +141,9 @@ class NetworkA(nn.Module):
         self.register_buffer("active", torch.ones(cfg.m, dtype=torch.bool))
         self._register_load_state_dict_pre_hook(self._default_active)
         self.pool_in_training = True  # superpixel pooling (config.segments) also in training mode
-        self._segments_cache = (None, None, None)  # the last bind image, scale and superpixels (one character: computed once)
+        # the superpixels of the last bind images seen, most recent first: (bind, scale, segments); two entries, so that a
+        # fixed test set and the batch that training passes keep theirs (one character's file: computed once)
+        self._segments_cache = []
 
     def _default_active(self, state_dict, prefix, *args):
         state_dict.setdefault(prefix + "active", torch.ones(self.config.m, dtype=torch.bool))  # runs saved before it existed
@@ -207,17 +212,27 @@ class NetworkA(nn.Module):
 
     def segments(self, bind: torch.Tensor) -> torch.Tensor:
         """`bind_segments` of the bind images, reused while the same images come again."""
-        last, scale, seg = self._segments_cache
-        if (last is None or scale != self.config.segments or last.shape != bind.shape or last.device != bind.device
-                or not torch.equal(last, bind)):
-            seg = bind_segments(bind, self.config.segments)
-            self._segments_cache = (bind.detach().clone(), self.config.segments, seg)
+        kept = self._kept_segments(bind)
+        if kept is not None:
+            return kept[2]
+        seg = bind_segments(bind, self.config.segments)
+        self.use_segments(bind, seg)
         return seg
 
     def use_segments(self, bind: torch.Tensor, segments: torch.Tensor) -> None:
         """Take `bind_segments(bind, config.segments)` computed elsewhere (training makes the next batch's
         on a thread): the next pass over these bind images reuses them."""
-        self._segments_cache = (bind.detach().clone(), self.config.segments, segments.to(bind.device))
+        old = self._kept_segments(bind)
+        rest = [e for e in self._segments_cache if e is not old]
+        self._segments_cache = [(bind.detach().clone(), self.config.segments, segments.to(bind.device)), *rest][:_SEGMENT_CACHE]
+
+    def _kept_segments(self, bind: torch.Tensor):
+        """The kept `(bind, scale, segments)` of these bind images at this scale, or None."""
+        for entry in self._segments_cache:
+            last, scale, _ = entry
+            if scale == self.config.segments and last.shape == bind.shape and last.device == bind.device and torch.equal(last, bind):
+                return entry
+        return None
 
     def mask_parameters(self):
         """Parameters that only feed the mask output (locked by staggered training, §3.4.2)."""

@@ -4,8 +4,8 @@ collapse metric, and loading a trained run.
 A run directory holds `config.json` (the full configuration), `history.jsonl` (one JSON object per
 epoch: `epoch`, `step`, `train_loss`, `test_loss`, `collapse`, `channels_2pct`, `seconds`, and part
 metrics when the data has ground truth), `steps.jsonl` (the loss of every step), `loss.png`
-(Fig. 4-2/4-4: train blue, test orange), `snapshots/` (per-epoch renders, Fig. 4-1) and
-`checkpoints/last.pt` (model, optimiser, scheduler, RNG states, step; written atomically).
+(Fig. 4-2/4-4: train blue, test orange; redrawn at most every `PLOT_EVERY_S` and at the run's end),
+`snapshots/` (per-epoch renders, Fig. 4-1) and `checkpoints/last.pt` (model, optimiser, scheduler, RNG states, step; written atomically).
 
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a
 stream of fresh Dataset A characters (an "epoch" is `steps_per_epoch` steps) with a fixed held-out
@@ -104,6 +104,8 @@ BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
                         "ema": 0.0, "reseed_until": 0.8}
 
+PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
+# third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 
 
@@ -187,7 +189,8 @@ class TrainConfig:
     refine_b: str = "refined"  # what trains Network B under refinement: "refined" or "own" transforms (procedure.training_loss)
     hard_from: float = 1.0  # from this fraction of the run on, render with hard (argmax) weights, straight-through (1 = never)
     sample: float = 0.0  # render a Gumbel-softmax sample of the weights at this temperature (procedure.procedure_a; 0 = off)
-    lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final over the last 30 % of the run (1 = constant)
+    lr_final: float = 1.0  # the learning rate falls linearly to lr * lr_final ... (1 = constant)
+    lr_fall_from: float = 0.7  # ... from this fraction of the run to its end
     small_size: int | None = None  # size curriculum: images larger than this side (pixels) train at it first ... (0 = off)
     small_until: float | None = None  # ... until this fraction of the run (by steps or time); the test set stays full size
     ema: float | None = None  # the rig evaluated and saved is an exponential moving average of the parameters, this decay per
@@ -225,8 +228,8 @@ class TrainConfig:
             raise ValueError("epochs and steps_per_epoch must be >= 1")
         if self.regularizer not in procedure.REGULARIZERS:
             raise ValueError(f"regularizer must be one of {procedure.REGULARIZERS}, got {self.regularizer!r}")
-        if not 0 < self.lr_final <= 1:
-            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final}")
+        if not 0 < self.lr_final <= 1 or not 0 <= self.lr_fall_from < 1:
+            raise ValueError(f"lr_final must be in (0, 1] and lr_fall_from in [0, 1), got {self.lr_final}, {self.lr_fall_from}")
         if self.small_size and (self.small_size < 16 or not 0 < self.small_until <= 1):
             raise ValueError(f"small_size must be >= 16 and small_until in (0, 1], got {self.small_size}, {self.small_until}")
         if self.sharpen < 0 or self.reseed_every < 0 or not 0 <= self.reseed_share < 1:
@@ -1001,6 +1004,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                     param /= world
 
     last_good = step
+    test_segments = None  # the test set's superpixels (Network A's pooling), found at the first evaluation
+    last_plot = -math.inf  # when loss.png was last drawn
     while step < total:
         epoch = step // spe
         locked = set_locks(epoch)
@@ -1018,7 +1023,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             rig.net_a.use_segments(stack[:, 0], batch["segments"])
         blur = cfg.coarse_to_fine * max(0.0, 1 - progress / 0.7) if cfg.coarse_to_fine else 0.0
         sharpen = cfg.sharpen * min(1.0, max(0.0, (progress - 0.2) / 0.4))
-        lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - 0.7) / 0.3))
+        lr_factor[0] = 1 + (cfg.lr_final - 1) * min(1.0, max(0.0, (progress - cfg.lr_fall_from) / (1 - cfg.lr_fall_from)))
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         # (a step that starts after the time budget, once the last epoch's evaluation took it there, has progress > 1:
         # hard_from and a_segments_from at 1 mean "never in training", so they are not reached by it)
@@ -1154,6 +1159,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:
             final = averaged().eval()  # what the run would keep if it stopped now
+            if final.net_a.config.segments > 0:  # the test set's superpixels, found once
+                if test_segments is None:
+                    test_segments = networks.bind_segments(test_stack[:, 0], final.net_a.config.segments)
+                final.net_a.use_segments(test_stack[:, 0], test_segments)
             with torch.no_grad():
                 out = final.procedure(test_stack)
                 test_loss = float(procedure.l2(out.output, test_stack[:, 1:]))
@@ -1169,7 +1178,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             if is_main:
                 with open(out_dir / "history.jsonl", "w") as f:
                     f.writelines(json.dumps(h) + "\n" for h in history)
-                plot_history(history, out_dir / "loss.png")
+                if time.perf_counter() - last_plot >= PLOT_EVERY_S or out_of_time or step >= total:
+                    plot_history(history, out_dir / "loss.png")
+                    last_plot = time.perf_counter()
                 if cfg.snapshot:
                     save_snapshot(test_stack.cpu(), procedure.ProcedureOutput(out.output.cpu(), out.weights.cpu(), out.tinv.cpu()),
                                   out_dir / "snapshots" / f"epoch_{epoch + 1:04d}.png", f"epoch {epoch + 1}, step {step}")

@@ -309,6 +309,10 @@ def test_superpixel_pooling_makes_the_weights_constant_on_segments_that_follow_t
     torch.testing.assert_close(nw.segment_mean(w.detach(), seg), w.detach())  # its own segment mean: constant on each segment
     first = net.segments(d["bind"])
     assert net.segments(d["bind"].clone()) is first and not torch.equal(net.segments(d["bind"].flip(-1)), first)
+    flipped = net.segments(d["bind"].flip(-1))
+    assert net.segments(d["bind"]) is first  # two batches are kept: a fixed test set and training's batch keep theirs
+    net.segments(d["bind"][:1])  # a third batch evicts the one kept longest
+    assert net.segments(d["bind"].flip(-1)) is flipped and net.segments(d["bind"]) is not first
     assert nw.NetworkA(m=5)(d["bind"]).detach().flatten(2).std(2).mean() > 0  # off by default: per-pixel weights
     with pytest.raises(ValueError, match="superpixel scale"):
         nw.NetworkA(m=5, segments=-1.0)

@@ -41,6 +41,29 @@ def test_run_directory_contents_and_history(tmp_path):
         training.train(cfg, run, quiet=True)
 
 
+def test_the_loss_plot_is_drawn_at_most_every_plot_every_s_and_at_the_end(tmp_path, monkeypatch):
+    drawn = []
+    monkeypatch.setattr(training, "plot_history", lambda history, path: drawn.append(len(history)))
+    monkeypatch.setattr(training, "PLOT_EVERY_S", 1e9)
+    training.train(training.TrainConfig(epochs=3, **SMALL), tmp_path / "slow", quiet=True)
+    assert drawn == [1, 3]  # the first epoch, then the run's end
+    drawn.clear()
+    monkeypatch.setattr(training, "PLOT_EVERY_S", 0.0)
+    training.train(training.TrainConfig(epochs=3, **SMALL), tmp_path / "every", quiet=True)
+    assert drawn == [1, 2, 3]
+
+
+def test_the_test_sets_superpixels_are_found_once_per_run(tmp_path, monkeypatch):
+    from deeprig_lite import networks
+
+    calls = []
+    real = networks.bind_segments
+    monkeypatch.setattr(networks, "bind_segments", lambda bind, scale=5.0: calls.append(bind.shape[0]) or real(bind, scale))
+    cfg = training.TrainConfig(epochs=3, a_segments=5.0, prefetch=False, **{**SMALL, "test_samples": 3})
+    res = training.train(cfg, tmp_path / "run", quiet=True)
+    assert calls.count(3) == 1 and calls.count(4) == res["step"]  # the 3 test characters once; every training batch of 4
+
+
 def test_killed_and_resumed_run_reproduces_the_same_losses(tmp_path):
     script = RUN.format(small=repr(SMALL))
     env = {**os.environ, "DEEPRIG_THREADS": "1"}
@@ -536,13 +559,19 @@ def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_se
         training.TrainConfig(ema=1.0).resolved()
 
 
-def test_learning_rate_falls_over_the_last_30_percent_when_asked(tmp_path):
+def test_learning_rate_falls_over_the_last_30_percent_or_from_lr_fall_from_when_asked(tmp_path):
     res = training.train(training.TrainConfig(epochs=6, lr=1e-3, lr_final=0.1, **SMALL), tmp_path / "run", quiet=True)
     lrs = [h["lr"] for h in res["history"]]
     assert lrs[0] == pytest.approx(1e-3)  # constant for the first 70 % of the steps
     assert lrs[-1] < 0.3e-3 and lrs == sorted(lrs, reverse=True)
+    assert lrs[3] == pytest.approx(1e-3)  # epoch 4 ends at 15/24 of the steps: before 70 %
+    early = training.train(training.TrainConfig(epochs=6, lr=1e-3, lr_final=0.1, lr_fall_from=0.5, **SMALL), tmp_path / "early", quiet=True)
+    lrs = [h["lr"] for h in early["history"]]
+    assert lrs[2] == pytest.approx(1e-3) and lrs[3] == pytest.approx(1e-3 * (1 - 0.9 * (15 / 24 - 0.5) / 0.5))  # falling from 50 %
     with pytest.raises(ValueError, match="lr_final"):
         training.TrainConfig(lr_final=0.0, **SMALL).resolved()
+    with pytest.raises(ValueError, match="lr_fall_from"):
+        training.TrainConfig(lr_fall_from=1.0, **SMALL).resolved()
 
 
 def test_hard_rendering_uses_argmax_weights_with_the_soft_gradient():
