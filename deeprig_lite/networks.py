@@ -141,7 +141,7 @@ class NetworkA(nn.Module):
         self.register_buffer("active", torch.ones(cfg.m, dtype=torch.bool))
         self._register_load_state_dict_pre_hook(self._default_active)
         self.pool_in_training = True  # superpixel pooling (config.segments) also in training mode
-        # the superpixels of the last bind images seen, most recent first: (bind, scale, segments); two entries, so that a
+        # the superpixels of the last bind images found or given, the latest first: (bind, scale, segments); two entries, so that a
         # fixed test set and the batch that training passes keep theirs (one character's file: computed once)
         self._segments_cache = []
 
