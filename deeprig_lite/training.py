@@ -1159,10 +1159,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:
             final = averaged().eval()  # what the run would keep if it stopped now
-            if final.net_a.config.segments > 0:  # the test set's superpixels, found once
+            if final.net_a.config.segments > 0:  # the test set's superpixels, found once (the stream's batches evict them)
                 if test_segments is None:
-                    test_segments = networks.bind_segments(test_stack[:, 0], final.net_a.config.segments)
-                final.net_a.use_segments(test_stack[:, 0], test_segments)
+                    test_segments = final.net_a.segments(test_stack[:, 0])
+                else:
+                    final.net_a.use_segments(test_stack[:, 0], test_segments)
             with torch.no_grad():
                 out = final.procedure(test_stack)
                 test_loss = float(procedure.l2(out.output, test_stack[:, 1:]))
