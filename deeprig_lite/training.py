@@ -22,7 +22,9 @@ split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges
 channel wins, `reseed_teach` starts the copy on the far half of its source's region by training its row
 of Network A's output layer alone — and with `teach_keypoints` the copy's keypoint, with `reseed_hold`
 again and again for some steps on the pair's joint region —,
-`reseed_source="gain"` splits the channel whose far half gains most from a transform of its own), a size
+`reseed_source="gain"` splits the channel whose far half gains most from a transform of its own, and with
+`split_trial` an event's splits are undone unless every copy and its source still hold pixels half an
+interval later, as `reseed_trial` undoes merges), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
 falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
 with hard weights late in the run (`hard_from`) or with
@@ -69,7 +71,7 @@ RECIPES = {
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
-                   reseed_teach=0, ema=0.0, reseed_until=0.8),
+                   reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -84,25 +86,26 @@ RECIPES = {
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
-                  reseed_teach=10, ema=0.98, reseed_until=0.8),
+                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
-                 "ema", "reseed_until")
+                 "ema", "reseed_until", "split_trial", "split_trial_from")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
 # in the 10-minute benchmark, round 5); splits ranked by gain, with every event at 64², cost 31 % of the steps and
 # 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on five
 # characters by 0.033 on average, and the average of the weights (ema) lowered it there by 0.011 (round 12)
-FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5)}
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5,
+                           split_trial=0.0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
-                        "ema": 0.0, "reseed_until": 0.8}
+                        "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0}
 
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
@@ -175,6 +178,11 @@ class TrainConfig:
     reseed_trial: int = 0  # a merge move (reseed_weakest / reseed_redundant) is a trial judged after this many steps on a fixed probe
     # stack: it is kept only if the probe's loss fell below what its trend over the last as many steps predicts, else the networks
     # and the optimiser go back to before it (0 = always kept)
+    split_trial: float | None = None  # a re-seeding event's splits are a trial judged this fraction of reseed_every later, on that
+    # step's batch: kept only if every copy and its source still hold reseed_share of the pixels, else the networks and the optimiser
+    # go back to before the event and the failed sources are not split again until a split is kept (0 = always kept; None: the
+    # recipe's, or 0 where merge trials, extra channels or growing are on) ...
+    split_trial_from: float | None = None  # ... from this fraction of the run on (None: the recipe's)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
     edge_sigma: float = 0.1  # its colour scale
@@ -210,6 +218,8 @@ class TrainConfig:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose from {sorted(RECIPES)}")
         cfg = TrainConfig(**asdict(self))
         values = {**RECIPES[self.recipe], **(FOR_FILES.get(self.recipe, {}) if cfg.data else {})}
+        if cfg.split_trial is None and (cfg.reseed_trial or cfg.extra_channels or cfg.grow_from):
+            cfg.split_trial = 0.0  # the recipe's split trials do not combine with these (validate)
         for k in RECIPE_FIELDS:
             if getattr(cfg, k) is None:
                 setattr(cfg, k, values[k])
@@ -256,6 +266,12 @@ class TrainConfig:
                              f"{self.gain_size}")
         if self.reseed_trial < 0:
             raise ValueError(f"reseed_trial must be >= 0, got {self.reseed_trial}")
+        if not 0 <= self.split_trial_from <= 1:
+            raise ValueError(f"split_trial_from must be in [0, 1], got {self.split_trial_from}")
+        if not 0 <= self.split_trial < 1 or (self.split_trial and (self.reseed_trial or self.extra_channels or self.grow_from)):
+            raise ValueError(f"split_trial must be in [0, 1), and 0 with merge trials (reseed_trial), extra channels or growing (they "
+                             f"change channels a split's trial would undo), got split_trial {self.split_trial}, reseed_trial "
+                             f"{self.reseed_trial}, extra_channels {self.extra_channels}, grow_from {self.grow_from}")
         if self.extra_channels < 0 or (self.extra_channels and (not 0 <= self.prune_start < self.prune_until <= self.reseed_until
                                                                 or not self.reseed_every or self.grow_from)):
             raise ValueError(f"extra_channels must be >= 0; pruning them needs 0 <= prune_start < prune_until <= reseed_until, "
@@ -462,7 +478,8 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     a channel is to be re-seeded), in Network A's output
     layer and Network B's per-joint outputs. Growing: the `join` channels come first (beyond
     `max_new`), the `waiting` ones are neither restarted nor copied. `source="mass"` copies the
-    channels with the largest share instead of the largest blame; `avoid` are not copied.
+    channels with the largest share instead of the largest blame; `avoid` are not copied while another
+    live channel can be.
     Returns the `(dead, source)` pairs."""
     skip = {int(j) for j in (*join, *waiting)}
     dead = [int(j) for j in torch.argsort(share) if share[j] < min_share and int(j) not in skip]
@@ -472,7 +489,8 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     if callable(blame):  # a score that costs something (split_gains): computed only now that a split is due
         blame = blame()
     order = torch.argsort(share if source == "mass" else blame, descending=True)
-    alive = [int(j) for j in order if share[j] >= min_share and int(j) not in dead and int(j) not in skip and int(j) not in avoid]
+    alive = [int(j) for j in order if share[j] >= min_share and int(j) not in dead and int(j) not in skip]
+    alive = [j for j in alive if j not in avoid] or alive  # (every live channel avoided: none is, or nothing would be split again)
     pairs = list(zip(dead, alive))
     if not pairs:
         return []
@@ -946,7 +964,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             "model": rig.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch, "holds": holds,
-            "ema_model": {**rig.state_dict(), **ema} if ema is not None else None,
+            "ema_model": {**rig.state_dict(), **ema} if ema is not None else None, "split_trial": split_on_trial,
+            "tabu": sorted(tabu),
         }, ckpt_path)
 
     def set_locks(epoch):
@@ -968,7 +987,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     epoch_losses = []
     trial = None  # a merge move on trial (reseed_trial): the probe's loss before it and expected without it, the states to go back to
     probe, probe_log = None, {}  # a fixed probe stack (training batches) and its loss by step
-    tabu = set()  # sources of merge moves undone since the last one kept: not split again until one is kept
+    # sources of merge moves (or splits, split_trial) undone since the last one kept: not split again until one is kept
+    tabu = set((ck or {}).get("tabu", ()))
+    # a split on trial (split_trial): its pairs, the step it is judged at, the states to go back to (kept in checkpoints)
+    split_on_trial = (ck or {}).get("split_trial")
 
     def probe_loss(probe):
         """The rig's reconstruction loss on a probe stack (the mean over the ranks)."""
@@ -1048,7 +1070,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 probe = torch.cat([stack_of(data.batch(k)) for k in range(4)]).to(device)  # 4 training batches, full size
             probe_log[step] = probe_loss(probe)
         pairs = []
-        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until and trial is None:
+        if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until and trial is None and split_on_trial is None:
             with torch.no_grad():
                 share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
                 if distributed:  # every rank re-seeds the same channels
@@ -1090,6 +1112,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                         before = probe_log[step]
                         trend = min(1.0, before / probe_log.get(step - cfg.reseed_trial, before))
                         saved = {"before": before, "expected": before * trend, "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
+                on_trial = cfg.split_trial and progress >= cfg.split_trial_from
+                if on_trial:
+                    before_split = copy.deepcopy((rig.state_dict(), opt.state_dict()))
                 score = blame.cpu()
                 if cfg.reseed_source == "gain":  # the split gains, computed only when a split is due (reseed_dead_channels calls it)
                     def score():
@@ -1103,6 +1128,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 merged = [(d, k) for d, k in pairs if d in redundant]
                 if saved and merged:
                     trial = {**saved, "start": step, "until": step + cfg.reseed_trial, "pairs": merged}
+                if on_trial and pairs:
+                    split_on_trial = {"pairs": pairs, "until": step + max(1, round(cfg.split_trial * cfg.reseed_every)),
+                                      "state": before_split, "holds": dict(holds)}
             if pairs and cfg.reseed_teach:
                 teach(pairs, keypoints=cfg.teach_keypoints)  # from the source's region as it was before (its copy shares it now)
             if pairs:
@@ -1133,8 +1161,25 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             terms["merge_trial"] = {"pairs": trial["pairs"], "before": trial["before"], "expected": trial["expected"], "after": after,
                                     "kept": kept}
             trial = None
+        if split_on_trial is not None and step >= split_on_trial["until"]:  # judge the split: kept only if both halves live
+            with torch.no_grad():
+                share, _ = channel_fit(train_out, stack, won=cfg.reseed_won)
+                if distributed:
+                    dist.all_reduce(share)
+                    share = share / world
+            failed = [(d, k) for d, k in split_on_trial["pairs"] if min(float(share[d]), float(share[k])) < cfg.reseed_share]
+            if failed:
+                rig.load_state_dict(split_on_trial["state"][0])
+                opt.load_state_dict(split_on_trial["state"][1])
+                tabu |= {k for _, k in failed}
+                holds = split_on_trial["holds"]
+            else:
+                tabu.clear()
+            terms["split_trial"] = {"pairs": split_on_trial["pairs"], "shares": [[float(share[d]), float(share[k])]
+                                                                                 for d, k in split_on_trial["pairs"]], "kept": not failed}
+            split_on_trial = None
         # the average starts when re-seeding has ended (and no merge move is on trial: undoing one does not undo an average)
-        if cfg.ema and trial is None and (progress >= cfg.reseed_until or not cfg.reseed_every):
+        if cfg.ema and trial is None and split_on_trial is None and (progress >= cfg.reseed_until or not cfg.reseed_every):
             with torch.no_grad():
                 if ema is None:
                     ema = {name: p.detach().clone() for name, p in rig.named_parameters()}

@@ -29,6 +29,7 @@
 # The thesis reports the collapse qualitatively; here it is a number, whatever it turns out to be.
 
 # %%
+import json
 import shutil
 from pathlib import Path
 
@@ -150,7 +151,9 @@ def run_parts(name, **kw):
     return training.train(cfg, d, quiet=True)
 
 
-runs_r = {"no re-seeding": run_parts("parts_plain", reseed_every=0), f"re-seed every {RESEED} steps": run_parts("parts_reseed", reseed_every=RESEED)}
+# (split_trial=0: the figures quoted below were measured before the recipe judged its splits; see the end of this section)
+runs_r = {"no re-seeding": run_parts("parts_plain", reseed_every=0),
+          f"re-seed every {RESEED} steps": run_parts("parts_reseed", reseed_every=RESEED, split_trial=0)}
 held = characters.generate(16, characters.CharacterConfig(size=S), seed=4242)
 fig, ax = plt.subplots(figsize=(5, 3))
 for name, r in runs_r.items():
@@ -260,6 +263,32 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
 # the recipe keeps the blamed error there.
 
 # %% [markdown]
+# A taught copy still moves like its source, so the pair is a near tie: within a few dozen steps one
+# of the two often takes the whole region back, and the event has relabelled a region instead of
+# adding a part. Split-and-merge EM keeps a move only if it pays; `split_trial` makes each event's
+# splits a trial. Half an interval later (`split_trial` 0.5 of `reseed_every`), every copy and its
+# source must still win `reseed_share` of the pixels, or the networks and the optimiser go back to
+# the state before the event and the failed sources are not split again until a split is kept. In
+# step-budgeted streaming runs at 64² (round 15 of the results), trials over the second half of the
+# run raised held-out part mIoU / grouping from 0.630 / 3.80 to 0.710 / 2.52 (seed 0) and from
+# 0.786 / 1.72 to 0.834 / 1.28 (seed 1); on two more seeds by +0.017 and −0.015 of mIoU (a modest gain
+# on average: 0.647 → 0.679, grouping 3.45 → 2.97). The same trials from the first step did worse (0.583 / 4.45,
+# 0.704 / 2.88): early on most splits fail, and undoing them leaves channels dead while the parts are
+# found. So the `parts` recipe judges its splits from half the run on (`split_trial_from` 0.5). The
+# verdicts are in `steps.jsonl`:
+
+# %%
+r = run_parts("parts_trial", reseed_every=RESEED)  # the recipe's split trials
+trials = [json.loads(line) for line in (Path(r["run_dir"]) / "steps.jsonl").read_text().splitlines() if "split_trial" in line]
+for t in trials:
+    v = t["split_trial"]
+    print(f"step {t['step']}: " + ", ".join(f"copy {d} of {k} wins {a:.3f}, its source {b:.3f}"
+                                            for (d, k), (a, b) in zip(v["pairs"], v["shares"])) + (" - kept" if v["kept"] else " - undone"))
+ev = metrics.evaluate_weights(metrics.learned_weights(r["rig"], held["bind"]), held, poses=0)
+print(f"{len(trials)} events judged, {sum(t['split_trial']['kept'] for t in trials)} kept; held-out part mIoU {ev['part_miou']:.3f}, "
+      f"grouped {ev['grouped_channels']:.1f}")
+
+# %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
@@ -273,8 +302,9 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
 # - Locking the mask head (and, separately, Network B) are options of the trainer
 #   (`lock_mask_epochs`, `lock_b_epochs`); the tables above say what they did in this budget.
 # - Single channels die too; re-seeding them as splits of another channel keeps all of them in use
-#   (`reseed_every`); in the stream the recipe splits the channel that gains most from it and teaches
-#   the copy its half (`reseed_source="gain"`, `reseed_teach`).
+#   (`reseed_every`); in the stream the recipe splits the channel that gains most from it, teaches
+#   the copy its half (`reseed_source="gain"`, `reseed_teach`) and, in the second half of the run,
+#   undoes a split unless both halves still live half an interval later (`split_trial`).
 #
 # ## Exercises
 # 1. Raise `EPOCHS` and watch whether the unlocked run's share climbs towards 1.

@@ -268,6 +268,8 @@ def test_reseeding_restarts_a_dead_channel_as_a_noisy_copy_of_the_worst_fitting_
     assert training.reseed_dead_channels(rig, opt, share2, blame2) == [(0, 4)]
     assert training.reseed_dead_channels(rig, opt, share2, blame2, source="mass") == [(0, 1)]
     assert training.reseed_dead_channels(rig, opt, share2, blame2, source="mass", avoid=[1]) == [(0, 2)]
+    # every live channel avoided: they are copied all the same (else nothing would ever be split again)
+    assert training.reseed_dead_channels(rig, opt, share2, blame2, avoid=[1, 2, 3, 4]) == [(0, 4)]
 
 
 def test_a_training_run_reseeds_dead_channels_and_logs_it(tmp_path):
@@ -1059,3 +1061,45 @@ def test_superpixel_pooling_can_start_late_and_the_trained_rig_always_pools(tmp_
         torch.testing.assert_close(rig.net_a(bind), pooled)
     with pytest.raises(ValueError, match="a_segments_from in"):
         training.TrainConfig(a_segments=5.0, a_segments_from=1.5).resolved()
+
+
+def test_a_split_on_trial_is_undone_when_its_copy_dies_and_its_source_is_then_avoided(tmp_path, monkeypatch):
+    # a split whose copy is made to hold no pixels (its output bias far below the others) is judged 3 steps later and undone: the
+    # run then holds exactly the state of a run stopped at the split, and the next split copies another channel
+    real = training.reseed_dead_channels
+
+    def killing(rig, *args, **kwargs):
+        pairs = real(rig, *args, **kwargs)
+        with torch.no_grad():
+            for d, _ in pairs:
+                rig.net_a.weights_out.bias[d] = -1e4
+        return pairs
+
+    base = dict(epochs=10, reseed_every=8, reseed_share=0.1, reseed_won=True, reseed_source="blame", ema=0.0, a_segments=0.0,
+                split_trial_from=0.0, **{**SMALL, "m": 8})
+    training.train(training.TrainConfig(max_steps=8, **{**base, "reseed_every": 0}), tmp_path / "stopped", quiet=True)
+    training.train(training.TrainConfig(max_steps=20, split_trial=0.375, **base), tmp_path / "judged", quiet=True)  # 3 of 8
+    monkeypatch.setattr(training, "reseed_dead_channels", killing)
+    training.train(training.TrainConfig(max_steps=11, split_trial=0.375, **base), tmp_path / "undone", quiet=True)
+    training.train(training.TrainConfig(max_steps=20, split_trial=0.375, **base), tmp_path / "avoided", quiet=True)
+    training.train(training.TrainConfig(max_steps=20, split_trial=0.375, **{**base, "split_trial_from": 0.5}), tmp_path / "late", quiet=True)
+    late = [e for e in _losses(tmp_path / "late") if "reseeded" in e or "split_trial" in e]
+    assert [e["step"] for e in late if "reseeded" in e] == [8, 16]  # the event at progress 7/20 is not judged, the one at 15/20 is
+    assert [e["step"] for e in late if "split_trial" in e] == [19]
+    judged = [e["split_trial"] for e in _losses(tmp_path / "judged") if "split_trial" in e]
+    assert judged and all(t["kept"] == (min(min(s) for s in t["shares"]) >= 0.1) for t in judged)  # the rule, as logged
+    undone = [e for e in _losses(tmp_path / "undone") if "split_trial" in e]
+    assert len(undone) == 1 and undone[0]["step"] == 11 and not undone[0]["split_trial"]["kept"]
+    assert all(s[0] == 0 for s in undone[0]["split_trial"]["shares"])  # the copies held nothing
+    stopped, after = (training.load_run(tmp_path / name)[0].state_dict() for name in ("stopped", "undone"))
+    for k in stopped:
+        torch.testing.assert_close(after[k], stopped[k], rtol=0, atol=0, msg=k)
+    events = [e["reseeded"] for e in _losses(tmp_path / "avoided") if "reseeded" in e]
+    assert len(events) == 2 and not {k for _, k in events[0]} & {k for _, k in events[1]}  # the failed sources are not copied again
+    with pytest.raises(ValueError, match="split_trial must be in"):
+        training.TrainConfig(split_trial=1.0).resolved()
+    with pytest.raises(ValueError, match="0 with merge trials"):
+        training.TrainConfig(split_trial=0.5, reseed_trial=10).resolved()
+    assert training.TrainConfig(reseed_trial=10).resolved().split_trial == 0  # the recipe's trials give way to merge trials
+    assert training.TrainConfig().resolved().split_trial == 0.5 and training.TrainConfig(recipe="thesis").resolved().split_trial == 0
+
