@@ -1103,3 +1103,20 @@ def test_a_split_on_trial_is_undone_when_its_copy_dies_and_its_source_is_then_av
     assert training.TrainConfig(reseed_trial=10).resolved().split_trial == 0  # the recipe's trials give way to merge trials
     assert training.TrainConfig().resolved().split_trial == 0.5 and training.TrainConfig(recipe="thesis").resolved().split_trial == 0
 
+
+
+def test_a_split_on_trial_survives_a_resume(tmp_path):
+    # the checkpoint at step 10 holds the trial of step 8's split (judged at 11): resumed, the run ends where an unbroken one does
+    # (no schedule follows the run's progress here: no average, re-seeding to the end, a constant learning rate)
+    base = dict(epochs=10, reseed_every=8, reseed_share=0.1, reseed_won=True, reseed_source="blame", ema=0.0, a_segments=0.0,
+                split_trial=0.375, split_trial_from=0.0, reseed_until=1.0, **{**SMALL, "m": 8, "checkpoint_every": 5})
+    training.train(training.TrainConfig(max_steps=20, **base), tmp_path / "whole", quiet=True)
+    training.train(training.TrainConfig(max_steps=10, **base), tmp_path / "broken", quiet=True)
+    ck = torch.load(tmp_path / "broken" / "checkpoints" / "last.pt", weights_only=False)
+    assert ck["step"] == 10 and ck["split_trial"]["until"] == 11
+    training.train(training.TrainConfig(max_steps=20, **base), tmp_path / "broken", resume=True, quiet=True)
+    trials = [[e["step"] for e in _losses(tmp_path / name) if "split_trial" in e] for name in ("whole", "broken")]
+    assert trials[0] == trials[1] and 11 in trials[0]
+    whole, broken = (torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=False)["model"] for name in ("whole", "broken"))
+    for k in whole:
+        torch.testing.assert_close(broken[k], whole[k], rtol=0, atol=0, msg=k)
