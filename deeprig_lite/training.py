@@ -992,6 +992,23 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     # a split on trial (split_trial): its pairs, the step it is judged at, the states to go back to (kept in checkpoints)
     split_on_trial = (ck or {}).get("split_trial")
 
+    def saved_state():
+        """What a trial (a merge move, a split) goes back to: the networks' and the optimiser's states, copied."""
+        return copy.deepcopy((rig.state_dict(), opt.state_dict()))
+
+    def go_back(state):
+        rig.load_state_dict(state[0])
+        opt.load_state_dict(state[1])
+
+    def shared_fit():
+        """`channel_fit` of this step's batch, the share averaged and the blame summed over the ranks."""
+        share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
+        if distributed:
+            both = torch.cat([share, blame])
+            dist.all_reduce(both)
+            share, blame = both[:share.numel()] / world, both[share.numel():]
+        return share, blame
+
     def probe_loss(probe):
         """The rig's reconstruction loss on a probe stack (the mean over the ranks)."""
         was = rig.training
@@ -1072,11 +1089,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         pairs = []
         if cfg.reseed_every and step % cfg.reseed_every == 0 and progress < cfg.reseed_until and trial is None and split_on_trial is None:
             with torch.no_grad():
-                share, blame = channel_fit(train_out, stack, won=cfg.reseed_won)
-                if distributed:  # every rank re-seeds the same channels
-                    both = torch.cat([share, blame])
-                    dist.all_reduce(both)
-                    share, blame = both[:share.numel()] / world, both[share.numel():]
+                share, blame = shared_fit()  # (every rank re-seeds the same channels)
                 # (redundant pairs are judged on rank 0's batch only: broadcast keeps the ranks in step)
                 redundant = redundant_channels(train_out, stack, cfg.reseed_redundant * data.size / 64) if cfg.reseed_redundant else []
                 if distributed and cfg.reseed_redundant:
@@ -1111,10 +1124,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                         # it by (the loss the probe would reach by the recent trend) and what to go back to
                         before = probe_log[step]
                         trend = min(1.0, before / probe_log.get(step - cfg.reseed_trial, before))
-                        saved = {"before": before, "expected": before * trend, "state": copy.deepcopy((rig.state_dict(), opt.state_dict()))}
+                        saved = {"before": before, "expected": before * trend, "state": saved_state()}
                 on_trial = cfg.split_trial and progress >= cfg.split_trial_from
                 if on_trial:
-                    before_split = copy.deepcopy((rig.state_dict(), opt.state_dict()))
+                    before_split = saved_state()
                 score = blame.cpu()
                 if cfg.reseed_source == "gain":  # the split gains, computed only when a split is due (reseed_dead_channels calls it)
                     def score():
@@ -1151,8 +1164,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             after = probe_log[step] if step in probe_log else probe_loss(probe)
             kept = after < trial["expected"]
             if not kept:
-                rig.load_state_dict(trial["state"][0])
-                opt.load_state_dict(trial["state"][1])
+                go_back(trial["state"])
                 tabu |= {k for _, k in trial["pairs"]}  # the next trials split other channels
                 probe_log = {k: v for k, v in probe_log.items() if k <= trial["start"]}  # the trend of the state we went back to
                 probe_log[step] = trial["before"]
@@ -1163,14 +1175,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             trial = None
         if split_on_trial is not None and step >= split_on_trial["until"]:  # judge the split: kept only if both halves live
             with torch.no_grad():
-                share, _ = channel_fit(train_out, stack, won=cfg.reseed_won)
-                if distributed:
-                    dist.all_reduce(share)
-                    share = share / world
+                share, _ = shared_fit()
             failed = [(d, k) for d, k in split_on_trial["pairs"] if min(float(share[d]), float(share[k])) < cfg.reseed_share]
             if failed:
-                rig.load_state_dict(split_on_trial["state"][0])
-                opt.load_state_dict(split_on_trial["state"][1])
+                go_back(split_on_trial["state"])
                 tabu |= {k for _, k in failed}
                 holds = split_on_trial["holds"]
             else:
