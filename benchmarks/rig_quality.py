@@ -96,7 +96,7 @@ def main(argv=None):
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rig_quality_"))
     t_all = time.perf_counter()
     res = {"recipe": args.recipe, **({"set": overrides} if overrides else {}), "size": args.size, "minutes": args.minutes,
-           "threads": torch.get_num_threads()}
+           "threads": overrides.get("threads") or torch.get_num_threads()}  # the threads the runs train with
     S = args.size
 
     if "streaming" in args.regimes:
