@@ -22,7 +22,8 @@ split-and-merge EM accepts a move only if the fit improves), `reseed_won` judges
 channel wins, `reseed_teach` starts the copy on the far half of its source's region by training its row
 of Network A's output layer alone — and with `teach_keypoints` the copy's keypoint, with `reseed_hold`
 again and again for some steps on the pair's joint region —,
-`reseed_source="gain"` splits the channel whose far half gains most from a transform of its own, and with
+`reseed_source="gain"` splits the channel whose far half gains most from a transform of its own (`gain_cuts`:
+at the best of several cuts), and with
 `split_trial` an event's splits are undone unless every copy and its source still hold pixels half an
 interval later, as `reseed_trial` undoes merges), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
@@ -174,7 +175,9 @@ class TrainConfig:
     # split gain ("gain": split_gains, how much the loss falls when its far half moves on its own)
     gain_steps: int = 5  # split gains: refinement steps of the transforms, one and two per channel (procedure.refine_transforms) ...
     gain_samples: int = 4  # ... on this many samples of the step's batch ...
-    gain_size: int = 0  # ... pooled to this side (0 = as they are)
+    gain_size: int = 0  # ... pooled to this side (0 = as they are) ...
+    gain_cuts: tuple = ()  # ... and, besides the cut at the region's centroid, cuts whose far side holds these fractions of it: the
+    # split made is the channel's best cut (split_targets)
     reseed_trial: int = 0  # a merge move (reseed_weakest / reseed_redundant) is a trial judged after this many steps on a fixed probe
     # stack: it is kept only if the probe's loss fell below what its trend over the last as many steps predicts, else the networks
     # and the optimiser go back to before it (0 = always kept)
@@ -261,6 +264,8 @@ class TrainConfig:
             raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
         if self.reseed_source not in ("blame", "mass", "gain"):
             raise ValueError(f"reseed_source must be 'blame', 'mass' or 'gain', got {self.reseed_source!r}")
+        if not all(0 < f < 1 for f in self.gain_cuts):
+            raise ValueError(f"gain_cuts must be fractions in (0, 1), got {self.gain_cuts}")
         if self.gain_steps < 1 or self.gain_samples < 1 or self.gain_size < 0:
             raise ValueError(f"gain_steps and gain_samples must be >= 1 and gain_size >= 0, got {self.gain_steps}, {self.gain_samples}, "
                              f"{self.gain_size}")
@@ -510,12 +515,14 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     return pairs
 
 
-def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: bool = False) -> tuple:
+def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: bool = False, cuts: dict | None = None) -> tuple:
     """Where each re-seeded pair `(new, source)` should start: the source's pixels (its argmax region,
     inside the character) cut across their principal axis at their centroid, the half farther from
     the character's centre going to the new channel — a limb's region splits at its middle, between
     its proximal and distal parts (principal-direction divisive partitioning, Boley 1998). With
-    `union` the region is the pixels either channel of the pair wins (a split held in place).
+    `cuts[new]` = f the cut is where the far side holds the fraction f of the region's pixels instead
+    (a hand is less than half of a forearm + hand). With `union` the region is the pixels either
+    channel of the pair wins (a split held in place).
     weights `(B, m, S, S)`, fg `(B, 1, S, S)` -> target labels `(B, S, S)` and the mask of the pixels
     they constrain `(B, S, S)`."""
     B, m, H, W = weights.shape
@@ -535,14 +542,21 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: b
         cov = torch.einsum("bhwi,bhwj->bij", d, d) / cnt[..., None] + 1e-3 * torch.eye(2, dtype=d.dtype, device=d.device)
         axis = torch.linalg.eigh(cov)[1][..., -1]  # (B, 2) the principal direction
         axis = axis * torch.where(((c - body) * axis).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # pointing away from the centre
-        far = ((xy[None] - c[:, None, None]) * axis[:, None, None]).sum(-1) > 0  # (B, S, S)
+        along = ((xy[None] - c[:, None, None]) * axis[:, None, None]).sum(-1)  # (B, S, S) distance past the centroid
+        f = (cuts or {}).get(new)
+        if f is None:
+            far = along > 0
+        else:  # the far fraction f of the region's pixels: past the k-th largest distance, k = f · the region's size
+            k = (f * sel.sum((1, 2))).round().long().clamp_min(1)  # (B,)
+            ranked = along.masked_fill(~sel, -math.inf).flatten(1).sort(1, descending=True)[0]  # (B, S·S)
+            far = along >= ranked.gather(1, (k - 1)[:, None])[:, :, None]
         target[sel & far] = new
         mask |= sel
     return target, mask
 
 
 def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: int = 5, lr: float = 0.01, samples: int = 4,
-                composite: str = "sum", size: int = 0) -> torch.Tensor:
+                composite: str = "sum", size: int = 0, cuts: tuple | None = None) -> torch.Tensor:
     """Per channel `(m,)`: how much the reconstruction error of the first `samples` samples falls when
     the channel is split as `split_targets` would split it — its far half a layer of its own — with
     the transforms of the channel and of its far half refined per sample by `steps` Adam steps through
@@ -550,7 +564,8 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
     split move, which split-and-merge EM ranks candidates by (Ueda et al. 2000). A channel that holds
     two parts moving apart (a shin and its foot) gains; one whose pixels all move alike (a part, or one
     of two channels sharing a part) gains nothing. All m candidates are rendered in one batch of
-    m · samples, on images average-pooled to `size` (0 = as they are)."""
+    m · samples, on images average-pooled to `size` (0 = as they are). With `cuts` (a sequence of far
+    fractions for `split_targets`, None for the centroid cut) the gains of each cut: `(len(cuts), m)`."""
     w, tinv = out.weights[:samples].detach(), out.tinv[:samples].detach()  # (b, m, S, S), (b, n, m, 2, 3)
     stack = stack[:samples]
     S = w.shape[-1]
@@ -567,16 +582,20 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
         with torch.no_grad():
             return (skinning.render_eq32(bind, w, t, check=False, composite=composite) - targets).square().sum((1, 2, 3, 4))
 
-    far = torch.stack([split_targets(w, fg, [(m, j)])[0] == m for j in range(m)]).to(w.dtype)[:, :, None]  # (m, b, 1, S, S)
     rig = w[None].repeat(m, 1, 1, 1, 1)  # (m, b, m, S, S): candidate j's rig ...
     own = torch.diagonal(rig, dim1=0, dim2=2).permute(3, 0, 1, 2)[:, :, None]  # (m, b, 1, S, S) channel j in candidate j
     eye = torch.eye(m, dtype=w.dtype, device=w.device)[:, None, :, None, None]  # (m, 1, m, 1, 1)
-    split = torch.cat([rig - eye * own * far, own * far], 2).flatten(0, 1)  # ... with j's far half as channel m: (m·b, m+1, S, S)
     tsplit = torch.cat([tinv[None].expand(m, *tinv.shape), tinv.permute(2, 0, 1, 3, 4)[:, :, :, None]], 3).flatten(0, 1)
     alone = torch.eye(m, dtype=torch.bool, device=w.device).repeat_interleave(b, 0)  # (m·b, m): channel j free in candidate j
     one = refined_error(rig.flatten(0, 1), tinv.repeat(m, 1, 1, 1, 1), alone)
-    two = refined_error(split, tsplit, torch.cat([alone, torch.ones_like(alone[:, :1])], 1))
-    return (one - two).view(m, b).sum(1)
+    gains = []
+    for f in (None,) if cuts is None else cuts:  # a short loop over the cuts tried
+        far = torch.stack([split_targets(w, fg, [(m, j)], cuts={m: f})[0] == m for j in range(m)])  # (m, b, S, S)
+        far = far.to(w.dtype)[:, :, None]  # (m, b, 1, S, S)
+        split = torch.cat([rig - eye * own * far, own * far], 2).flatten(0, 1)  # ... with j's far half as channel m: (m·b, m+1, S, S)
+        two = refined_error(split, tsplit, torch.cat([alone, torch.ones_like(alone[:, :1])], 1))
+        gains.append((one - two).view(m, b).sum(1))
+    return gains[0] if cuts is None else torch.stack(gains)
 
 
 def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,
@@ -989,6 +1008,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     probe, probe_log = None, {}  # a fixed probe stack (training batches) and its loss by step
     # sources of merge moves (or splits, split_trial) undone since the last one kept: not split again until one is kept
     tabu = set((ck or {}).get("tabu", ()))
+    cut_of = {}  # per channel, the cut of its best split at the last gain ranking (gain_cuts; None: at the centroid)
     # a split on trial (split_trial): its pairs, the step it is judged at, the states to go back to (kept in checkpoints)
     split_on_trial = (ck or {}).get("split_trial")
 
@@ -1029,7 +1049,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     def teach(pairs, union=False, keypoints=False):
         """Teach the copies of `pairs` their half of their source's region (`union`: of the pair's) on this step's batch."""
         with torch.no_grad():
-            target, where = split_targets(train_out.weights, procedure.bind_foreground(stack), pairs, union=union)
+            target, where = split_targets(train_out.weights, procedure.bind_foreground(stack), pairs, union=union,
+                                          cuts=None if union else {d: cut_of.get(k) for d, k in pairs})
         with torch.enable_grad():
             teach_split(rig.net_a, stack[:, 0], target, where, [d for d, _ in pairs], cfg.reseed_teach)
             taught = [rig.net_a.weights_out]
@@ -1132,10 +1153,12 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 if cfg.reseed_source == "gain":  # the split gains, computed only when a split is due (reseed_dead_channels calls it)
                     def score():
                         gains = split_gains(train_out, stack, cfg.gain_steps, samples=cfg.gain_samples, composite=rig.composite,
-                                            size=cfg.gain_size)
+                                            size=cfg.gain_size, cuts=(None, *cfg.gain_cuts))  # (1 + cuts, m)
                         if distributed:
                             dist.all_reduce(gains)
-                        return gains.cpu()
+                        best = gains.argmax(0).cpu()
+                        cut_of.update({j: (None, *cfg.gain_cuts)[int(best[j])] for j in range(len(best))})
+                        return gains.max(0).values.cpu()
                 pairs = reseed_dead_channels(rig, opt, share.cpu(), score, cfg.reseed_share, seed=cfg.seed * 7919 + step,
                                              redundant=redundant, join=join, waiting=waiting, source=cfg.reseed_source, avoid=tabu)
                 merged = [(d, k) for d, k in pairs if d in redundant]

@@ -316,13 +316,31 @@ def test_a_held_split_cuts_the_pair_s_whole_region_again():
     assert not torch.equal(plain[mask], target[mask])
 
 
+def test_a_cut_gives_the_far_side_the_fraction_asked_for():
+    fg = torch.zeros(1, 1, 16, 16)
+    fg[0, 0, 2:14, 6:10] = 1  # a vertical bar with a crossbar at the top: the bar's lower end is the far one
+    fg[0, 0, 2:4, 2:14] = 1
+    whole = torch.full((1, 3, 16, 16), 0.1)
+    whole[0, 0][fg[0, 0] > 0] = 1.0
+    half, mask = training.split_targets(whole, fg, [(2, 0)])
+    assert torch.equal(training.split_targets(whole, fg, [(2, 0)], cuts={2: None})[0], half)  # None: the centroid's cut
+    region = int(mask.sum())
+    for f in (0.2, 0.4):
+        cut, cut_mask = training.split_targets(whole, fg, [(2, 0)], cuts={2: f})
+        far = cut[mask] == 2
+        assert torch.equal(cut_mask, mask) and abs(int(far.sum()) - f * region) <= 4, (int(far.sum()), f * region)  # a row is 4 pixels
+        assert ((cut == 2) <= (half == 2)).all()  # the far end of the centroid's far half
+        assert (cut[0, 13, 6:10] == 2).all() and (cut[0, 2:4] != 2).all()  # the bar's foot goes, the crossbar stays
+    assert training.split_targets(whole, fg, [(2, 0)], cuts={1: 0.2})[0].equal(half)  # a cut for another channel changes nothing
+
+
 def test_a_training_run_holds_its_splits_for_reseed_hold_steps(tmp_path, monkeypatch):
     unions, split = [], training.split_targets
 
-    def spy(weights, fg, pairs, union=False):
+    def spy(weights, fg, pairs, union=False, **kw):
         if union:
             unions.append(list(pairs))
-        return split(weights, fg, pairs, union=union)
+        return split(weights, fg, pairs, union=union, **kw)
 
     monkeypatch.setattr(training, "split_targets", spy)
     cfg = training.TrainConfig(epochs=6, reseed_every=8, reseed_share=0.3, reseed_won=True, reseed_teach=2, reseed_hold=5,
@@ -780,6 +798,9 @@ def test_split_gains_pick_the_channel_that_holds_two_parts_moving_apart():
     gain = training.split_gains(out, stack, steps=5, lr=0.01, samples=4, composite="normalized", size=0)
     assert gain.shape == (15,) and int(gain.argmax()) == shin, gain
     assert gain[shin] > 0.1 and (gain[torch.arange(15) != shin] < 0.3 * gain[shin]).all(), gain  # a shared chest gains nothing
+    # cuts: the centroid's gains first; the shin + foot channel gains more when its far side is cut smaller (the foot alone)
+    cut = training.split_gains(out, stack, steps=5, lr=0.01, samples=4, composite="normalized", size=0, cuts=(None, 0.2))
+    assert cut.shape == (2, 15) and torch.equal(cut[0], gain) and cut[1, shin] > 1.5 * gain[shin], cut[:, shin]
     # pooled to a smaller side and on fewer samples: the same shapes, finite
     assert torch.isfinite(training.split_gains(out, stack, steps=2, samples=2, composite="normalized", size=16)).all()
     # only the free joints are refined
@@ -811,11 +832,38 @@ def test_a_training_run_splits_by_gain(tmp_path, monkeypatch):
     training.train(cfg, tmp_path / "run", quiet=True)
     events = [e for e in _losses(tmp_path / "run") if "reseeded" in e]
     assert gains and len(gains) == len(events)  # the gains are computed when a split is due, and only then ...
-    assert all(torch.equal(blame, g) for blame, g in calls if g is not None)  # ... and the sources are ranked by them
+    # ... and the sources are ranked by them (one row: the centroid's cut, the only one tried without gain_cuts)
+    assert all(g.shape == (1, 8) and torch.equal(blame, g[0]) for blame, g in calls if g is not None)
+
+
+def test_a_training_run_makes_each_split_at_its_best_cut(tmp_path, monkeypatch):
+    gains, taught = [], []  # the gains of each cut per event, and the cuts each taught split was made with
+    split_gains, split = training.split_gains, training.split_targets
+
+    def spy_gains(*args, **kwargs):
+        gains.append(split_gains(*args, **kwargs))
+        return gains[-1]
+
+    def spy_split(weights, fg, pairs, union=False, cuts=None):
+        if not any(new >= weights.shape[1] for new, _ in pairs):  # (not one of split_gains' candidates)
+            taught.append((list(pairs), dict(cuts or {})))
+        return split(weights, fg, pairs, union=union, cuts=cuts)
+
+    monkeypatch.setattr(training, "split_gains", spy_gains)
+    monkeypatch.setattr(training, "split_targets", spy_split)
+    cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.1, reseed_source="gain", gain_steps=2, gain_samples=2,
+                               gain_cuts=(0.2, 0.35), reseed_teach=2, **{**SMALL, "m": 8})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    assert gains and len(gains) == len(taught) and all(g.shape == (3, 8) for g in gains)
+    options = (None, 0.2, 0.35)
+    made = [cuts[d] for g, (pairs, cuts) in zip(gains, taught) for d, k in pairs]
+    assert made == [options[int(g[:, k].argmax())] for g, (pairs, _) in zip(gains, taught) for _, k in pairs]
+    assert any(c is not None for c in made), made  # (a check that can fail: some split was not at the centroid)
 
 
 @pytest.mark.parametrize("field, value, msg", [
     ("composite", "over", "composite must be one of"),
+    ("gain_cuts", (0.3, 1.0), "gain_cuts must be fractions"),
     ("gain_steps", 0, "gain_steps and gain_samples must be >= 1"),
     ("gain_size", -1, "gain_size >= 0"),
     ("hard_from", 0.0, "hard_from and reseed_until"),
@@ -1120,3 +1168,23 @@ def test_a_split_on_trial_survives_a_resume(tmp_path):
     whole, broken = (torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=False)["model"] for name in ("whole", "broken"))
     for k in whole:
         torch.testing.assert_close(broken[k], whole[k], rtol=0, atol=0, msg=k)
+
+
+def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_with(tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rig_quality.py"
+    spec = importlib.util.spec_from_file_location("rig_quality", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    threads = torch.get_num_threads()
+    try:
+        bench.main(["--regimes", "streaming", "--minutes", "0.01", "--size", "32", "--held-out", "2", "--out", str(tmp_path),
+                    "--set", "threads=1", "small_size=0"])
+    finally:
+        torch.set_num_threads(threads)  # (the run set one thread for this process)
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["threads"] == 1 and res["set"] == {"threads": 1, "small_size": 0}
+    assert 0 <= res["streaming_part_miou"] <= 1 and res["streaming_steps"] >= 1 and (tmp_path / "streaming" / "history.jsonl").exists()
+    with pytest.raises(SystemExit, match="--set takes FIELD=VALUE"):
+        bench.parse_overrides(["no_such_field=1"])
