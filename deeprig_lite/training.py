@@ -25,7 +25,8 @@ again and again for some steps on the pair's joint region —,
 `reseed_source="gain"` splits the channel whose far half gains most from a transform of its own (`gain_cuts`:
 at the best of several cuts), and with
 `split_trial` an event's splits are undone unless every copy and its source still hold pixels half an
-interval later, as `reseed_trial` undoes merges), a size
+interval later, as `reseed_trial` undoes merges — with `split_undo="pairs"` only the failed splits'
+channels, `restore_channels`), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
 falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
 with hard weights late in the run (`hard_from`) or with
@@ -72,7 +73,7 @@ RECIPES = {
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
-                   reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0),
+                   reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event"),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -87,13 +88,13 @@ RECIPES = {
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
-                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5),
+                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="event"),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
-                 "ema", "reseed_until", "split_trial", "split_trial_from")
+                 "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -106,7 +107,7 @@ assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.i
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
-                        "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0}
+                        "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event"}
 
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
@@ -185,7 +186,9 @@ class TrainConfig:
     # step's batch: kept only if every copy and its source still hold reseed_share of the pixels, else the networks and the optimiser
     # go back to before the event and the failed sources are not split again until a split is kept (0 = always kept; None: the
     # recipe's, or 0 where merge trials, extra channels or growing are on) ...
-    split_trial_from: float | None = None  # ... from this fraction of the run on (None: the recipe's)
+    split_trial_from: float | None = None  # ... from this fraction of the run on (None: the recipe's); what a failed trial undoes:
+    split_undo: str | None = None  # "event" (the whole event) or "pairs" (only the failed splits' channels, restore_channels, while
+    # another split of the event lives; None: the recipe's)
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32) (None: the recipe's)
     edge_smooth: float = 0.0  # weight of the edge-aware smoothness of the weights (procedure.edge_aware_smoothness; 0 = off)
     edge_sigma: float = 0.1  # its colour scale
@@ -271,6 +274,8 @@ class TrainConfig:
                              f"{self.gain_size}")
         if self.reseed_trial < 0:
             raise ValueError(f"reseed_trial must be >= 0, got {self.reseed_trial}")
+        if self.split_undo not in ("event", "pairs"):
+            raise ValueError(f"split_undo must be 'event' or 'pairs', got {self.split_undo!r}")
         if not 0 <= self.split_trial_from <= 1:
             raise ValueError(f"split_trial_from must be in [0, 1], got {self.split_trial_from}")
         if not 0 <= self.split_trial < 1 or (self.split_trial and (self.reseed_trial or self.extra_channels or self.grow_from)):
@@ -472,6 +477,28 @@ def keep_channels(rig: "Rig", opt, keep: list) -> None:
     if isinstance(b, networks.KeypointNetworkB):
         b.prior_centres = b.prior_centres[keep].clone()
     b.config.m = len(keep)
+
+
+def restore_channels(rig: "Rig", opt, state: tuple, channels: list) -> None:
+    """Put the rows of `channels` in Network A's output layer and Network B's per-joint outputs (and the
+    keypoints' prior centres), and their Adam moments, back to `state`, a copy of `(rig.state_dict(),
+    opt.state_dict())`; every other parameter keeps its value. A split whose trial failed is undone
+    this way while the other splits of its event live on (`split_undo="pairs"`)."""
+    model, optim = state
+    names = {id(p): n for n, p in rig.named_parameters()}
+    index = {id(p): i for i, p in enumerate(p for group in opt.param_groups for p in group["params"])}  # as state_dict numbers them
+    channels = [int(j) for j in channels]
+    a = rig.net_a.weights_out
+    last, rows = _joint_rows(rig.net_b, channels)
+    with torch.no_grad():
+        for param, r in ((a.weight, channels), (a.bias, channels), (last.weight, rows), (last.bias, rows)):
+            param[r] = model[names[id(param)]][r].to(param)
+            now, then = opt.state.get(param, {}), optim["state"].get(index[id(param)], {})
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in now and key in then:
+                    now[key][r] = then[key][r].to(now[key])
+        if isinstance(rig.net_b, networks.KeypointNetworkB):
+            rig.net_b.prior_centres[channels] = model["net_b.prior_centres"][channels].to(rig.net_b.prior_centres)
 
 
 def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tensor, min_share: float = 0.01,
@@ -1200,14 +1227,20 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             with torch.no_grad():
                 share, _ = shared_fit()
             failed = [(d, k) for d, k in split_on_trial["pairs"] if min(float(share[d]), float(share[k])) < cfg.reseed_share]
-            if failed:
+            partial = cfg.split_undo == "pairs" and 0 < len(failed) < len(split_on_trial["pairs"])
+            if partial:  # the failed splits' channels go back, the event's other splits stay (and clear the avoided sources)
+                restore_channels(rig, opt, split_on_trial["state"], [j for pair in failed for j in pair])
+                tabu = {k for _, k in failed}
+                holds = {a: v for a, v in holds.items() if not any(a in pair or v[0] in pair for pair in failed)}
+            elif failed:
                 go_back(split_on_trial["state"])
                 tabu |= {k for _, k in failed}
                 holds = split_on_trial["holds"]
             else:
                 tabu.clear()
             terms["split_trial"] = {"pairs": split_on_trial["pairs"], "shares": [[float(share[d]), float(share[k])]
-                                                                                 for d, k in split_on_trial["pairs"]], "kept": not failed}
+                                                                                 for d, k in split_on_trial["pairs"]], "kept": not failed,
+                                    "undone": [list(pair) for pair in failed] if partial else None}
             split_on_trial = None
         # the average starts when re-seeding has ended (and no merge move is on trial: undoing one does not undo an average)
         if cfg.ema and trial is None and split_on_trial is None and (progress >= cfg.reseed_until or not cfg.reseed_every):

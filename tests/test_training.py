@@ -1153,6 +1153,92 @@ def test_a_split_on_trial_is_undone_when_its_copy_dies_and_its_source_is_then_av
 
 
 
+def test_restore_channels_puts_back_only_the_channels_rows_and_their_adam_moments():
+    import copy
+
+    cfg = training.TrainConfig(**{**SMALL, "m": 6}).resolved()
+    rig = training.Rig(cfg)
+    opt = torch.optim.Adam(rig.parameters(), lr=1e-2)
+    stack = torch.rand(2, 3, 4, 16, 16)
+
+    def step():
+        opt.zero_grad()
+        rig(stack)[0].backward()
+        opt.step()
+
+    step()
+    state = copy.deepcopy((rig.state_dict(), opt.state_dict()))
+    before = {n: p.detach().clone() for n, p in rig.named_parameters()}
+    step()
+    after = {n: p.detach().clone() for n, p in rig.named_parameters()}
+    moments = {n: opt.state[p]["exp_avg"].clone() for n, p in rig.named_parameters()}
+    training.restore_channels(rig, opt, state, [1, 4])
+    now = dict(rig.named_parameters())
+    last, rows = training._joint_rows(rig.net_b, [1, 4])
+    restored = {id(rig.net_a.weights_out.weight): [1, 4], id(rig.net_a.weights_out.bias): [1, 4], id(last.weight): rows,
+                id(last.bias): rows}
+    for name, p in now.items():
+        r = restored.get(id(p), [])
+        keep = torch.ones(p.shape[0], dtype=torch.bool)
+        keep[r] = False
+        assert torch.equal(p.detach()[keep], after[name][keep]) and torch.equal(opt.state[p]["exp_avg"][keep], moments[name][keep]), name
+        if r:
+            assert torch.equal(p.detach()[r], before[name][r]) and not torch.equal(after[name][r], before[name][r]), name
+            saved = state[1]["state"][list(now).index(name)]["exp_avg"][r]  # (one parameter group: numbered as named_parameters)
+            assert torch.equal(opt.state[p]["exp_avg"][r], saved), name
+    assert len(restored) == 4 and sum(1 for p in now.values() if id(p) in restored) == 4
+
+
+def test_split_undo_pairs_undoes_only_the_failed_split_of_an_event(tmp_path, monkeypatch):
+    # an event with two splits, the first copy made to hold nothing and every other channel judged alive. Judged 3 steps later, only
+    # the first pair's rows go back (to a run stopped before the event), the second split and the rest of the networks keep their
+    # training; split_undo="event" puts everything back
+    real, real_fit, killed = training.reseed_dead_channels, training.channel_fit, []
+
+    def two_splits_one_killed(rig, opt, share, *args, **kwargs):
+        forced = share.clone()
+        forced[torch.argsort(share)[:2]] = -1.0  # the two emptiest channels are dead: two splits
+        pairs = real(rig, opt, forced, *args, **kwargs)
+        with torch.no_grad():
+            rig.net_a.weights_out.bias[pairs[0][0]] = -1e4
+        killed[:] = [pairs[0][0]]
+        return pairs
+
+    def fit(*args, **kwargs):  # every channel holds pixels but the killed copy
+        share, blame = real_fit(*args, **kwargs)
+        share = share.clamp_min(0.05)
+        share[killed] = 0.0
+        return share, blame
+
+    base = dict(epochs=10, reseed_every=8, reseed_share=0.01, reseed_won=True, reseed_source="blame", ema=0.0, a_segments=0.0,
+                split_trial=0.375, split_trial_from=0.0, **{**SMALL, "m": 8})
+    training.train(training.TrainConfig(max_steps=8, **{**base, "reseed_every": 0}), tmp_path / "stopped", quiet=True)
+    monkeypatch.setattr(training, "reseed_dead_channels", two_splits_one_killed)
+    monkeypatch.setattr(training, "channel_fit", fit)
+    for undo in ("pairs", "event"):
+        training.train(training.TrainConfig(max_steps=11, split_undo=undo, **base), tmp_path / undo, quiet=True)
+    trial = [e["split_trial"] for e in _losses(tmp_path / "pairs") if "split_trial" in e]
+    assert len(trial) == 1 and len(trial[0]["pairs"]) == 2 and not trial[0]["kept"]
+    (d1, k1), (d2, k2) = trial[0]["pairs"]
+    assert trial[0]["shares"][0][0] == 0 and min(trial[0]["shares"][1]) >= 0.05 and trial[0]["undone"] == [[d1, k1]], trial
+    stopped = training.load_run(tmp_path / "stopped")[0]
+    rig = training.load_run(tmp_path / "pairs")[0]
+    last, rows = training._joint_rows(rig.net_b, [d1, k1])
+    last_s, _ = training._joint_rows(stopped.net_b, [d1, k1])
+    _, rows2 = training._joint_rows(rig.net_b, [d2])
+    for p, q, r, r2 in ((rig.net_a.weights_out.weight, stopped.net_a.weights_out.weight, [d1, k1], [d2]),
+                        (last.weight, last_s.weight, rows, rows2)):
+        assert torch.equal(p[r], q[r]) and not torch.equal(p[r2], q[r2])  # the failed pair is back, the living split is not
+    trained = dict(rig.named_parameters())  # the networks' other layers kept their three steps of training
+    assert any(not torch.equal(p, trained[n]) for n, p in stopped.named_parameters() if ".out." not in n and "weights_out" not in n)
+    whole = [e["split_trial"] for e in _losses(tmp_path / "event") if "split_trial" in e]  # the default: the whole event goes back
+    assert whole[0]["undone"] is None and training.load_run(tmp_path / "event")[0].state_dict().keys() == stopped.state_dict().keys()
+    for k, v in training.load_run(tmp_path / "event")[0].state_dict().items():
+        torch.testing.assert_close(v, stopped.state_dict()[k], rtol=0, atol=0, msg=k)
+    with pytest.raises(ValueError, match="split_undo must be"):
+        training.TrainConfig(split_undo="channels").resolved()
+
+
 def test_a_split_on_trial_survives_a_resume(tmp_path):
     # the checkpoint at step 10 holds the trial of step 8's split (judged at 11): resumed, the run ends where an unbroken one does
     # (no schedule follows the run's progress here: no average, re-seeding to the end, a constant learning rate)
