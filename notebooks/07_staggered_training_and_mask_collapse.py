@@ -274,8 +274,11 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
 # 0.786 / 1.72 to 0.834 / 1.28 (seed 1); on two more seeds by +0.017 and −0.015 of mIoU (a modest gain
 # on average: 0.647 → 0.679, grouping 3.45 → 2.97). The same trials from the first step did worse (0.583 / 4.45,
 # 0.704 / 2.88): early on most splits fail, and undoing them leaves channels dead while the parts are
-# found. So the `parts` recipe judges its splits from half the run on (`split_trial_from` 0.5). The
-# verdicts are in `steps.jsonl`:
+# found. So the `parts` recipe judges its splits from half the run on (`split_trial_from` 0.5). An
+# event with two splits, one failing, is undone whole; `split_undo="pairs"` puts back only the
+# failed pair's channels (`training.restore_channels`) and keeps the other split (round 16: seed 0
+# 0.710 / 2.52 → 0.774 / 1.97; an option until more seeds are measured). The verdicts are in
+# `steps.jsonl`:
 
 # %%
 r = run_parts("parts_trial", reseed_every=RESEED)  # the recipe's split trials
@@ -283,7 +286,8 @@ trials = [json.loads(line) for line in (Path(r["run_dir"]) / "steps.jsonl").read
 for t in trials:
     v = t["split_trial"]
     print(f"step {t['step']}: " + ", ".join(f"copy {d} of {k} wins {a:.3f}, its source {b:.3f}"
-                                            for (d, k), (a, b) in zip(v["pairs"], v["shares"])) + (" - kept" if v["kept"] else " - undone"))
+                                            for (d, k), (a, b) in zip(v["pairs"], v["shares"]))
+          + (" - kept" if v["kept"] else f" - only {v['undone']} undone" if v.get("undone") else " - undone"))
 ev = metrics.evaluate_weights(metrics.learned_weights(r["rig"], held["bind"]), held, poses=0)
 print(f"{len(trials)} events judged, {sum(t['split_trial']['kept'] for t in trials)} kept; held-out part mIoU {ev['part_miou']:.3f}, "
       f"grouped {ev['grouped_channels']:.1f}")
