@@ -83,12 +83,14 @@ RECIPES = {
     # Network A's logits are averaged over the bind image's superpixels (Felzenszwalb, scale 5), and a channel is dead
     # when it wins (argmax) less than 1 % of the pixels; in the stream, the channel split is the one whose far half gains
     # most from a transform of its own (split_gains), and the copy is taught that half (teach_split; for the stream only);
+    # from half the run on, an event's splits are undone unless both halves still live 25 steps later (split_trial), only the failed
+    # ones where others live (split_undo="pairs"; round 16 of the results);
     # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98);
     # on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
-                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="event"),
+                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs"),
 }
 
 

@@ -275,10 +275,10 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
 # on average: 0.647 → 0.679, grouping 3.45 → 2.97). The same trials from the first step did worse (0.583 / 4.45,
 # 0.704 / 2.88): early on most splits fail, and undoing them leaves channels dead while the parts are
 # found. So the `parts` recipe judges its splits from half the run on (`split_trial_from` 0.5). An
-# event with two splits, one failing, is undone whole; `split_undo="pairs"` puts back only the
-# failed pair's channels (`training.restore_channels`) and keeps the other split (round 16: seed 0
-# 0.710 / 2.52 → 0.774 / 1.97; an option until more seeds are measured). The verdicts are in
-# `steps.jsonl`:
+# event with two splits, one failing, was undone whole; the recipe now puts back only the failed
+# pair's channels (`split_undo="pairs"`, `training.restore_channels`) and keeps the other split
+# (round 16: seed 0 0.710 / 2.52 → 0.774 / 1.97, seed 2 0.630 / 3.72 → 0.754 / 2.20; seeds 1 and 3
+# never had such an event). The verdicts are in `steps.jsonl`:
 
 # %%
 r = run_parts("parts_trial", reseed_every=RESEED)  # the recipe's split trials

@@ -1237,6 +1237,7 @@ def test_split_undo_pairs_undoes_only_the_failed_split_of_an_event(tmp_path, mon
         torch.testing.assert_close(v, stopped.state_dict()[k], rtol=0, atol=0, msg=k)
     with pytest.raises(ValueError, match="split_undo must be"):
         training.TrainConfig(split_undo="channels").resolved()
+    assert training.TrainConfig().resolved().split_undo == "pairs" and training.TrainConfig(recipe="thesis").resolved().split_undo == "event"
 
 
 def test_a_split_on_trial_survives_a_resume(tmp_path):
