@@ -325,7 +325,7 @@ def articulation_error(tinv: torch.Tensor, adjacency: torch.Tensor, size: int, e
 
 
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", reg_weight: float = 1.0,
-                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, sharpen: float = 0.0,
+                  hints=None, generator=None, blur: float = 0.0, usage: float = 0.0, usage_floor: float = 0.0, sharpen: float = 0.0,
                   composite: str = "sum", hard: bool = False, edge_smooth: float = 0.0, edge_sigma: float = 0.1,
                   b_equivariance: float = 0.0, refine: int = 0, refine_lr: float = 0.02, distill: float = 0.0,
                   refine_b: str = "refined", b_pivot: float = 0.0, forward_fit: float = 0.0,
@@ -334,8 +334,9 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
 
     `blur` > 0 compares output and targets after a Gaussian blur of that sigma (pixels): a
     coarse-to-fine loss that still has a gradient when a part landed far from its target.
-    `usage` > 0 adds `usage · Σ_j relu(1/(2m) − share_j)`, share_j being channel j's share of the
-    character's weight mass: a floor that keeps channels from dying (our addition).
+    `usage` > 0 adds `usage · Σ_j relu(f − share_j)`, share_j being channel j's share of the
+    character's weight mass and f `usage_floor` (0: 1/(2m)): a floor that keeps channels from dying
+    (our addition).
     `sharpen` > 0 adds `sharpen · weight_entropy`: pixels are pushed to belong to one channel, so a
     smooth blend can no longer stand in for a missing part (our addition).
     `refine` > 0 renders with Network B's transforms corrected per sample by that many steps
@@ -391,7 +392,8 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     if usage > 0:
         mass = (out.weights * fg).sum((2, 3))  # (B, m)
         share = mass / mass.sum(1, keepdim=True).clamp_min(1e-6)
-        loss = loss + usage * F.relu(0.5 / out.weights.shape[1] - share).sum(1).mean()
+        floor = usage_floor or 0.5 / out.weights.shape[1]
+        loss = loss + usage * F.relu(floor - share).sum(1).mean()
     if sharpen > 0:
         loss = loss + sharpen * weight_entropy(out.weights, fg)
     if edge_smooth > 0:

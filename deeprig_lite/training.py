@@ -155,7 +155,9 @@ class TrainConfig:
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
     lock_mask_epochs: int = 0  # staggered training: the mask head frozen for the first k epochs
     coarse_to_fine: float | None = None  # blur sigma (pixels) of the loss at the start, annealed to 0 by 70 % of the run (0 = off)
-    usage: float = 0.0  # weight of the channel-usage floor (procedure.training_loss)
+    usage: float = 0.0  # weight of the channel-usage floor (procedure.training_loss) ...
+    usage_floor: float = 0.0  # ... the share of a character's weight mass below which it acts (0 = 1/(2m)) ...
+    usage_from: float = 0.0  # ... from this fraction of the run on
     alpha_warmup: int | None = None  # streaming: steps over which the pose range grows from 0 to alpha (0 = off)
     sharpen: float = 0.0  # weight of the weights' entropy (procedure.training_loss), ramped in from 20 % to 60 % of the run
     reseed_every: int | None = None  # steps between re-seeding dead channels as splits of the worst-fitting one (0 = off)
@@ -261,6 +263,9 @@ class TrainConfig:
             raise ValueError(f"a_segments must be >= 0 and a_segments_from in [0, 1], got {self.a_segments}, {self.a_segments_from}")
         if self.articulate < 0 or not math.isfinite(self.articulate):
             raise ValueError(f"articulate must be a number >= 0, got {self.articulate}")
+        if self.usage < 0 or not 0 <= self.usage_floor < 1 or not 0 <= self.usage_from <= 1:
+            raise ValueError(f"usage must be >= 0, usage_floor in [0, 1) and usage_from in [0, 1], got {self.usage}, {self.usage_floor}, "
+                             f"{self.usage_from}")
         if self.b_pivot < 0:
             raise ValueError(f"b_pivot must be >= 0, got {self.b_pivot}")
         if self.b_pivot and self.b_design != "keypoints":
@@ -1022,7 +1027,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         return [*(rig.net_b.parameters() if lock_b else []), *(rig.net_a.mask_parameters() if lock_mask else [])]
 
     # procedure.training_loss's options that stay fixed through the run (blur, sharpening, hard weights follow the schedule)
-    loss_options = {k: getattr(cfg, k) for k in ("regularizer", "reg_weight", "usage", "edge_smooth", "edge_sigma", "b_equivariance",
+    loss_options = {k: getattr(cfg, k) for k in ("regularizer", "reg_weight", "usage_floor", "edge_smooth", "edge_sigma", "b_equivariance",
                                                  "refine", "refine_lr", "distill", "refine_b", "b_pivot",
                                                  "forward_fit", "forward_size", "articulate", "sample")}
     t_start = time.perf_counter()
@@ -1119,7 +1124,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         rig.net_a.pool_in_training = progress >= cfg.a_segments_from and cfg.a_segments_from < 1
         hard = progress >= cfg.hard_from and cfg.hard_from < 1
         model.train()
-        loss, terms, train_out = model(stack, blur=blur, generator=g, sharpen=sharpen, hard=hard, **loss_options)
+        usage = cfg.usage if progress >= cfg.usage_from else 0.0
+        loss, terms, train_out = model(stack, blur=blur, generator=g, sharpen=sharpen, hard=hard, usage=usage, **loss_options)
         if not torch.isfinite(loss):
             bar.close()
             fetch.close()

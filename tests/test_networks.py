@@ -103,6 +103,25 @@ def test_gradients_reach_every_parameter_of_both_networks():
             assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
+def test_the_usage_floor_adds_each_channel_s_shortfall_below_its_floor():
+    d = ch.generate(2, ch.CharacterConfig(size=32, n=2), seed=0)
+    s = torch.cat([d["bind"][:, None], d["targets"]], 1)
+    a, b = nw.NetworkA(m=5), nw.NetworkB(m=5, n=2, seed=0)
+    with torch.no_grad():
+        a.weights_out.bias.copy_(torch.tensor([3.0, 0.0, 0.0, -2.0, -2.0]))  # two channels nearly dead
+    base, _, out = pr.training_loss(a, b, s, "none")
+    fg = pr.bind_foreground(s)
+    mass = (out.weights * fg).sum((2, 3))  # (B, m)
+    share = mass / mass.sum(1, keepdim=True)
+    for floor, want_floor in ((0.0, 0.1), (0.3, 0.3)):  # 0: 1/(2m)
+        loss, _, _ = pr.training_loss(a, b, s, "none", usage=2.0, usage_floor=floor)
+        want = 2.0 * (want_floor - share).clamp_min(0).sum(1).mean()
+        assert want > 0
+        torch.testing.assert_close(loss - base, want, atol=1e-6, rtol=1e-4)
+    # a floor below every channel's share adds nothing
+    torch.testing.assert_close(pr.training_loss(a, b, s, "none", usage=2.0, usage_floor=float(share.min()) / 2)[0], base)
+
+
 def test_regularizers_are_zero_exactly_when_the_text_says():
     d = ch.generate(2, ch.CharacterConfig(size=32, n=2), seed=0)
     s = torch.cat([d["bind"][:, None], d["targets"]], 1)

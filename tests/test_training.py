@@ -534,6 +534,23 @@ def test_a_step_past_the_time_budget_does_not_switch_on_what_1_means_never(tmp_p
     assert seen == [(True, True)]
 
 
+def test_the_usage_floor_acts_from_usage_from_on_and_bad_values_are_refused(tmp_path, monkeypatch):
+    from deeprig_lite import procedure
+
+    seen, loss = [], procedure.training_loss
+
+    def spy(*args, **kw):
+        seen.append((kw["usage"], kw["usage_floor"]))
+        return loss(*args, **kw)
+
+    monkeypatch.setattr(procedure, "training_loss", spy)
+    training.train(training.TrainConfig(epochs=2, usage=0.5, usage_floor=0.02, usage_from=0.5, **SMALL), tmp_path / "run", quiet=True)
+    assert seen == [(0.0, 0.02)] * 4 + [(0.5, 0.02)] * 4  # 8 steps: the floor from step 4 (progress 4/8) on
+    for bad in (dict(usage=-1.0), dict(usage_floor=1.0), dict(usage_from=1.5)):
+        with pytest.raises(ValueError, match="usage"):
+            training.TrainConfig(**bad, **SMALL).resolved()
+
+
 def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_seeding(tmp_path, monkeypatch):
     from deeprig_lite import procedure
 
