@@ -278,7 +278,9 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
 # event with two splits, one failing, was undone whole; the recipe now puts back only the failed
 # pair's channels (`split_undo="pairs"`, `training.restore_channels`) and keeps the other split
 # (round 16: seed 0 0.710 / 2.52 → 0.774 / 1.97, seed 2 0.630 / 3.72 → 0.754 / 2.20; seeds 1 and 3
-# never had such an event). The verdicts are in `steps.jsonl`:
+# never had such an event). Those gains are within a run's own spread, though: round 17 trained the same
+# recipe with two threads instead of one, which changes nothing but the order of the sums, and seeds 0 and
+# 1 moved by −0.07 and −0.05 of mIoU. The verdicts are in `steps.jsonl`:
 
 # %%
 r = run_parts("parts_trial", reseed_every=RESEED)  # the recipe's split trials
