@@ -18,6 +18,8 @@ Pose distributions (per target, per joint local rotation, α = `alpha`):
 - **thighs: uniform on [-α/2, α] with the positive side outward** — legs spread more than they cross;
 - the distal joints (forearms, hands, shins, feet) are multiplied by (1 - `coupling`): coupling 1
   makes them rigid with their parents (thigh and shin move as one piece), 0 leaves them independent;
+  and by `distal` (1 = the thesis's range; 2 = hands and feet turn twice as far, a training-only
+  setting that makes a fused shin + foot cost the L2 twice as much: results/rig_quality.md, round 18);
 - the root also translates by U[-shift, shift]·S in x and y.
 
 Every joint pivot lies on the visible boundary between its part and its parent's, so a rig can
@@ -56,6 +58,7 @@ class CharacterConfig:
     n: int = 4  # target poses per sample
     alpha: float = 35.0  # pose range α in degrees
     coupling: float = 0.0  # 0 = distal joints independent, 1 = rigid with their parents
+    distal: float = 1.0  # the distal joints' range, a multiple of α's (after coupling)
     shift: float = 0.05  # root translation range, fraction of S
     background: str = "none"  # none / solid / noise / image
 
@@ -66,6 +69,8 @@ class CharacterConfig:
             raise ValueError(f"n (target poses per sample) must be >= 1, got {self.n}")
         if not 0.0 <= self.coupling <= 1.0:
             raise ValueError(f"coupling must be in [0, 1], got {self.coupling}")
+        if not 0.0 <= self.distal <= 4.0:
+            raise ValueError(f"distal (the distal joints' range, a multiple of alpha's) must be in [0, 4], got {self.distal}")
         if not 0.0 <= self.alpha <= 180.0:
             raise ValueError(f"alpha must be in [0, 180] degrees, got {self.alpha}")
         if self.background not in BACKGROUNDS:
@@ -132,8 +137,9 @@ def bind_geometry(N: int, S: int, g: torch.Generator) -> dict:
     return {"joints": torch.stack(joints, 1), "a": torch.stack(a, 1), "b": torch.stack(b, 1), "radius": torch.stack(radius, 1)}
 
 
-def sample_angles(N: int, n: int, alpha_deg: float, coupling: float, g: torch.Generator) -> torch.Tensor:
-    """Local joint rotations `(N, n, P)` in radians (distributions in the module docstring)."""
+def sample_angles(N: int, n: int, alpha_deg: float, coupling: float, g: torch.Generator, distal: float = 1.0) -> torch.Tensor:
+    """Local joint rotations `(N, n, P)` in radians (distributions in the module docstring). The draws
+    do not depend on `coupling` or `distal`: they only scale the distal joints' angles."""
     a = math.radians(alpha_deg)
     u = lambda lo, hi: lo + (hi - lo) * torch.rand(N, n, generator=g)
     ang = [u(-a, a) for _ in range(P)]
@@ -144,7 +150,7 @@ def sample_angles(N: int, n: int, alpha_deg: float, coupling: float, g: torch.Ge
         ang[j] = out_sign * u(-a / 2, a)
     ang = torch.stack(ang, -1)
     scale = torch.ones(P)
-    scale[DISTAL] = 1.0 - coupling
+    scale[DISTAL] = (1.0 - coupling) * distal
     return ang * scale
 
 
@@ -300,7 +306,7 @@ def generate(
         else:
             geom = bind_geometry(Nc, S, g)
             app = _sample_appearance(Nc, g)
-        angles = sample_angles(Nc, n, cfg.alpha, cfg.coupling, g)  # (Nc, n, P)
+        angles = sample_angles(Nc, n, cfg.alpha, cfg.coupling, g, cfg.distal)  # (Nc, n, P)
         shift = (2 * torch.rand(Nc, n, 2, generator=g) - 1) * cfg.shift * S
         T = skeleton.forward_kinematics(angles, geom["joints"][:, None], PARENTS, root_translation=shift)
         world = torch.cat([transforms.identity(Nc, 1, P), T], 1)  # (Nc, V, P, 2, 3), view 0 = bind

@@ -26,7 +26,8 @@ again and again for some steps on the pair's joint region —,
 at the best of several cuts), and with
 `split_trial` an event's splits are undone unless every copy and its source still hold pixels half an
 interval later, as `reseed_trial` undoes merges — with `split_undo="pairs"` only the failed splits'
-channels, `restore_channels`), a size
+channels, `restore_channels`; `reseed_source="colour"` splits the channel whose best cut is the most
+two-coloured, `colour_cuts`, and `final_splits` does so for dead channels on the rig a run keeps), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
 falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
 with hard weights late in the run (`hard_from`) or with
@@ -73,7 +74,8 @@ RECIPES = {
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
-                   reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event"),
+                   reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event",
+                   final_splits=0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -85,18 +87,20 @@ RECIPES = {
     # most from a transform of its own (split_gains), and the copy is taught that half (teach_split; for the stream only);
     # from half the run on, an event's splits are undone unless both halves still live 25 steps later (split_trial), only the failed
     # ones where others live (split_undo="pairs"; round 16 of the results);
-    # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98);
-    # on one character's file re-seeding ends at half the run (FOR_FILES)
+    # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98),
+    # after up to three split events that give dead channels the far side of the channel whose best cut is the most two-coloured
+    # (final_splits, colour_cuts; round 18); on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
-                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs"),
+                  reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs",
+                  final_splits=3),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
-                 "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo")
+                 "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo", "final_splits")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -104,13 +108,17 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on five
 # characters by 0.033 on average, and the average of the weights (ema) lowered it there by 0.011 (round 12)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5,
-                           split_trial=0.0)}
+                           split_trial=0.0, final_splits=0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
-                        "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event"}
+                        "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event",
+                        "final_splits": 0}
 
+FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
+FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on (2 % of a budget
+# under 8 minutes): the events took 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -127,6 +135,7 @@ class TrainConfig:
     m: int = 15  # weight channels
     alpha: float = 35.0  # streaming pose range (degrees)
     coupling: float = 0.0  # streaming coupling
+    distal: float = 1.0  # streaming: the distal joints' pose range, a multiple of alpha's (characters.CharacterConfig.distal)
     background: str = "none"  # streaming background (masking experiments)
     lr: float | None = None  # Adam learning rate (None: the recipe's)
     batch_size: int | None = None  # samples per step (None: the recipe's)
@@ -176,8 +185,11 @@ class TrainConfig:
     extra_channels: int = 0  # train with m + this many channels, then switch off the ones whose removal costs least, one by one ...
     prune_start: float = 0.3  # ... from this fraction of the run (at re-seeding events) ...
     prune_until: float = 0.5  # ... until m are left by this fraction; the rig is then cut down to its m channels (0 extra = off)
-    reseed_source: str | None = None  # re-seeded channels copy the one with the largest blamed error ("blame"), share ("mass") or
-    # split gain ("gain": split_gains, how much the loss falls when its far half moves on its own)
+    reseed_source: str | None = None  # re-seeded channels copy the one with the largest blamed error ("blame"), share ("mass"),
+    # split gain ("gain": split_gains, how much the loss falls when its far half moves on its own) or colour contrast ("colour":
+    # colour_cuts, how unlike in colour the two sides of its best cut are, the copy taught the far side of that cut)
+    final_splits: int | None = None  # after training, up to this many split events on the rig kept (final_splits: a dead channel
+    # re-seeded as the far side of the channel whose best cut is the most unlike in colour; 0 = off; None: the recipe's)
     gain_steps: int = 5  # split gains: refinement steps of the transforms, one and two per channel (procedure.refine_transforms) ...
     gain_samples: int = 4  # ... on this many samples of the step's batch ...
     gain_size: int = 0  # ... pooled to this side (0 = as they are) ...
@@ -272,8 +284,8 @@ class TrainConfig:
             raise ValueError("b_pivot needs the keypoint design of Network B (b_design='keypoints')")
         if self.b_equivariance and self.b_design != "keypoints":
             raise ValueError("b_equivariance needs the keypoint design of Network B (b_design='keypoints')")
-        if self.reseed_source not in ("blame", "mass", "gain"):
-            raise ValueError(f"reseed_source must be 'blame', 'mass' or 'gain', got {self.reseed_source!r}")
+        if self.reseed_source not in ("blame", "mass", "gain", "colour"):
+            raise ValueError(f"reseed_source must be 'blame', 'mass', 'gain' or 'colour', got {self.reseed_source!r}")
         if not all(0 < f < 1 for f in self.gain_cuts):
             raise ValueError(f"gain_cuts must be fractions in (0, 1), got {self.gain_cuts}")
         if self.gain_steps < 1 or self.gain_samples < 1 or self.gain_size < 0:
@@ -294,6 +306,8 @@ class TrainConfig:
             raise ValueError(f"extra_channels must be >= 0; pruning them needs 0 <= prune_start < prune_until <= reseed_until, "
                              f"re-seeding on (reseed_every > 0) and no growing (grow_from 0), got {self.extra_channels}, "
                              f"{self.prune_start}, {self.prune_until}, {self.reseed_until}, {self.reseed_every}, {self.grow_from}")
+        if self.final_splits < 0:
+            raise ValueError(f"final_splits (split events after training) must be >= 0, got {self.final_splits}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema (a decay per step) must be in [0, 1), got {self.ema}")
         if self.reseed_hold < 0 or self.reseed_hold_every < 1 or (self.reseed_hold and not self.reseed_teach):
@@ -545,8 +559,26 @@ def reseed_dead_channels(rig: "Rig", opt, share: torch.Tensor, blame: torch.Tens
     _copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
     if isinstance(b, networks.KeypointNetworkB):
         with torch.no_grad():
-            b.prior_centres[dst] = b.prior_centres[src] + 0.05 * torch.randn(len(dst), 2, generator=g)
+            b.prior_centres[dst] = b.prior_centres[src] + noise * torch.randn(len(dst), 2, generator=g)
     return pairs
+
+
+def _principal_axis(weights: torch.Tensor, fg: torch.Tensor, j: int, lab: torch.Tensor | None = None) -> tuple:
+    """Channel `j`'s argmax region inside the character `(B, S, S)` and each pixel's distance past the region's
+    centroid along its principal axis, the axis pointing away from the character's centre `(B, S, S)`."""
+    B, m, H, W = weights.shape
+    lab = weights.argmax(1) if lab is None else lab  # (B, S, S)
+    inside = fg[:, 0] > 0.5
+    xy = transforms.pixel_grid(H, W, weights.dtype, weights.device)  # (S, S, 2)
+    body = (inside[..., None] * xy).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)[:, None]  # (B, 2) the character's centre
+    sel = (lab == j) & inside  # (B, S, S)
+    cnt = sel.sum((1, 2)).clamp_min(1)[:, None]  # (B, 1)
+    c = (sel[..., None] * xy).sum((1, 2)) / cnt  # (B, 2) the region's centroid
+    d = (xy[None] - c[:, None, None]) * sel[..., None]  # (B, S, S, 2)
+    cov = torch.einsum("bhwi,bhwj->bij", d, d) / cnt[..., None] + 1e-3 * torch.eye(2, dtype=d.dtype, device=d.device)
+    axis = torch.linalg.eigh(cov)[1][..., -1]  # (B, 2) the principal direction
+    axis = axis * torch.where(((c - body) * axis).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # pointing away from the centre
+    return sel, ((xy[None] - c[:, None, None]) * axis[:, None, None]).sum(-1)
 
 
 def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: bool = False, cuts: dict | None = None) -> tuple:
@@ -559,34 +591,59 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: b
     channel of the pair wins (a split held in place).
     weights `(B, m, S, S)`, fg `(B, 1, S, S)` -> target labels `(B, S, S)` and the mask of the pixels
     they constrain `(B, S, S)`."""
-    B, m, H, W = weights.shape
     lab = weights.argmax(1)  # (B, S, S)
     if union:
         for new, src in pairs:
             lab = torch.where(lab == new, src, lab)
     inside = fg[:, 0] > 0.5
-    xy = transforms.pixel_grid(H, W, weights.dtype, weights.device)  # (S, S, 2)
-    body = (inside[..., None] * xy).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)[:, None]  # (B, 2) the character's centre
     target, mask = lab.clone(), torch.zeros_like(inside)
     for new, src in pairs:  # a short loop over the (at most a few) re-seeded channels
-        sel = (lab == src) & inside  # (B, S, S)
-        cnt = sel.sum((1, 2)).clamp_min(1)[:, None]  # (B, 1)
-        c = (sel[..., None] * xy).sum((1, 2)) / cnt  # (B, 2) the region's centroid
-        d = (xy[None] - c[:, None, None]) * sel[..., None]  # (B, S, S, 2)
-        cov = torch.einsum("bhwi,bhwj->bij", d, d) / cnt[..., None] + 1e-3 * torch.eye(2, dtype=d.dtype, device=d.device)
-        axis = torch.linalg.eigh(cov)[1][..., -1]  # (B, 2) the principal direction
-        axis = axis * torch.where(((c - body) * axis).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # pointing away from the centre
-        along = ((xy[None] - c[:, None, None]) * axis[:, None, None]).sum(-1)  # (B, S, S) distance past the centroid
+        sel, along = _principal_axis(weights, fg, src, lab)  # (B, S, S) the region, (B, S, S) distance past its centroid
         f = (cuts or {}).get(new)
         if f is None:
             far = along > 0
-        else:  # the far fraction f of the region's pixels: past the k-th largest distance, k = f · the region's size
-            k = (f * sel.sum((1, 2))).round().long().clamp_min(1)  # (B,)
+        else:  # the far fraction f (a number, or one per sample) of the region's pixels: past the k-th largest distance
+            k = (torch.as_tensor(f, dtype=weights.dtype, device=weights.device) * sel.sum((1, 2))).round().long().clamp_min(1)  # (B,)
             ranked = along.masked_fill(~sel, -math.inf).flatten(1).sort(1, descending=True)[0]  # (B, S·S)
             far = along >= ranked.gather(1, (k - 1)[:, None])[:, :, None]
         target[sel & far] = new
         mask |= sel
     return target, mask
+
+
+def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tuple(i / 20 for i in range(2, 19)),
+                channels=None) -> tuple:
+    """Per channel, how unlike in colour the two sides of its best straight cut are, and where that cut is:
+    the channel's argmax region (inside the character) is cut across its principal axis as `split_targets`
+    cuts it, at each far fraction of `fractions`, and the cut kept is the one with the largest between-side
+    variance of the bind image's colours, n₁n₂/n² · |μ₁ − μ₂|² (Otsu 1979). A channel that holds two parts
+    of different colours (a shin and its foot) scores high, with its cut at their boundary; one part, or
+    one of two channels sharing a part, scores low. A bottom-up grouping cue, like the superpixels: it
+    needs parts to differ in colour (true of Dataset A's parts and of most cartoon characters).
+    bind `(B, 4, S, S)` premultiplied, weights `(B, m, S, S)` -> the mean contrast over the batch `(m,)`
+    and each sample's best far fraction `(B, m)` (for `split_targets`' `cuts`); only the `channels` given are scored (None: all,
+    the others 0)."""
+    B, m, H, W = weights.shape
+    fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
+    colour = (bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)).flatten(2).transpose(1, 2)  # (B, S·S, 3) straight colours
+    f = torch.tensor(fractions, dtype=weights.dtype, device=weights.device)  # (F,)
+    contrast = torch.zeros(B, m, dtype=weights.dtype, device=weights.device)
+    best = torch.full((B, m), 0.5, dtype=weights.dtype, device=weights.device)
+    for j in range(m) if channels is None else channels:  # a short loop over the channels; each sorts its pixels along its axis at once
+        sel, along = _principal_axis(weights, fg, j)  # (B, S, S) the region, (B, S, S) distance past its centroid
+        k = sel.flatten(1).sum(1)  # (B,) the region's pixels
+        order = along.masked_fill(~sel, -math.inf).flatten(1).argsort(1, descending=True)  # (B, S·S) the far end first
+        cs = torch.gather(colour * sel.flatten(1)[..., None], 1, order[..., None].expand(-1, -1, 3)).cumsum(1)  # (B, S·S, 3)
+        n1 = (f[None] * k[:, None]).round().clamp(min=1).minimum((k - 1).clamp_min(1)[:, None].to(f.dtype)).long()  # (B, F)
+        far = torch.gather(cs, 1, (n1 - 1)[..., None].expand(-1, -1, 3))  # (B, F, 3) the colour sums of the far sides
+        total = cs[:, -1:]  # (B, 1, 3)
+        n1f, kf = n1.to(f.dtype), k.to(f.dtype)[:, None]
+        gap = far / n1f[..., None] - (total - far) / (kf - n1f).clamp_min(1)[..., None]  # (B, F, 3) μ₁ − μ₂
+        score = n1f * (kf - n1f) / kf.square().clamp_min(1) * gap.square().sum(-1)  # (B, F)
+        score = torch.where((k >= 8)[:, None], score, torch.zeros_like(score))  # a region of a few pixels has no cut
+        contrast[:, j], at = score.max(1)
+        best[:, j] = torch.where(contrast[:, j] > 0, f[at], best[:, j])  # (no contrast: the centroid's half)
+    return contrast.mean(0), best
 
 
 def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: int = 5, lr: float = 0.01, samples: int = 4,
@@ -630,6 +687,85 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
         two = refined_error(split, tsplit, torch.cat([alone, torch.ones_like(alone[:, :1])], 1))
         gains.append((one - two).view(m, b).sum(1))
     return gains[0] if cuts is None else torch.stack(gains)
+
+
+def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple:
+    """The two neighbouring live channels whose union is the most of one colour: `(i, j, contrast)`, `colour_cuts`' contrast of
+    the union (channel j's pixels given to i), or None. Neighbours: their argmax regions touch on at least 3 pixels per character."""
+    B, m = weights.shape[:2]
+    fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
+    won = F.one_hot(weights.argmax(1), m).permute(0, 3, 1, 2).to(weights.dtype) * fg  # (B, m, S, S)
+    touch = torch.einsum("bihw,bjhw->ij", won, F.max_pool2d(won, 3, 1, 1))  # (m, m) pixels of i next to j
+    best = None
+    for i in range(m):  # a short loop over the pairs that touch (a few dozen)
+        for j in range(i + 1, m):
+            if not (live[i] and live[j]) or touch[i, j] < 3 * B or (i, j) in skip:
+                continue
+            merged = weights.clone()
+            merged[:, i] += merged[:, j]
+            merged[:, j] = 0
+            c = float(colour_cuts(bind, merged, channels=[i])[0][i])
+            if best is None or c < best[2]:
+                best = (i, j, c)
+    return best
+
+
+def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 10, seed: int = 0,
+                 merge_ratio: float = 0.0) -> list:
+    """Split events on a trained rig (results/rig_quality.md, round 18): up to `events` times, a dead channel
+    (winning less than `min_share` of the pixels of `stacks`, fresh training stacks `(N, 1+n, C, S, S)`) is
+    re-seeded as a copy of the live channel whose best cut is the most unlike in colour (`colour_cuts`), and
+    taught the far side of that cut on each character (`teach_split`: only the copy's row of Network A's
+    output layer learns); Network B's rows of the copy are the source's, exactly, so the copy moves with it. No
+    other training follows: the weights separate the parts, the reconstruction stays about what it was. An event
+    after which the copy or its source wins less than `min_share` is undone, and that source is not split
+    again. With `merge_ratio` > 0, an event with no dead channel frees one first: of the two neighbouring channels whose union
+    is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
+    `merge_ratio` times that union's. Stops when no channel is dead (and none is freed). Returns the `(dead, source)` pairs kept."""
+    fg = procedure.bind_foreground(stacks)
+    made, failed, merges_failed, was = [], [], set(), rig.training
+    rig.eval()
+
+    def shares():
+        with torch.no_grad():
+            out = rig.procedure(stacks)
+        return out, channel_fit(out, stacks, won=True)[0].cpu()
+
+    out, share = shares()
+    for event in range(events):
+        contrast, at = colour_cuts(stacks[:, 0], out.weights)  # (m,), (N, m)
+        contrast[failed] = -1.0  # a source whose split failed is not split again
+        freed, merge = [], None
+        if not (share < min_share).any():
+            live = share >= min_share
+            merge = _one_colour_pair(out.weights, stacks[:, 0], live, merges_failed) if merge_ratio > 0 else None
+            if merge is None or float(contrast.masked_fill(~live, -1.0).max()) < merge_ratio * merge[2]:
+                break
+            freed = [merge[1] if share[merge[1]] <= share[merge[0]] else merge[0]]  # the smaller of the two is freed
+        before = copy.deepcopy(rig.state_dict())
+        pairs = reseed_dead_channels(rig, None, share, contrast.cpu(), min_share, max_new=1, noise=0.0, seed=seed + event,
+                                     redundant=freed, source="colour")
+        if not pairs or contrast[pairs[0][1]] < 0:
+            rig.load_state_dict(before)
+            break
+        with torch.no_grad():
+            target, where = split_targets(out.weights, fg, pairs, cuts={d: at[:, k] for d, k in pairs})
+        with torch.enable_grad():
+            teach_split(rig.net_a, stacks[:, 0], target, where, [d for d, _ in pairs], teach_steps)
+        out_after, share_after = shares()
+        (d, k), = pairs
+        kept_partner = merge is None or min(share_after[merge[0]], share_after[merge[1]]) >= min_share
+        if share_after[d] < min_share or share_after[k] < min_share or not kept_partner:  # the copy took its source's whole region,
+            rig.load_state_dict(before)  # or won nothing, or the merged pair's other channel lost its pixels
+            if merge is not None:
+                merges_failed.add(merge[:2])
+            else:
+                failed.append(k)
+            continue
+        made.append((d, k))
+        out, share = out_after, share_after
+    rig.train(was)
+    return made
 
 
 def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,
@@ -727,7 +863,7 @@ class _Data:
         else:
             self.size, self.n = cfg.size, cfg.n
             self.char_cfg = characters.CharacterConfig(size=cfg.size, n=cfg.n, alpha=cfg.alpha, coupling=cfg.coupling,
-                                                       background=cfg.background)
+                                                       distal=cfg.distal, background=cfg.background)
             self.stream = dataset.StreamingDatasetA(cfg.batch_size, self.char_cfg, seed=cfg.seed, rank=rank)
             # held-out characters: a seed the stream never uses
             self.test = characters.generate(cfg.test_samples, self.char_cfg, seed=10_000_019 + cfg.seed)
@@ -852,7 +988,8 @@ def load_run(run_dir, device="cpu"):
     cfg = TrainConfig(**{k: v for k, v in saved.items() if k in {f.name for f in fields(TrainConfig)}})
     ck = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     rig = Rig(cfg, in_channels=ck.get("in_channels", 4), channels=checkpoint_channels(ck))
-    rig.load_state_dict(ck.get("ema_model") or ck["model"])  # the moving average of the weights where the run kept one
+    # the rig after its final split events, else the moving average of the weights where the run kept one
+    rig.load_state_dict(ck.get("final_model") or ck.get("ema_model") or ck["model"])
     return rig.to(device).eval(), cfg
 
 
@@ -1002,6 +1139,10 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     # (by parameter name, so that the rig's state dict with these in place is the averaged rig's)
     ema = {name: ck["ema_model"][name].clone() for name, _ in rig.named_parameters()} if ck and ck.get("ema_model") else None
 
+    final_model = None  # the rig kept after the final split events (final_splits), where they split a channel
+    # the time a budget keeps free for them: FINAL_SPLIT_SECONDS, or 2 % of a short budget
+    split_reserve = min(FINAL_SPLIT_SECONDS, 1.2 * cfg.max_minutes) if cfg.final_splits and cfg.max_minutes is not None else 0.0
+
     def averaged():
         """The rig to evaluate and keep: the moving average of the parameters once it has started, else the rig."""
         if ema is None:
@@ -1018,8 +1159,31 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch, "holds": holds,
             "ema_model": {**rig.state_dict(), **ema} if ema is not None else None, "split_trial": split_on_trial,
+            "final_model": final_model,
             "tabu": sorted(tabu),
         }, ckpt_path)
+
+    def evaluated(final):
+        """The held-out figures of the rig `final` (in eval mode): test loss, collapse metrics, part metrics where
+        the data has ground truth; and its output on the test stack."""
+        nonlocal test_segments
+        if final.net_a.config.segments > 0:  # the test set's superpixels, found once (the stream's batches evict them)
+            if test_segments is None:
+                test_segments = final.net_a.segments(test_stack[:, 0])
+            else:
+                final.net_a.use_segments(test_stack[:, 0], test_segments)
+        with torch.no_grad():
+            out = final.procedure(test_stack)
+            alpha = test_stack[:, 0, 3] if in_ch == 4 and cfg.background == "none" else (
+                out.mask[:, 0] if out.mask is not None else torch.ones_like(test_stack[:, 0, 0]))
+            rec = {"test_loss": float(procedure.l2(out.output, test_stack[:, 1:])), **collapse_metrics(out.weights, alpha)}
+            if evaluate_fn is not None and data.has_gt:
+                rec.update(evaluate_fn(final, data.test))
+        return rec, out
+
+    def write_history():
+        with open(out_dir / "history.jsonl", "w") as f:
+            f.writelines(json.dumps(h) + "\n" for h in history)
 
     def set_locks(epoch):
         lock_b = epoch < cfg.lock_b_epochs
@@ -1042,7 +1206,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     probe, probe_log = None, {}  # a fixed probe stack (training batches) and its loss by step
     # sources of merge moves (or splits, split_trial) undone since the last one kept: not split again until one is kept
     tabu = set((ck or {}).get("tabu", ()))
-    cut_of = {}  # per channel, the cut of its best split at the last gain ranking (gain_cuts; None: at the centroid)
+    cut_of = {}  # per channel, the cut of its best split at the last ranking (gain_cuts; None: at the centroid; colour: one per sample)
     # a split on trial (split_trial): its pairs, the step it is judged at, the states to go back to (kept in checkpoints)
     split_on_trial = (ck or {}).get("split_trial")
 
@@ -1194,6 +1358,13 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                         best = gains.argmax(0).cpu()
                         cut_of.update({j: (None, *cfg.gain_cuts)[int(best[j])] for j in range(len(best))})
                         return gains.max(0).values.cpu()
+                elif cfg.reseed_source == "colour":  # the colour contrast across each channel's best cut, and where it is
+                    def score():
+                        contrast, at = colour_cuts(stack[:, 0], train_out.weights.detach())  # (m,), (B, m)
+                        if distributed:
+                            dist.all_reduce(contrast)
+                        cut_of.update({j: at[:, j] for j in range(at.shape[1])})  # this batch's cuts, for teach() below
+                        return contrast.cpu()
                 pairs = reseed_dead_channels(rig, opt, share.cpu(), score, cfg.reseed_share, seed=cfg.seed * 7919 + step,
                                              redundant=redundant, join=join, waiting=waiting, source=cfg.reseed_source, avoid=tabu)
                 merged = [(d, k) for d, k in pairs if d in redundant]
@@ -1268,7 +1439,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         if cfg.max_minutes is not None:
             post["left"] = time.strftime("%M:%S", time.gmtime(max(0.0, 60 * cfg.max_minutes - elapsed)))
         bar.set_postfix(post)
-        out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
+        out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes - split_reserve
         if distributed and cfg.max_minutes is not None:  # every rank stops at the same step
             flag = torch.tensor([float(out_of_time)], device=device)
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
@@ -1276,26 +1447,12 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:
             final = averaged().eval()  # what the run would keep if it stopped now
-            if final.net_a.config.segments > 0:  # the test set's superpixels, found once (the stream's batches evict them)
-                if test_segments is None:
-                    test_segments = final.net_a.segments(test_stack[:, 0])
-                else:
-                    final.net_a.use_segments(test_stack[:, 0], test_segments)
-            with torch.no_grad():
-                out = final.procedure(test_stack)
-                test_loss = float(procedure.l2(out.output, test_stack[:, 1:]))
-                alpha = test_stack[:, 0, 3] if in_ch == 4 and cfg.background == "none" else (
-                    out.mask[:, 0] if out.mask is not None else torch.ones_like(test_stack[:, 0, 0]))
-                rec = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)),
-                       "test_loss": test_loss, **collapse_metrics(out.weights, alpha),
-                       "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[-1]["lr"]}
-                if evaluate_fn is not None and data.has_gt:
-                    rec.update(evaluate_fn(final, data.test))
-            history.append(rec)
+            rec, out = evaluated(final)
+            history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)), **rec,
+                            "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[-1]["lr"]})
             epoch_losses = []
             if is_main:
-                with open(out_dir / "history.jsonl", "w") as f:
-                    f.writelines(json.dumps(h) + "\n" for h in history)
+                write_history()
                 if time.perf_counter() - last_plot >= PLOT_EVERY_S or out_of_time or step >= total:
                     plot_history(history, out_dir / "loss.png")
                     last_plot = time.perf_counter()
@@ -1312,7 +1469,27 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     fetch.close()
     if step >= total and cfg.max_steps is not None and total == cfg.max_steps:
         stopped = f"max_steps={cfg.max_steps} reached"
+    kept = averaged()
+    if cfg.final_splits:  # split events on the rig kept, on batches the run has not drawn (the stream's next ones)
+        t_splits = time.perf_counter()
+        stacks = torch.cat([stack_of(data.batch(total + k)).to(device) for k in range(FINAL_SPLIT_BATCHES)])
+        made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10, seed=cfg.seed * 7919 + total)
+        if distributed:  # each rank split on its own batches: all keep the first rank's rig
+            with torch.no_grad():
+                for tensor in kept.state_dict().values():
+                    dist.broadcast(tensor, 0)
+                box = [made]
+                dist.broadcast_object_list(box, 0)
+            made = [tuple(p) for p in box[0]]
+        if made:
+            final_model = kept.state_dict()
+            rec, _ = evaluated(kept.eval())
+            history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, "final_splits": made,
+                            "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
+                            "split_seconds": round(time.perf_counter() - t_splits, 2)})
+            if is_main:
+                write_history()
     save(step)
     if distributed:
         dist.barrier()
-    return {"history": history, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": averaged()}
+    return {"history": history, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": kept}

@@ -146,6 +146,7 @@ RESEED = 3 if SMOKE else 50  # steps between re-seedings
 def run_parts(name, **kw):
     d = OUT / name
     shutil.rmtree(d, ignore_errors=True)
+    kw = {"final_splits": 0, **kw}  # the recipe's split events after training are shown on their own at the end of this section
     cfg = training.TrainConfig(recipe="parts", size=S, m=15, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
                                snapshot=False, **kw)
     return training.train(cfg, d, quiet=True)
@@ -295,6 +296,44 @@ print(f"{len(trials)} events judged, {sum(t['split_trial']['kept'] for t in tria
       f"grouped {ev['grouped_channels']:.1f}")
 
 # %% [markdown]
+# The gains rank poorly on the rigs a run ends with: on nine final 64² rigs, the channel they put
+# first held two parts on 2 of the 9 (round 17 of the results); a foot or a hand often comes first,
+# because refining its transform fits Network B's error there. The bind image says more. A channel
+# that holds a shin and its foot holds two colours, one on each side of the boundary between them;
+# a part, or one of two channels sharing a part, holds one (with its texture). `training.colour_cuts`
+# cuts each channel's region across its principal axis at 17 fractions, keeps the cut whose two sides
+# differ most in colour (Otsu's between-class variance, n₁n₂/n² · |μ₁ − μ₂|²) and returns that
+# contrast and each character's cut. A bottom-up cue like the superpixels: it needs parts to differ
+# in colour. On the rig above:
+
+# %%
+contrast, cut_at = training.colour_cuts(stack[:, 0], out.weights)  # (m,), (8, m)
+alive = [int(j) for j in torch.argsort(contrast, descending=True) if share[j] >= 0.01]
+print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g}, cut {float(cut_at[:, j].mean()):.2f})"
+                                      for j in alive[:4]))
+
+# %% [markdown]
+# On the same nine 64² rigs the colour contrast put a channel with two parts first on every rig that
+# had one (7 of 7), and the channels with two parts filled its first places (five of five on the worst
+# rig). The recipe uses it after training (`final_splits` 3, the stream only): on 32 characters the
+# run never trained on, a dead channel is re-seeded as an exact copy of the channel with the largest
+# contrast — Network B moves the copy as its source —, and only the copy's row of Network A's output
+# layer is taught the far side of each character's cut; an event whose copy or source is left with
+# less than 1 % of the pixels is undone. No training follows, so the reconstruction stays about what it
+# was. On the finished 64² rigs of eight step-budgeted runs it raised held-out part mIoU on the five
+# that had a dead channel (+0.05 to +0.12; grouping 1.97 → 1.03, 2.53 → 1.55, 1.88 → 1.36, 3.06 → 1.38,
+# 4.36 → 3.48) and left the other three as they were (round 18 of the results). On the trial run above:
+
+# %%
+rig_split = copy.deepcopy(r["rig"])
+stacks = torch.cat([training.stack_of(characters.generate(8, characters.CharacterConfig(size=S), seed=9000 + k)) for k in range(4)])
+made = training.final_splits(rig_split, stacks, events=3)
+for name, rr in (("as trained", r["rig"]), ("after final_splits", rig_split)):
+    ev = metrics.evaluate_weights(metrics.learned_weights(rr, held["bind"]), held, poses=0)
+    print(f"{name:>18}: held-out part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}")
+print("splits made (copy, source):", made or "none (no channel was dead)")
+
+# %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
@@ -310,7 +349,9 @@ print(f"{len(trials)} events judged, {sum(t['split_trial']['kept'] for t in tria
 # - Single channels die too; re-seeding them as splits of another channel keeps all of them in use
 #   (`reseed_every`); in the stream the recipe splits the channel that gains most from it, teaches
 #   the copy its half (`reseed_source="gain"`, `reseed_teach`) and, in the second half of the run,
-#   undoes a split unless both halves still live half an interval later (`split_trial`).
+#   undoes a split unless both halves still live half an interval later (`split_trial`); after training,
+#   dead channels become taught copies of the channels whose best cut is the most two-coloured
+#   (`final_splits`, `colour_cuts`).
 #
 # ## Exercises
 # 1. Raise `EPOCHS` and watch whether the unlocked run's share climbs towards 1.

@@ -126,6 +126,26 @@ def test_coupling_one_makes_distal_parts_rigid_with_their_parents():
     assert (W0[:, :, 10] - W0[:, :, 9]).abs().max() > 0.1  # shin moves on its own
 
 
+def test_distal_scales_only_the_distal_joints_angles_and_the_same_draws():
+    base = ch.sample_angles(500, 2, 35.0, 0.0, torch.Generator().manual_seed(4))  # (N, n, P)
+    wide = ch.sample_angles(500, 2, 35.0, 0.0, torch.Generator().manual_seed(4), distal=2.0)
+    proximal = [j for j in range(ch.P) if j not in ch.DISTAL]
+    torch.testing.assert_close(wide[..., proximal], base[..., proximal])
+    torch.testing.assert_close(wide[..., ch.DISTAL], 2.0 * base[..., ch.DISTAL])
+    assert wide[..., ch.DISTAL].abs().max() > 1.8 * math.radians(35.0)  # up to 2 alpha, not clipped
+    # with coupling the two scales multiply
+    half = ch.sample_angles(500, 2, 35.0, 0.5, torch.Generator().manual_seed(4), distal=2.0)
+    torch.testing.assert_close(half[..., ch.DISTAL], base[..., ch.DISTAL])
+    # a rendered character: the foot turns twice as far against its shin, the shin as far against its thigh as before
+    d1 = ch.generate(6, ch.CharacterConfig(size=32, n=2), seed=3)
+    d2 = ch.generate(6, ch.CharacterConfig(size=32, n=2, distal=2.0), seed=3)
+    rel = lambda W, j, p: torch.atan2(torch.sin(_angle(W[:, :, j]) - _angle(W[:, :, p])), torch.cos(_angle(W[:, :, j]) - _angle(W[:, :, p])))
+    r1, r2 = rel(d1["target_transforms"], 11, 10), rel(d2["target_transforms"], 11, 10)
+    torch.testing.assert_close(r2, torch.atan2(torch.sin(2 * r1), torch.cos(2 * r1)), atol=1e-4, rtol=0)
+    torch.testing.assert_close(_angle(d2["target_transforms"][:, :, 9]), _angle(d1["target_transforms"][:, :, 9]), atol=1e-5, rtol=0)
+    assert torch.equal(d1["parts"], d2["parts"])  # the bind image does not depend on the poses
+
+
 def test_backgrounds_fill_the_canvas_and_keep_labels():
     for bg in ("solid", "noise", "image"):
         img = np.random.default_rng(0).integers(0, 255, (40, 50, 3), dtype=np.uint8)
@@ -147,7 +167,8 @@ def test_idealised_weights_are_one_hot_of_the_labels(batch):
 
 
 @pytest.mark.parametrize("kw,msg", [({"size": 8}, "size S must be >= 16"), ({"n": 0}, "n \\(target poses"),
-                                    ({"coupling": 1.5}, "coupling"), ({"background": "sky"}, "background must be")])
+                                    ({"coupling": 1.5}, "coupling"), ({"distal": -1.0}, "distal .* must be in \\[0, 4\\]"),
+                                    ({"background": "sky"}, "background must be")])
 def test_bad_configuration(kw, msg):
     with pytest.raises(ValueError, match=msg):
         ch.generate(1, ch.CharacterConfig(**kw))

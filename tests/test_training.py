@@ -1,3 +1,4 @@
+import copy
 import json
 import os
 import signal
@@ -12,7 +13,8 @@ import torch
 from deeprig_lite import training
 
 ROOT = Path(__file__).resolve().parent.parent
-SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3)
+# final_splits off unless a test turns them on: they re-seed after the run, which the tests of re-seeding in training would count
+SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3, final_splits=0)
 
 RUN = """
 import sys, deeprig_lite
@@ -193,6 +195,21 @@ def test_two_cpu_ranks_hold_identical_parameters(tmp_path, options):
         assert any("reseeded" in line for line in open(out / "steps.jsonl"))
     assert torch.equal(p0, p1)
     assert json.loads((out / "config.json").read_text())["world_size"] == 2
+
+
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
+def test_two_cpu_ranks_keep_the_first_rank_s_rig_after_their_final_splits(tmp_path):
+    # rank 1 changes its rig before its final splits (as splits on its own batches would): both must keep rank 0's
+    diverge = """_final_splits = training.final_splits
+def _diverging(rig, *args, **kwargs):
+    if os.environ["RANK"] == "1":
+        with torch.no_grad():
+            rig.net_a.weights_out.bias[0] -= 50.0
+    return _final_splits(rig, *args, **kwargs)
+training.final_splits = _diverging"""
+    _, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{dict(SMALL, final_splits=2)!r}", port=29535,
+                                                prelude=diverge)
+    assert torch.equal(p0, p1)
 
 
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
@@ -484,6 +501,19 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     torch.testing.assert_close(small["bind"].mean((2, 3)), full["bind"].mean((2, 3)), atol=0.02, rtol=0)
     with pytest.raises(ValueError, match="small_size must be >= 16"):
         training.TrainConfig(**{**SMALL, "small_size": 8, "small_until": 0.5}).resolved()
+
+
+def test_distal_widens_the_streamed_hands_and_feet_poses_in_both_sizes_of_the_curriculum():
+    rel = lambda T: torch.atan2(T[..., 1, 0], T[..., 0, 0])  # (B, n, P) world angles
+    cfg = dict(SMALL, size=32, small_size=16, small_until=0.5)
+    one, two = training._Data(training.TrainConfig(**cfg).resolved()), training._Data(training.TrainConfig(**cfg, distal=2.0).resolved())
+    for progress in (0.2, 0.6):  # the 16² batches of the curriculum, then the 32² ones
+        a, b = rel(one.batch(3, progress)["target_transforms"]), rel(two.batch(3, progress)["target_transforms"])
+        foot = lambda w: torch.atan2(torch.sin(w[..., 14] - w[..., 13]), torch.cos(w[..., 14] - w[..., 13]))  # the foot against its shin
+        wrapped = foot(a) * 2
+        torch.testing.assert_close(foot(b), torch.atan2(wrapped.sin(), wrapped.cos()), atol=1e-4, rtol=0)
+        torch.testing.assert_close(b[..., 12], a[..., 12], atol=1e-5, rtol=0)  # the thigh as before
+    assert two.test["target_transforms"].shape == one.test["target_transforms"].shape and two.char_cfg.distal == 2.0
 
 
 def test_batches_made_ahead_on_a_thread_are_the_batches_made_on_demand(tmp_path):
@@ -878,6 +908,215 @@ def test_a_training_run_makes_each_split_at_its_best_cut(tmp_path, monkeypatch):
     assert any(c is not None for c in made), made  # (a check that can fail: some split was not at the centroid)
 
 
+def test_colour_cuts_find_the_channel_that_holds_two_parts_and_cut_it_at_their_boundary():
+    from deeprig_lite import characters
+
+    d = characters.generate(6, characters.CharacterConfig(size=64), seed=5)
+    names = d["part_names"]
+    w = characters.idealised_weights(d["parts"])  # (6, 15, S, S) the true parts ...
+    shin, foot, hand, arm, chest = (names.index(k) for k in ("r_shin", "r_foot", "l_hand", "l_forearm", "chest"))
+    w[:, shin] += w[:, foot]  # ... with the foot in the shin's channel
+    w[:, foot] = 0
+    w[:, arm] += w[:, hand]  # ... and the hand in the forearm's
+    w[:, hand] = 0
+    contrast, at = training.colour_cuts(d["bind"], w)
+    assert contrast.shape == (15,) and at.shape == (6, 15)
+    assert set(torch.argsort(contrast, descending=True)[:2].tolist()) == {shin, arm}, contrast  # the two fused channels first
+    assert contrast[foot] == 0 and contrast[hand] == 0  # channels with no region have no cut
+    # the cut each sample asks for gives the copy (almost) the foot: split_targets with the per-sample fractions
+    target, mask = training.split_targets(w, d["bind"][:, 3:4], [(foot, shin)], cuts={foot: at[:, shin]})
+    copy, true_foot = target == foot, d["parts"] == foot
+    iou = (copy & true_foot).sum((1, 2)) / (copy | true_foot).sum((1, 2))
+    assert (iou > 0.6).all(), iou
+    half, _ = training.split_targets(w, d["bind"][:, 3:4], [(foot, shin)])  # the centroid's cut gives it much of the shin too
+    iou_half = ((half == foot) & true_foot).sum((1, 2)) / ((half == foot) | true_foot).sum((1, 2))
+    assert iou.mean() > iou_half.mean() + 0.2, (iou, iou_half)
+    # a one-colour region scores nothing whatever the cut: two channels that share a one-colour character
+    flat = torch.zeros(1, 4, 16, 16)
+    flat[0, :, 2:14, 6:10] = torch.tensor([0.8, 0.2, 0.2, 1.0])[:, None, None]
+    two = torch.zeros(1, 2, 16, 16)
+    two[0, 0, 2:14] = 1.0
+    assert float(training.colour_cuts(flat, two)[0][0]) < 1e-10
+    flat[0, :3, 10:14, 6:10] = torch.tensor([0.1, 0.1, 0.9])[:, None, None]  # its far end another colour: a high score, cut there
+    c, f = training.colour_cuts(flat, two)
+    assert float(c[0]) > 0.1 and abs(float(f[0, 0]) - 16 / 48) < 0.06, (c, f)
+
+
+def test_a_training_run_splits_by_colour_at_each_sample_s_best_cut(tmp_path, monkeypatch):
+    scores, ranked, taught = [], [], []  # the colour contrasts and cuts computed, what the re-seeding ranked by, the cuts taught
+    colour_cuts, split, reseed = training.colour_cuts, training.split_targets, training.reseed_dead_channels
+
+    def spy_cuts(*args, **kwargs):
+        scores.append(colour_cuts(*args, **kwargs))
+        return scores[-1]
+
+    def spy_reseed(rig, opt, share, blame, *args, **kwargs):
+        def score():
+            ranked.append(blame() if callable(blame) else blame)
+            return ranked[-1]
+        return reseed(rig, opt, share, score, *args, **kwargs)
+
+    def spy_split(weights, fg, pairs, union=False, cuts=None):
+        taught.append((list(pairs), dict(cuts or {}), weights.shape[0]))
+        return split(weights, fg, pairs, union=union, cuts=cuts)
+
+    monkeypatch.setattr(training, "colour_cuts", spy_cuts)
+    monkeypatch.setattr(training, "reseed_dead_channels", spy_reseed)
+    monkeypatch.setattr(training, "split_targets", spy_split)
+    cfg = training.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.1, reseed_source="colour", reseed_teach=2, **{**SMALL, "m": 8})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    events = [e for e in _losses(tmp_path / "run") if "reseeded" in e]
+    assert scores and len(scores) == len(ranked) == len(events) == len(taught)  # computed when a split is due, and only then
+    for (contrast, at), value, (pairs, cuts, B) in zip(scores, ranked, taught):
+        assert torch.equal(value, contrast) and at.shape == (B, 8)  # the sources ranked by the contrast ...
+        assert all(torch.equal(cuts[d], at[:, k]) for d, k in pairs)  # ... each split at its samples' own cuts of the source
+    assert any(float(contrast.max()) > 0 for contrast, _ in scores)
+
+
+def _kill(rig, j):
+    """Channel j of Network A wins no pixel: its output row's bias far below the others'."""
+    with torch.no_grad():
+        rig.net_a.weights_out.bias[j] = -50.0
+
+
+class _PartsNetworkA(torch.nn.Module):
+    """A test double of Network A for one fixed set of characters: its features are the one-hot true part labels,
+    so its output layer (`weights_out`, what `teach_split` trains) can give any channel any set of parts."""
+
+    def __init__(self, parts, m):
+        super().__init__()
+        self.feats = 10.0 * torch.nn.functional.one_hot(parts + 1, 16).permute(0, 3, 1, 2).float()  # (N, 16, S, S): background, 15 parts
+        self.weights_out = torch.nn.Conv2d(16, m, 1)
+        self.config = type("Config", (), {"m": m, "segments": 0})()
+
+    def features(self, bind):
+        return self.feats
+
+    def output_logits(self, feats, size):
+        return self.weights_out(feats)
+
+    def weight_logits(self, logits, bind):
+        return logits
+
+    def forward(self, bind):
+        return torch.softmax(self.weight_logits(self.output_logits(self.features(bind), bind.shape[-2:]), bind), 1)
+
+
+def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_channel():
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot = names.index("l_shin"), names.index("l_foot")
+    rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    rig.net_a = _PartsNetworkA(d["parts"], 15)
+    with torch.no_grad():  # channel j holds part j, the shin's channel the foot too, and the foot's channel nothing
+        owner = torch.arange(15)
+        owner[foot] = shin
+        rig.net_a.weights_out.weight.zero_()
+        rig.net_a.weights_out.weight[owner, 1 + torch.arange(15), 0, 0] = 1.0
+        rig.net_a.weights_out.bias.zero_()
+    a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
+    b_last, rows = training._joint_rows(rig.net_b, [foot])
+    made = training.final_splits(rig, stacks, events=3, min_share=0.01, teach_steps=10, seed=1)
+    assert made == [(foot, shin)], made  # the dead channel split the two-coloured shin + foot ...
+    with torch.no_grad():
+        lab = rig.procedure(stacks).weights.argmax(1)
+    copy, true_foot = lab == foot, d["parts"] == foot
+    iou = (copy & true_foot).sum((1, 2)) / (copy | true_foot).sum((1, 2))
+    assert iou.mean() > 0.7, iou  # ... at the colour boundary: the copy is (nearly) the foot
+    assert training.final_splits(rig, stacks, events=3) == []  # nothing dead now: nothing made
+    keep = torch.ones(15, dtype=torch.bool)
+    keep[foot] = False
+    assert torch.equal(rig.net_a.weights_out.weight[keep], a_before["weights_out.weight"][keep])  # only the copy's row learned
+    _, rows_src = training._joint_rows(rig.net_b, [shin])
+    torch.testing.assert_close(b_last.bias[rows], b_last.bias[rows_src])  # Network B moves the copy as its source
+
+
+def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured_one_with_merge_ratio():
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
+    rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    rig.net_a = _PartsNetworkA(d["parts"], 15)
+    upper = (torch.arange(32)[:, None] < 11).float().expand(32, 32)  # (S, S) the upper rows of the image
+    owner = torch.arange(15)  # the shin's channel holds the foot too; the foot's channel shares the chest with the chest's channel
+    owner[foot] = shin
+    rig.net_a.feats = torch.cat([rig.net_a.feats, 10.0 * upper.expand(8, 1, 32, 32)], 1)  # a 17th feature: the upper rows ...
+    rig.net_a.weights_out = torch.nn.Conv2d(17, 15, 1)
+    with torch.no_grad():
+        rig.net_a.weights_out.weight.zero_()
+        rig.net_a.weights_out.weight[owner, 1 + torch.arange(15), 0, 0] = 1.0
+        rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0  # ... where the foot's channel wins the chest's upper half
+        rig.net_a.weights_out.weight[foot, 16, 0, 0] = 0.1
+        rig.net_a.weights_out.bias.zero_()
+    with torch.no_grad():
+        out = rig.procedure(stacks)
+    share, _ = training.channel_fit(out, stacks, won=True)
+    assert (share >= 0.01).all() and share[foot] < share[chest]  # no channel dead: without merges nothing is made
+    assert training.final_splits(copy.deepcopy(rig), stacks, events=3) == []
+    made = training.final_splits(rig, stacks, events=3, merge_ratio=3.0)
+    assert made and made[0] == (foot, shin), made  # the smaller chest channel is freed and splits the shin + foot
+    with torch.no_grad():
+        lab = rig.procedure(stacks).weights.argmax(1)
+    true_foot, true_chest = d["parts"] == foot, d["parts"] == chest
+    assert ((lab == foot) & true_foot).sum() / true_foot.sum() > 0.6  # the freed channel is the foot now ...
+    assert ((lab == chest) & true_chest).sum() / true_chest.sum() > 0.9  # ... and the chest is one channel's again
+
+
+def test_a_final_split_that_takes_its_source_s_whole_region_is_undone(tmp_path):
+    rig = training.train(training.TrainConfig(epochs=2, **{**SMALL, "size": 32, "m": 6}), tmp_path / "run", quiet=True)["rig"]
+    from deeprig_lite import characters
+
+    stacks = training.stack_of(characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11))
+    rig.eval()
+    with torch.no_grad():
+        share, _ = training.channel_fit(rig.procedure(stacks), stacks, won=True)
+    assert (share < 0.01).any()  # (a short run leaves dead channels) ...
+    before = {k: v.clone() for k, v in rig.state_dict().items()}
+    made = training.final_splits(rig, stacks, events=3, teach_steps=10)
+    with torch.no_grad():
+        share_after, _ = training.channel_fit(rig.procedure(stacks), stacks, won=True)
+    for d, k in made:  # ... what was kept left both halves alive; what was not is undone
+        assert share_after[d] >= 0.01 and share_after[k] >= 0.01
+    if not made:
+        assert all(torch.equal(v, before[k]) for k, v in rig.state_dict().items())
+
+
+def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_path, monkeypatch):
+    calls = []
+
+    def spy(rig, stacks, events, min_share, teach_steps, seed=0):  # the wiring only (final_splits itself is tested above)
+        calls.append((stacks.shape, events, min_share, teach_steps))
+        with torch.no_grad():
+            rig.net_a.weights_out.bias[3] += 1.0  # a change the kept rig must carry
+        return [(3, 0)]
+
+    monkeypatch.setattr(training, "final_splits", spy)
+    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2})
+    res = training.train(cfg, tmp_path / "run", quiet=True)
+    assert calls == [(torch.Size([training.FINAL_SPLIT_BATCHES * SMALL["batch_size"], 3, 4, 16, 16]), 2, cfg.reseed_share, 7)]
+    last, before = res["history"][-1], res["history"][-2]
+    assert [list(p) for p in last["final_splits"]] == [[3, 0]]
+    assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before
+    assert json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])["final_splits"] == [[3, 0]]
+    kept = training.load_run(tmp_path / "run")[0].state_dict()  # the split rig is what the run keeps ...
+    for k, v in res["rig"].state_dict().items():
+        assert torch.equal(kept[k], v), k
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    trained = (ck.get("ema_model") or ck["model"])["net_a.weights_out.bias"][3]  # ... and the rig training ended with is kept too
+    assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 1.0) < 1e-5
+    calls.clear()  # off: no call, no record
+    assert training.TrainConfig(recipe="parts").resolved().final_splits == 3  # the recipe's, in the stream ...
+    assert training.TrainConfig(recipe="parts", data="x.npz").resolved().final_splits == 0  # ... not on a file
+    res = training.train(training.TrainConfig(epochs=1, **{**SMALL, "m": 6}), tmp_path / "off", quiet=True)
+    assert calls == [] and all("final_splits" not in h for h in res["history"])
+
+
 @pytest.mark.parametrize("field, value, msg", [
     ("composite", "over", "composite must be one of"),
     ("gain_cuts", (0.3, 1.0), "gain_cuts must be fractions"),
@@ -889,6 +1128,7 @@ def test_a_training_run_makes_each_split_at_its_best_cut(tmp_path, monkeypatch):
     ("reseed_teach", -1, "reseed_teach must be >= 0"),
     ("reseed_trial", -1, "reseed_trial must be >= 0"),
     ("reseed_source", "area", "reseed_source must be"),
+    ("final_splits", -1, "final_splits .* must be >= 0"),
     ("a_lr", 0.0, "a_lr must be a positive number"),
     ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
     ("b_pivot", -0.1, "b_pivot must be >= 0"),
