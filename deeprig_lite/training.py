@@ -689,7 +689,7 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
     return gains[0] if cuts is None else torch.stack(gains)
 
 
-def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple:
+def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple | None:
     """The two neighbouring live channels whose union is the most of one colour: `(i, j, contrast)`, `colour_cuts`' contrast of
     the union (channel j's pixels given to i), or None. Neighbours: their argmax regions touch on at least 3 pixels per character."""
     B, m = weights.shape[:2]
