@@ -313,7 +313,7 @@ print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g
                                       for j in alive[:4]))
 
 # %% [markdown]
-# On the same nine 64² rigs the colour contrast put a channel with two parts first on every rig that
+# On eight finished 64² rigs (round 18) the colour contrast put a channel with two parts first on every rig that
 # had one (7 of 7), and the channels with two parts filled its first places (five of five on the worst
 # rig). The recipe uses it after training (`final_splits` 3, the stream only): on 32 characters the
 # run never trained on, a dead channel is re-seeded as an exact copy of the channel with the largest
