@@ -733,12 +733,15 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
 
     out, share = shares()
     for event in range(events):
+        dead = bool((share < min_share).any())
+        if not dead and merge_ratio <= 0:
+            break
         contrast, at = colour_cuts(stacks[:, 0], out.weights)  # (m,), (N, m)
         contrast[failed] = -1.0  # a source whose split failed is not split again
         freed, merge = [], None
-        if not (share < min_share).any():
+        if not dead:
             live = share >= min_share
-            merge = _one_colour_pair(out.weights, stacks[:, 0], live, merges_failed) if merge_ratio > 0 else None
+            merge = _one_colour_pair(out.weights, stacks[:, 0], live, merges_failed)
             if merge is None or float(contrast.masked_fill(~live, -1.0).max()) < merge_ratio * merge[2]:
                 break
             freed = [merge[1] if share[merge[1]] <= share[merge[0]] else merge[0]]  # the smaller of the two is freed

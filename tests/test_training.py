@@ -980,13 +980,20 @@ def _kill(rig, j):
 
 
 class _PartsNetworkA(torch.nn.Module):
-    """A test double of Network A for one fixed set of characters: its features are the one-hot true part labels,
-    so its output layer (`weights_out`, what `teach_split` trains) can give any channel any set of parts."""
+    """A test double of Network A for one fixed set of characters: its features are the one-hot true part labels (and
+    the `extra` feature maps `(N, k, S, S)`, if any), and its output layer (`weights_out`, what `teach_split` trains) starts
+    with channel `owner[p]` holding part p; it can give any channel any set of parts."""
 
-    def __init__(self, parts, m):
+    def __init__(self, parts, owner, extra=None):
         super().__init__()
-        self.feats = 10.0 * torch.nn.functional.one_hot(parts + 1, 16).permute(0, 3, 1, 2).float()  # (N, 16, S, S): background, 15 parts
-        self.weights_out = torch.nn.Conv2d(16, m, 1)
+        feats = torch.nn.functional.one_hot(parts + 1, 16).permute(0, 3, 1, 2).float()  # (N, 16, S, S): background, 15 parts
+        self.feats = 10.0 * (feats if extra is None else torch.cat([feats, extra], 1))
+        m = len(owner)
+        self.weights_out = torch.nn.Conv2d(self.feats.shape[1], m, 1)
+        with torch.no_grad():
+            self.weights_out.weight.zero_()
+            self.weights_out.weight[owner, 1 + torch.arange(15), 0, 0] = 1.0
+            self.weights_out.bias.zero_()
         self.config = type("Config", (), {"m": m, "segments": 0})()
 
     def features(self, bind):
@@ -1010,13 +1017,9 @@ def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_
     names = d["part_names"]
     shin, foot = names.index("l_shin"), names.index("l_foot")
     rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
-    rig.net_a = _PartsNetworkA(d["parts"], 15)
-    with torch.no_grad():  # channel j holds part j, the shin's channel the foot too, and the foot's channel nothing
-        owner = torch.arange(15)
-        owner[foot] = shin
-        rig.net_a.weights_out.weight.zero_()
-        rig.net_a.weights_out.weight[owner, 1 + torch.arange(15), 0, 0] = 1.0
-        rig.net_a.weights_out.bias.zero_()
+    owner = torch.arange(15)  # channel j holds part j, the shin's channel the foot too, and the foot's channel nothing
+    owner[foot] = shin
+    rig.net_a = _PartsNetworkA(d["parts"], owner)
     a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
     b_last, rows = training._joint_rows(rig.net_b, [foot])
     made = training.final_splits(rig, stacks, events=3, min_share=0.01, teach_steps=10, seed=1)
@@ -1042,18 +1045,13 @@ def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured
     names = d["part_names"]
     shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
     rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
-    rig.net_a = _PartsNetworkA(d["parts"], 15)
-    upper = (torch.arange(32)[:, None] < 11).float().expand(32, 32)  # (S, S) the upper rows of the image
+    upper = (torch.arange(32)[:, None] < 11).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
     owner = torch.arange(15)  # the shin's channel holds the foot too; the foot's channel shares the chest with the chest's channel
     owner[foot] = shin
-    rig.net_a.feats = torch.cat([rig.net_a.feats, 10.0 * upper.expand(8, 1, 32, 32)], 1)  # a 17th feature: the upper rows ...
-    rig.net_a.weights_out = torch.nn.Conv2d(17, 15, 1)
+    rig.net_a = _PartsNetworkA(d["parts"], owner, extra=upper)  # a 17th feature: the upper rows ...
     with torch.no_grad():
-        rig.net_a.weights_out.weight.zero_()
-        rig.net_a.weights_out.weight[owner, 1 + torch.arange(15), 0, 0] = 1.0
         rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0  # ... where the foot's channel wins the chest's upper half
         rig.net_a.weights_out.weight[foot, 16, 0, 0] = 0.1
-        rig.net_a.weights_out.bias.zero_()
     with torch.no_grad():
         out = rig.procedure(stacks)
     share, _ = training.channel_fit(out, stacks, won=True)
