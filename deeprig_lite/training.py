@@ -27,7 +27,8 @@ at the best of several cuts), and with
 `split_trial` an event's splits are undone unless every copy and its source still hold pixels half an
 interval later, as `reseed_trial` undoes merges — with `split_undo="pairs"` only the failed splits'
 channels, `restore_channels`; `reseed_source="colour"` splits the channel whose best cut is the most
-two-coloured, `colour_cuts`, and `final_splits` does so for dead channels on the rig a run keeps), a size
+two-coloured, `colour_cuts`, and `final_splits` does so for dead channels on the rig a run keeps, after which
+`final_recuts` moves the boundary of two neighbouring channels to their colour boundary, `recut_candidates`), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
 falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
 with hard weights late in the run (`hard_from`) or with
@@ -75,7 +76,7 @@ RECIPES = {
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
                    reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event",
-                   final_splits=0),
+                   final_splits=0, final_recuts=0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -89,18 +90,20 @@ RECIPES = {
     # ones where others live (split_undo="pairs"; round 16 of the results);
     # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98),
     # after up to three split events that give dead channels the far side of the channel whose best cut is the most two-coloured
-    # (final_splits, colour_cuts; round 18); on one character's file re-seeding ends at half the run (FOR_FILES)
+    # (final_splits, colour_cuts; round 18), then up to twelve boundary events that re-cut two neighbouring channels at their colour
+    # boundary (final_recuts; round 19); on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
                   reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs",
-                  final_splits=3),
+                  final_splits=3, final_recuts=12),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
-                 "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo", "final_splits")
+                 "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo", "final_splits",
+                 "final_recuts")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -108,17 +111,19 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on five
 # characters by 0.033 on average, and the average of the weights (ema) lowered it there by 0.011 (round 12)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5,
-                           split_trial=0.0, final_splits=0)}
+                           split_trial=0.0, final_splits=0, final_recuts=0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
                         "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event",
-                        "final_splits": 0}
+                        "final_splits": 0, "final_recuts": 0}
 
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
-FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on (2 % of a budget
-# under 8 minutes): the events took 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget
+FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
+# 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
+FINAL_RECUT_SECONDS = 30.0  # ... and this much earlier with final_recuts on (round 19: the events after a benchmark run took 25 s
+# with two threads, the re-cuts 2-60 s on finished rigs with one thread, two runs at a time); together at most 10 % of a budget
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -190,6 +195,8 @@ class TrainConfig:
     # colour_cuts, how unlike in colour the two sides of its best cut are, the copy taught the far side of that cut)
     final_splits: int | None = None  # after training, up to this many split events on the rig kept (final_splits: a dead channel
     # re-seeded as the far side of the channel whose best cut is the most unlike in colour; 0 = off; None: the recipe's)
+    final_recuts: int | None = None  # then up to this many boundary events (final_recuts: two neighbouring channels re-cut at their
+    # colour boundary; 0 = off; None: the recipe's)
     gain_steps: int = 5  # split gains: refinement steps of the transforms, one and two per channel (procedure.refine_transforms) ...
     gain_samples: int = 4  # ... on this many samples of the step's batch ...
     gain_size: int = 0  # ... pooled to this side (0 = as they are) ...
@@ -306,8 +313,9 @@ class TrainConfig:
             raise ValueError(f"extra_channels must be >= 0; pruning them needs 0 <= prune_start < prune_until <= reseed_until, "
                              f"re-seeding on (reseed_every > 0) and no growing (grow_from 0), got {self.extra_channels}, "
                              f"{self.prune_start}, {self.prune_until}, {self.reseed_until}, {self.reseed_every}, {self.grow_from}")
-        if self.final_splits < 0:
-            raise ValueError(f"final_splits (split events after training) must be >= 0, got {self.final_splits}")
+        if self.final_splits < 0 or self.final_recuts < 0:
+            raise ValueError(f"final_splits and final_recuts (events after training) must be >= 0, got {self.final_splits}, "
+                             f"{self.final_recuts}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema (a decay per step) must be in [0, 1), got {self.ema}")
         if self.reseed_hold < 0 or self.reseed_hold_every < 1 or (self.reseed_hold and not self.reseed_teach):
@@ -689,17 +697,24 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
     return gains[0] if cuts is None else torch.stack(gains)
 
 
-def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple | None:
-    """The two neighbouring live channels whose union is the most of one colour: `(i, j, contrast)`, `colour_cuts`' contrast of
-    the union (channel j's pixels given to i), or None. Neighbours: their argmax regions touch on at least 3 pixels per character."""
-    B, m = weights.shape[:2]
-    fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
+def _touching(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
+    """`(m, m)` bool: which channels' argmax regions (inside the character, fg `(B, 1, S, S)`) are neighbours, touching on at
+    least 3 pixels per character at 64² (1.5 at 32²)."""
+    B, m, S = weights.shape[0], weights.shape[1], weights.shape[-1]
     won = F.one_hot(weights.argmax(1), m).permute(0, 3, 1, 2).to(weights.dtype) * fg  # (B, m, S, S)
     touch = torch.einsum("bihw,bjhw->ij", won, F.max_pool2d(won, 3, 1, 1))  # (m, m) pixels of i next to j
+    return touch >= 3 * B * S / 64
+
+
+def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple | None:
+    """The two neighbouring live channels whose union is the most of one colour: `(i, j, contrast)`, `colour_cuts`' contrast of
+    the union (channel j's pixels given to i), or None. Neighbours: `_touching`."""
+    m = weights.shape[1]
+    touch = _touching(weights, procedure.bind_foreground(bind[:, None]))  # (m, m)
     best = None
     for i in range(m):  # a short loop over the pairs that touch (a few dozen)
         for j in range(i + 1, m):
-            if not (live[i] and live[j]) or touch[i, j] < 3 * B or (i, j) in skip:
+            if not (live[i] and live[j] and touch[i, j]) or (i, j) in skip:
                 continue
             merged = weights.clone()
             merged[:, i] += merged[:, j]
@@ -767,6 +782,96 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
             continue
         made.append((d, k))
         out, share = out_after, share_after
+    rig.train(was)
+    return made
+
+
+def _colour_spread(colour: torch.Tensor, lab: torch.Tensor, channels: tuple, region: torch.Tensor) -> torch.Tensor:
+    """The within-class sum of squares of the colours `(B, 3, S, S)` of the labels `channels` of `lab` `(B, S, S)` inside `region`
+    `(B, S, S)`, summed over the batch: how far the classes are from being one colour each."""
+    total = colour.new_zeros(())
+    for c in channels:  # two channels
+        sel = ((lab == c) & region)[:, None].to(colour.dtype)  # (B, 1, S, S)
+        mean = (colour * sel).sum((2, 3)) / sel.sum((2, 3)).clamp_min(1)  # (B, 3)
+        total = total + ((colour - mean[..., None, None]).square() * sel).sum()
+    return total
+
+
+def recut_candidates(bind: torch.Tensor, weights: torch.Tensor, live: torch.Tensor, skip: set = frozenset()) -> list:
+    """Re-cuts of two neighbouring live channels (results/rig_quality.md, round 19): their union (channel j's pixels given to i)
+    cut across its principal axis at its best colour cut (`colour_cuts`), each side going to the channel that holds more of it
+    on that character. Two channels whose boundary fell inside a part (the foot's channel also holds the lower shin) are re-cut at
+    the parts' colour boundary. Returns `(ratio, i, j, target, region)` sorted by `ratio`, the two
+    channels' colour spread (`_colour_spread`) after the re-cut over before it; `target` `(B, S, S)` the labels with the re-cut
+    (the current ones elsewhere), `region` `(B, S, S)` the union's pixels. Neighbours: `_touching`; pairs in `skip` are left out.
+    bind `(B, 4, S, S)` premultiplied, weights `(B, m, S, S)`, live `(m,)` bool."""
+    m = weights.shape[1]
+    fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
+    inside = fg[:, 0] > 0.5
+    lab = weights.argmax(1)  # (B, S, S)
+    touch = _touching(weights, fg)  # (m, m)
+    colour = bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)  # (B, 3, S, S) straight colours
+    out = []
+    for i in range(m):  # a short loop over the pairs that touch (a few dozen)
+        for j in range(i + 1, m):
+            if not (live[i] and live[j] and touch[i, j]) or (i, j) in skip:
+                continue
+            merged = weights.clone()
+            merged[:, i] += merged[:, j]
+            merged[:, j] = 0
+            _, at = colour_cuts(bind, merged, channels=[i])  # (B, m) the union's best cut
+            cut, mask = split_targets(merged, fg, [(j, i)], cuts={j: at[:, i]})  # (B, S, S): its far side j, the near side i
+            region = mask & inside
+            far = (cut == j) & region
+            near = region & ~far
+            kept = (far & (lab == j)).sum((1, 2)) + (near & (lab == i)).sum((1, 2))  # (B,) pixels that keep their channel ...
+            swapped = (far & (lab == i)).sum((1, 2)) + (near & (lab == j)).sum((1, 2))  # ... or would with the sides swapped
+            far = far ^ ((swapped > kept)[:, None, None] & region)
+            target = torch.where(region, torch.where(far, j, i), lab)
+            ratio = _colour_spread(colour, target, (i, j), region) / _colour_spread(colour, lab, (i, j), region).clamp_min(1e-9)
+            out.append((float(ratio), i, j, target, region))
+    out.sort(key=lambda c: c[0])
+    return out
+
+
+def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 30, ratio: float = 0.9,
+                 min_change: float = 0.02, min_gain: float = 0.02) -> list:
+    """Boundary events on a trained rig (results/rig_quality.md, round 19), after `final_splits`: up to `events` times, the pair of
+    neighbouring channels whose re-cut at their colour boundary (`recut_candidates`) leaves them the most of one colour each —
+    their colour spread falls below `ratio` of what it was, and at least `min_change` of the pair's pixels change channel — is
+    re-cut: both channels' rows of Network A's output layer learn the re-cut labels (`teach_split`, on every pixel of the
+    character, so that the two do not take other channels' pixels). Network B is not changed. The event is undone (and the pair not
+    tried again) if either channel then wins less than `min_share` of the pixels of `stacks` (fresh training stacks
+    `(N, 1+n, C, S, S)`), or if Network A's argmax agrees with the re-cut labels on less than `min_gain` more of the pair's pixels
+    than before (the output layer cannot draw that boundary). Returns the `(i, j)` pairs re-cut."""
+    inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (N, S, S)
+    made, tried, was = [], set(), rig.training
+    rig.eval()
+
+    def state():
+        with torch.no_grad():
+            out = rig.procedure(stacks)
+        return out.weights, channel_fit(out, stacks, won=True)[0].cpu()
+
+    weights, share = state()
+    for _ in range(events):
+        lab = weights.argmax(1)  # (N, S, S)
+        cands = [c for c in recut_candidates(stacks[:, 0], weights, share >= min_share, tried) if c[0] < ratio
+                 and float(((c[3] != lab) & c[4]).sum()) >= min_change * float(c[4].sum())]
+        if not cands:
+            break
+        _, i, j, target, region = cands[0]
+        tried.add((i, j))
+        before = copy.deepcopy(rig.state_dict())
+        with torch.enable_grad():
+            teach_split(rig.net_a, stacks[:, 0], target, inside, [i, j], teach_steps)
+        after, share_after = state()
+        agree = [float((w.argmax(1) == target)[region].float().mean()) for w in (weights, after)]
+        if share_after[i] < min_share or share_after[j] < min_share or agree[1] - agree[0] < min_gain:
+            rig.load_state_dict(before)
+            continue
+        made.append((i, j))
+        weights, share = after, share_after
     rig.train(was)
     return made
 
@@ -1143,8 +1248,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     ema = {name: ck["ema_model"][name].clone() for name, _ in rig.named_parameters()} if ck and ck.get("ema_model") else None
 
     final_model = None  # the rig kept after the final split events (final_splits), where they split a channel
-    # the time a budget keeps free for them: FINAL_SPLIT_SECONDS, or 2 % of a short budget
-    split_reserve = min(FINAL_SPLIT_SECONDS, 1.2 * cfg.max_minutes) if cfg.final_splits and cfg.max_minutes is not None else 0.0
+    # the time a budget keeps free for them: FINAL_SPLIT_SECONDS and FINAL_RECUT_SECONDS, or 10 % of a short budget
+    split_reserve = (min(FINAL_SPLIT_SECONDS * bool(cfg.final_splits) + FINAL_RECUT_SECONDS * bool(cfg.final_recuts), 6 * cfg.max_minutes)
+                     if cfg.max_minutes is not None else 0.0)
 
     def averaged():
         """The rig to evaluate and keep: the moving average of the parameters once it has started, else the rig."""
@@ -1473,22 +1579,26 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     if step >= total and cfg.max_steps is not None and total == cfg.max_steps:
         stopped = f"max_steps={cfg.max_steps} reached"
     kept = averaged()
-    if cfg.final_splits:  # split events on the rig kept, on batches the run has not drawn (the stream's next ones)
-        t_splits = time.perf_counter()
+    if cfg.final_splits or cfg.final_recuts:  # split and boundary events on the rig kept, on batches the run has not drawn (the
+        t_splits = time.perf_counter()  # stream's next ones)
         stacks = torch.cat([stack_of(data.batch(total + k)).to(device) for k in range(FINAL_SPLIT_BATCHES)])
-        made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10, seed=cfg.seed * 7919 + total)
+        made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10,
+                            seed=cfg.seed * 7919 + total) if cfg.final_splits else []
+        recut = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
+        if recut and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
+            made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10, seed=cfg.seed * 7919 + total + 1)
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
             with torch.no_grad():
                 for tensor in kept.state_dict().values():
                     dist.broadcast(tensor, 0)
-                box = [made]
+                box = [made, recut]
                 dist.broadcast_object_list(box, 0)
-            made = [tuple(p) for p in box[0]]
-        if made:
+            made, recut = [[tuple(p) for p in pairs] for pairs in box]
+        if made or recut:
             final_model = kept.state_dict()
             rec, _ = evaluated(kept.eval())
             history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, "final_splits": made,
-                            "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
+                            "final_recuts": recut, "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
                             "split_seconds": round(time.perf_counter() - t_splits, 2)})
             if is_main:
                 write_history()

@@ -146,7 +146,7 @@ RESEED = 3 if SMOKE else 50  # steps between re-seedings
 def run_parts(name, **kw):
     d = OUT / name
     shutil.rmtree(d, ignore_errors=True)
-    kw = {"final_splits": 0, **kw}  # the recipe's split events after training are shown on their own at the end of this section
+    kw = {"final_splits": 0, "final_recuts": 0, **kw}  # the recipe's events after training are shown on their own at the end of this section
     cfg = training.TrainConfig(recipe="parts", size=S, m=15, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
                                snapshot=False, **kw)
     return training.train(cfg, d, quiet=True)
@@ -334,6 +334,34 @@ for name, rr in (("as trained", r["rig"]), ("after final_splits", rig_split)):
 print("splits made (copy, source):", made or "none (no channel was dead)")
 
 # %% [markdown]
+# A split gives a spare channel to a channel that holds two parts; it cannot mend a boundary that fell
+# inside a part. On the benchmark's rigs most of the grouping left is of that kind (round 19 of the
+# results): every part has a channel of its own, but the foot's channel also holds the lower third of
+# the shin, so it covers ≥ 30 % of two parts. `training.recut_candidates` gives the union of two
+# neighbouring channels the cut `colour_cuts` finds for it, each side to the channel that holds more of
+# it on that character, and ranks the pairs by how much more of one colour each channel is after the
+# re-cut (the two classes' colour spread, after over before). The recipe re-cuts after its splits
+# (`final_recuts` 12, the stream only): up to twelve times the best pair below 0.9 whose re-cut moves at
+# least 2 % of its pixels is re-cut by teaching the two channels' rows of Network A's output layer the
+# new labels on every pixel of the character (on the pair's pixels only, the two grew into other
+# channels' parts: −0.02 of mIoU on the first rig tried). An event is undone if the layer cannot draw the
+# new boundary (Network A's argmax agrees with it on less than 2 % more of the pair's pixels than before)
+# or a channel is left with less than 1 % of the pixels. A re-cut can leave a third channel dead, so the
+# final splits run once more after the re-cuts. On nine finished 64² rigs, after their final splits,
+# held-out part mIoU went from 0.717 to 0.798 and grouping from 2.44 to 1.40 (`results/rig_quality.md`,
+# round 19, which also has the variants). At this notebook's 32² a shin is a dozen pixels and the cuts are
+# coarser. On the rig above:
+
+# %%
+rig_recut = copy.deepcopy(rig_split)
+recut = training.final_recuts(rig_recut, stacks, events=12)
+again = training.final_splits(rig_recut, stacks, events=3) if recut else []
+for name, rr in (("after final_splits", rig_split), ("after final_recuts", rig_recut)):
+    ev = metrics.evaluate_weights(metrics.learned_weights(rr, held["bind"]), held, poses=0)
+    print(f"{name:>18}: held-out part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}")
+print("pairs re-cut:", recut or "none", "| then split (copy, source):", again or "none")
+
+# %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
@@ -351,7 +379,8 @@ print("splits made (copy, source):", made or "none (no channel was dead)")
 #   the copy its half (`reseed_source="gain"`, `reseed_teach`) and, in the second half of the run,
 #   undoes a split unless both halves still live half an interval later (`split_trial`); after training,
 #   dead channels become taught copies of the channels whose best cut is the most two-coloured
-#   (`final_splits`, `colour_cuts`).
+#   (`final_splits`, `colour_cuts`), and pairs of neighbouring channels are re-cut at their colour
+#   boundary (`final_recuts`, `recut_candidates`).
 #
 # ## Exercises
 # 1. Raise `EPOCHS` and watch whether the unlocked run's share climbs towards 1.

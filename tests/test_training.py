@@ -10,15 +10,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from deeprig_lite import training
+from deeprig_lite import procedure, training
 
 ROOT = Path(__file__).resolve().parent.parent
-# final_splits off unless a test turns them on: they re-seed after the run, which the tests of re-seeding in training would count
-SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3, final_splits=0)
+# final_splits and final_recuts off unless a test turns them on: they change the rig after the run, which the tests of re-seeding
+# in training would count
+SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3, final_splits=0,
+             final_recuts=0)
 
 RUN = """
 import sys, deeprig_lite
-from deeprig_lite import training
+from deeprig_lite import procedure, training
 cfg = training.TrainConfig(epochs=4, seed=3, **{small})
 training.train(cfg, sys.argv[1], resume=len(sys.argv) > 2, quiet=True)
 """
@@ -171,7 +173,7 @@ def _train_on_two_ranks(tmp_path, config: str, port: int, prelude: str = "", tim
     script = tmp_path / "ddp.py"
     script.write_text(f"""
 import os, sys, time, torch, deeprig_lite
-from deeprig_lite import training
+from deeprig_lite import procedure, training
 {prelude}
 res = training.train(training.TrainConfig({config}), sys.argv[1], quiet=True)
 flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
@@ -1066,6 +1068,41 @@ def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured
     assert ((lab == chest) & true_chest).sum() / true_chest.sum() > 0.9  # ... and the chest is one channel's again
 
 
+def test_final_recuts_move_a_boundary_that_fell_inside_a_part_to_the_parts_colour_boundary():
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=64, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot = names.index("l_shin"), names.index("l_foot")
+    true = torch.nn.functional.one_hot(d["parts"] + 1, 16).permute(0, 3, 1, 2)[:, 1:].float()  # (8, 15, S, S) the true parts
+    sel, along = training._principal_axis(true, procedure.bind_foreground(stacks), shin)
+    lower = (sel & (along > 0)).float()[:, None]  # (8, 1, S, S) the shin's far half, a 17th feature ...
+    rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 64, "m": 15}).resolved())
+    rig.net_a = _PartsNetworkA(d["parts"], torch.arange(15), extra=lower)
+    with torch.no_grad():
+        rig.net_a.weights_out.weight[foot, 16, 0, 0] = 2.0  # ... where the foot's channel wins: the boundary is inside the shin
+    a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
+
+    def ious():
+        with torch.no_grad():
+            lab = rig.procedure(stacks).weights.argmax(1)
+        return [float(((lab == p) & (d["parts"] == p)).sum() / ((lab == p) | (d["parts"] == p)).sum()) for p in (shin, foot)]
+
+    assert max(ious()) < 0.75
+    made = training.final_recuts(rig, stacks, events=4, teach_steps=30)
+    assert (shin, foot) in made, made  # the pair was re-cut ...
+    assert min(ious()) > 0.9, ious()  # ... at the colour boundary between the shin and the foot
+    moved = sorted({c for pair in made for c in pair})
+    keep = torch.ones(15, dtype=torch.bool)
+    keep[moved] = False
+    assert torch.equal(rig.net_a.weights_out.weight[keep], a_before["weights_out.weight"][keep])  # only the pairs' rows learned
+    rig.net_a.load_state_dict(a_before)  # a re-cut the output layer cannot draw is undone: one step leaves it short of min_gain
+    before = {k: v.clone() for k, v in rig.state_dict().items()}
+    assert training.final_recuts(rig, stacks, events=1, teach_steps=1, min_gain=0.5) == []
+    assert all(torch.equal(v, before[k]) for k, v in rig.state_dict().items())
+
+
 def test_a_final_split_that_takes_its_source_s_whole_region_is_undone(tmp_path):
     rig = training.train(training.TrainConfig(epochs=2, **{**SMALL, "size": 32, "m": 6}), tmp_path / "run", quiet=True)["rig"]
     from deeprig_lite import characters
@@ -1094,25 +1131,39 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
             rig.net_a.weights_out.bias[3] += 1.0  # a change the kept rig must carry
         return [(3, 0)]
 
-    monkeypatch.setattr(training, "final_splits", spy)
-    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2})
+    def spy_recuts(rig, stacks, events, min_share):  # after the splits, on the same stacks
+        assert float(rig.net_a.weights_out.bias[3].detach()) == calls[-1][-1]  # (the split rig)
+        calls.append((stacks.shape, events, min_share))
+        return [(1, 2)]
+
+    def spy_splits(*args, **kwargs):
+        made = spy(*args, **kwargs)
+        calls[-1] += (float(args[0].net_a.weights_out.bias[3].detach()),)
+        return made
+
+    monkeypatch.setattr(training, "final_splits", spy_splits)
+    monkeypatch.setattr(training, "final_recuts", spy_recuts)
+    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5})
     res = training.train(cfg, tmp_path / "run", quiet=True)
-    assert calls == [(torch.Size([training.FINAL_SPLIT_BATCHES * SMALL["batch_size"], 3, 4, 16, 16]), 2, cfg.reseed_share, 7)]
+    shape = torch.Size([training.FINAL_SPLIT_BATCHES * SMALL["batch_size"], 3, 4, 16, 16])
+    # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead)
+    assert [c[:4] for c in calls] == [(shape, 2, cfg.reseed_share, 7), (shape, 5, cfg.reseed_share), (shape, 2, cfg.reseed_share, 7)]
     last, before = res["history"][-1], res["history"][-2]
-    assert [list(p) for p in last["final_splits"]] == [[3, 0]]
+    assert [list(p) for p in last["final_splits"]] == [[3, 0], [3, 0]] and [list(p) for p in last["final_recuts"]] == [[1, 2]]
     assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before
-    assert json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])["final_splits"] == [[3, 0]]
+    assert json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])["final_splits"] == [[3, 0], [3, 0]]
     kept = training.load_run(tmp_path / "run")[0].state_dict()  # the split rig is what the run keeps ...
     for k, v in res["rig"].state_dict().items():
         assert torch.equal(kept[k], v), k
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     trained = (ck.get("ema_model") or ck["model"])["net_a.weights_out.bias"][3]  # ... and the rig training ended with is kept too
-    assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 1.0) < 1e-5
+    assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 2.0) < 1e-5
     calls.clear()  # off: no call, no record
-    assert training.TrainConfig(recipe="parts").resolved().final_splits == 3  # the recipe's, in the stream ...
-    assert training.TrainConfig(recipe="parts", data="x.npz").resolved().final_splits == 0  # ... not on a file
+    parts, on_file = training.TrainConfig(recipe="parts").resolved(), training.TrainConfig(recipe="parts", data="x.npz").resolved()
+    assert (parts.final_splits, parts.final_recuts) == (3, 12)  # the recipe's, in the stream ...
+    assert (on_file.final_splits, on_file.final_recuts) == (0, 0)  # ... not on a file
     res = training.train(training.TrainConfig(epochs=1, **{**SMALL, "m": 6}), tmp_path / "off", quiet=True)
-    assert calls == [] and all("final_splits" not in h for h in res["history"])
+    assert calls == [] and all("final_splits" not in h and "final_recuts" not in h for h in res["history"])
 
 
 @pytest.mark.parametrize("field, value, msg", [
@@ -1127,6 +1178,7 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     ("reseed_trial", -1, "reseed_trial must be >= 0"),
     ("reseed_source", "area", "reseed_source must be"),
     ("final_splits", -1, "final_splits .* must be >= 0"),
+    ("final_recuts", -1, "final_recuts .* must be >= 0"),
     ("a_lr", 0.0, "a_lr must be a positive number"),
     ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
     ("b_pivot", -0.1, "b_pivot must be >= 0"),
