@@ -122,8 +122,8 @@ BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
 FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
 # 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
-FINAL_RECUT_SECONDS = 30.0  # ... and this much earlier with final_recuts on (round 19: the events after a benchmark run took 25 s
-# with two threads, the re-cuts 2-60 s on finished rigs with one thread, two runs at a time); together at most 10 % of a budget
+FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after three benchmark runs took
+# 25-32 s with two threads, and with 40 s kept in all the runs ended at 593-597 s of 600); together at most 10 % of a budget
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -575,7 +575,7 @@ def _principal_axis(weights: torch.Tensor, fg: torch.Tensor, j: int, lab: torch.
     """Channel `j`'s argmax region inside the character `(B, S, S)` and each pixel's distance past the region's
     centroid along its principal axis, the axis pointing away from the character's centre `(B, S, S)`."""
     B, m, H, W = weights.shape
-    lab = weights.argmax(1) if lab is None else lab  # (B, S, S)
+    lab = procedure.labels(weights) if lab is None else lab  # (B, S, S)
     inside = fg[:, 0] > 0.5
     xy = transforms.pixel_grid(H, W, weights.dtype, weights.device)  # (S, S, 2)
     body = (inside[..., None] * xy).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)[:, None]  # (B, 2) the character's centre
@@ -599,7 +599,7 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: b
     channel of the pair wins (a split held in place).
     weights `(B, m, S, S)`, fg `(B, 1, S, S)` -> target labels `(B, S, S)` and the mask of the pixels
     they constrain `(B, S, S)`."""
-    lab = weights.argmax(1)  # (B, S, S)
+    lab = procedure.labels(weights)  # (B, S, S)
     if union:
         for new, src in pairs:
             lab = torch.where(lab == new, src, lab)
@@ -637,8 +637,9 @@ def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tu
     f = torch.tensor(fractions, dtype=weights.dtype, device=weights.device)  # (F,)
     contrast = torch.zeros(B, m, dtype=weights.dtype, device=weights.device)
     best = torch.full((B, m), 0.5, dtype=weights.dtype, device=weights.device)
+    lab = procedure.labels(weights)  # (B, S, S)
     for j in range(m) if channels is None else channels:  # a short loop over the channels; each sorts its pixels along its axis at once
-        sel, along = _principal_axis(weights, fg, j)  # (B, S, S) the region, (B, S, S) distance past its centroid
+        sel, along = _principal_axis(weights, fg, j, lab)  # (B, S, S) the region, (B, S, S) distance past its centroid
         k = sel.flatten(1).sum(1)  # (B,) the region's pixels
         order = along.masked_fill(~sel, -math.inf).flatten(1).argsort(1, descending=True)  # (B, S·S) the far end first
         cs = torch.gather(colour * sel.flatten(1)[..., None], 1, order[..., None].expand(-1, -1, 3)).cumsum(1)  # (B, S·S, 3)
@@ -700,8 +701,8 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
 def _touching(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
     """`(m, m)` bool: which channels' argmax regions (inside the character, fg `(B, 1, S, S)`) are neighbours, touching on at
     least 3 pixels per character at 64² (1.5 at 32²)."""
-    B, m, S = weights.shape[0], weights.shape[1], weights.shape[-1]
-    won = F.one_hot(weights.argmax(1), m).permute(0, 3, 1, 2).to(weights.dtype) * fg  # (B, m, S, S)
+    B, S = weights.shape[0], weights.shape[-1]
+    won = procedure.hard_weights(weights) * fg  # (B, m, S, S)
     touch = torch.einsum("bihw,bjhw->ij", won, F.max_pool2d(won, 3, 1, 1))  # (m, m) pixels of i next to j
     return touch >= 3 * B * S / 64
 
@@ -808,7 +809,7 @@ def recut_candidates(bind: torch.Tensor, weights: torch.Tensor, live: torch.Tens
     m = weights.shape[1]
     fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
     inside = fg[:, 0] > 0.5
-    lab = weights.argmax(1)  # (B, S, S)
+    lab = procedure.labels(weights)  # (B, S, S)
     touch = _touching(weights, fg)  # (m, m)
     colour = bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)  # (B, 3, S, S) straight colours
     out = []
@@ -855,7 +856,7 @@ def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
 
     weights, share = state()
     for _ in range(events):
-        lab = weights.argmax(1)  # (N, S, S)
+        lab = procedure.labels(weights)  # (N, S, S)
         cands = [c for c in recut_candidates(stacks[:, 0], weights, share >= min_share, tried) if c[0] < ratio
                  and float(((c[3] != lab) & c[4]).sum()) >= min_change * float(c[4].sum())]
         if not cands:
@@ -866,7 +867,7 @@ def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
         with torch.enable_grad():
             teach_split(rig.net_a, stacks[:, 0], target, inside, [i, j], teach_steps)
         after, share_after = state()
-        agree = [float((w.argmax(1) == target)[region].float().mean()) for w in (weights, after)]
+        agree = [float((procedure.labels(w) == target)[region].float().mean()) for w in (weights, after)]
         if share_after[i] < min_share or share_after[j] < min_share or agree[1] - agree[0] < min_gain:
             rig.load_state_dict(before)
             continue
@@ -1582,6 +1583,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     if cfg.final_splits or cfg.final_recuts:  # split and boundary events on the rig kept, on batches the run has not drawn (the
         t_splits = time.perf_counter()  # stream's next ones)
         stacks = torch.cat([stack_of(data.batch(total + k)).to(device) for k in range(FINAL_SPLIT_BATCHES)])
+        if not quiet and is_main:  # ~10-30 s without a bar
+            print(f"events after training, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, final_recuts "
+                  f"{cfg.final_recuts}) ...", flush=True)
         made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10,
                             seed=cfg.seed * 7919 + total) if cfg.final_splits else []
         recut = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
@@ -1594,6 +1598,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                 box = [made, recut]
                 dist.broadcast_object_list(box, 0)
             made, recut = [[tuple(p) for p in pairs] for pairs in box]
+        if not quiet and is_main:
+            print(f"  splits (copy, source) {made or 'none'}, re-cuts {recut or 'none'}; {time.perf_counter() - t_splits:.0f} s",
+                  flush=True)
         if made or recut:
             final_model = kept.state_dict()
             rec, _ = evaluated(kept.eval())
