@@ -122,8 +122,8 @@ BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
 FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
 # 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
-FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after three benchmark runs took
-# 25-32 s with two threads, and with 40 s kept in all the runs ended at 593-597 s of 600); together at most 10 % of a budget
+FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after four benchmark runs took
+# 22-32 s with two threads; with 10 + 30 s kept, two runs ended at 593 and 597 s of 600); together at most 10 % of a budget
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -698,31 +698,30 @@ def split_gains(out: "procedure.ProcedureOutput", stack: torch.Tensor, steps: in
     return gains[0] if cuts is None else torch.stack(gains)
 
 
-def _touching(weights: torch.Tensor, fg: torch.Tensor) -> torch.Tensor:
-    """`(m, m)` bool: which channels' argmax regions (inside the character, fg `(B, 1, S, S)`) are neighbours, touching on at
-    least 3 pixels per character at 64² (1.5 at 32²)."""
-    B, S = weights.shape[0], weights.shape[-1]
+def _merged_pairs(weights: torch.Tensor, fg: torch.Tensor, live: torch.Tensor, skip: set):
+    """Yield `(i, j, merged)` for each pair i < j of live neighbouring channels not in `skip`, `merged` `(B, m, S, S)` the weights
+    with channel j's given to i. Neighbours: their argmax regions (inside the character, fg `(B, 1, S, S)`) touch on at least
+    3 pixels per character at 64² (1.5 at 32²)."""
+    B, m, S = weights.shape[0], weights.shape[1], weights.shape[-1]
     won = procedure.hard_weights(weights) * fg  # (B, m, S, S)
-    touch = torch.einsum("bihw,bjhw->ij", won, F.max_pool2d(won, 3, 1, 1))  # (m, m) pixels of i next to j
-    return touch >= 3 * B * S / 64
+    touch = torch.einsum("bihw,bjhw->ij", won, F.max_pool2d(won, 3, 1, 1)) >= 3 * B * S / 64  # (m, m) pixels of i next to j
+    for i in range(m):  # a short loop over the pairs that touch (a few dozen)
+        for j in range(i + 1, m):
+            if live[i] and live[j] and touch[i, j] and (i, j) not in skip:
+                merged = weights.clone()
+                merged[:, i] += merged[:, j]
+                merged[:, j] = 0
+                yield i, j, merged
 
 
 def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple | None:
     """The two neighbouring live channels whose union is the most of one colour: `(i, j, contrast)`, `colour_cuts`' contrast of
-    the union (channel j's pixels given to i), or None. Neighbours: `_touching`."""
-    m = weights.shape[1]
-    touch = _touching(weights, procedure.bind_foreground(bind[:, None]))  # (m, m)
+    the union (channel j's pixels given to i), or None. Neighbours: `_merged_pairs`."""
     best = None
-    for i in range(m):  # a short loop over the pairs that touch (a few dozen)
-        for j in range(i + 1, m):
-            if not (live[i] and live[j] and touch[i, j]) or (i, j) in skip:
-                continue
-            merged = weights.clone()
-            merged[:, i] += merged[:, j]
-            merged[:, j] = 0
-            c = float(colour_cuts(bind, merged, channels=[i])[0][i])
-            if best is None or c < best[2]:
-                best = (i, j, c)
+    for i, j, merged in _merged_pairs(weights, procedure.bind_foreground(bind[:, None]), live, skip):
+        c = float(colour_cuts(bind, merged, channels=[i])[0][i])
+        if best is None or c < best[2]:
+            best = (i, j, c)
     return best
 
 
@@ -804,33 +803,25 @@ def recut_candidates(bind: torch.Tensor, weights: torch.Tensor, live: torch.Tens
     on that character. Two channels whose boundary fell inside a part (the foot's channel also holds the lower shin) are re-cut at
     the parts' colour boundary. Returns `(ratio, i, j, target, region)` sorted by `ratio`, the two
     channels' colour spread (`_colour_spread`) after the re-cut over before it; `target` `(B, S, S)` the labels with the re-cut
-    (the current ones elsewhere), `region` `(B, S, S)` the union's pixels. Neighbours: `_touching`; pairs in `skip` are left out.
+    (the current ones elsewhere), `region` `(B, S, S)` the union's pixels. Neighbours: `_merged_pairs`; pairs in `skip` are left out.
     bind `(B, 4, S, S)` premultiplied, weights `(B, m, S, S)`, live `(m,)` bool."""
-    m = weights.shape[1]
     fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
     inside = fg[:, 0] > 0.5
     lab = procedure.labels(weights)  # (B, S, S)
-    touch = _touching(weights, fg)  # (m, m)
     colour = bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)  # (B, 3, S, S) straight colours
     out = []
-    for i in range(m):  # a short loop over the pairs that touch (a few dozen)
-        for j in range(i + 1, m):
-            if not (live[i] and live[j] and touch[i, j]) or (i, j) in skip:
-                continue
-            merged = weights.clone()
-            merged[:, i] += merged[:, j]
-            merged[:, j] = 0
-            _, at = colour_cuts(bind, merged, channels=[i])  # (B, m) the union's best cut
-            cut, mask = split_targets(merged, fg, [(j, i)], cuts={j: at[:, i]})  # (B, S, S): its far side j, the near side i
-            region = mask & inside
-            far = (cut == j) & region
-            near = region & ~far
-            kept = (far & (lab == j)).sum((1, 2)) + (near & (lab == i)).sum((1, 2))  # (B,) pixels that keep their channel ...
-            swapped = (far & (lab == i)).sum((1, 2)) + (near & (lab == j)).sum((1, 2))  # ... or would with the sides swapped
-            far = far ^ ((swapped > kept)[:, None, None] & region)
-            target = torch.where(region, torch.where(far, j, i), lab)
-            ratio = _colour_spread(colour, target, (i, j), region) / _colour_spread(colour, lab, (i, j), region).clamp_min(1e-9)
-            out.append((float(ratio), i, j, target, region))
+    for i, j, merged in _merged_pairs(weights, fg, live, skip):
+        _, at = colour_cuts(bind, merged, channels=[i])  # (B, m) the union's best cut
+        cut, mask = split_targets(merged, fg, [(j, i)], cuts={j: at[:, i]})  # (B, S, S): its far side j, the near side i
+        region = mask & inside
+        far = (cut == j) & region
+        near = region & ~far
+        kept = (far & (lab == j)).sum((1, 2)) + (near & (lab == i)).sum((1, 2))  # (B,) pixels that keep their channel ...
+        swapped = (far & (lab == i)).sum((1, 2)) + (near & (lab == j)).sum((1, 2))  # ... or would with the sides swapped
+        far = far ^ ((swapped > kept)[:, None, None] & region)
+        target = torch.where(region, torch.where(far, j, i), lab)
+        ratio = _colour_spread(colour, target, (i, j), region) / _colour_spread(colour, lab, (i, j), region).clamp_min(1e-9)
+        out.append((float(ratio), i, j, target, region))
     out.sort(key=lambda c: c[0])
     return out
 
@@ -1248,7 +1239,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     # (by parameter name, so that the rig's state dict with these in place is the averaged rig's)
     ema = {name: ck["ema_model"][name].clone() for name, _ in rig.named_parameters()} if ck and ck.get("ema_model") else None
 
-    final_model = None  # the rig kept after the final split events (final_splits), where they split a channel
+    final_model = None  # the rig kept after the events after training (final_splits, final_recuts), where they changed it
     # the time a budget keeps free for them: FINAL_SPLIT_SECONDS and FINAL_RECUT_SECONDS, or 10 % of a short budget
     split_reserve = (min(FINAL_SPLIT_SECONDS * bool(cfg.final_splits) + FINAL_RECUT_SECONDS * bool(cfg.final_recuts), 6 * cfg.max_minutes)
                      if cfg.max_minutes is not None else 0.0)

@@ -20,7 +20,7 @@ SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4,
 
 RUN = """
 import sys, deeprig_lite
-from deeprig_lite import procedure, training
+from deeprig_lite import training
 cfg = training.TrainConfig(epochs=4, seed=3, **{small})
 training.train(cfg, sys.argv[1], resume=len(sys.argv) > 2, quiet=True)
 """
@@ -173,7 +173,7 @@ def _train_on_two_ranks(tmp_path, config: str, port: int, prelude: str = "", tim
     script = tmp_path / "ddp.py"
     script.write_text(f"""
 import os, sys, time, torch, deeprig_lite
-from deeprig_lite import procedure, training
+from deeprig_lite import training
 {prelude}
 res = training.train(training.TrainConfig({config}), sys.argv[1], quiet=True)
 flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
