@@ -725,6 +725,13 @@ def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tens
     return best
 
 
+def _won_shares(rig: "Rig", stacks: torch.Tensor) -> tuple:
+    """The rig's output on `stacks` (no gradients) and each channel's share of the pixels it wins `(m,)` (`channel_fit`)."""
+    with torch.no_grad():
+        out = rig.procedure(stacks)
+    return out, channel_fit(out, stacks, won=True)[0].cpu()
+
+
 def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 10, seed: int = 0,
                  merge_ratio: float = 0.0) -> list:
     """Split events on a trained rig (results/rig_quality.md, round 18): up to `events` times, a dead channel
@@ -740,13 +747,7 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     fg = procedure.bind_foreground(stacks)
     made, failed, merges_failed, was = [], [], set(), rig.training
     rig.eval()
-
-    def shares():
-        with torch.no_grad():
-            out = rig.procedure(stacks)
-        return out, channel_fit(out, stacks, won=True)[0].cpu()
-
-    out, share = shares()
+    out, share = _won_shares(rig, stacks)
     for event in range(events):
         dead = bool((share < min_share).any())
         if not dead and merge_ratio <= 0:
@@ -770,7 +771,7 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
             target, where = split_targets(out.weights, fg, pairs, cuts={d: at[:, k] for d, k in pairs})
         with torch.enable_grad():
             teach_split(rig.net_a, stacks[:, 0], target, where, [d for d, _ in pairs], teach_steps)
-        out_after, share_after = shares()
+        out_after, share_after = _won_shares(rig, stacks)
         (d, k), = pairs
         kept_partner = merge is None or min(share_after[merge[0]], share_after[merge[1]]) >= min_share
         if share_after[d] < min_share or share_after[k] < min_share or not kept_partner:  # the copy took its source's whole region,
@@ -839,13 +840,8 @@ def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (N, S, S)
     made, tried, was = [], set(), rig.training
     rig.eval()
-
-    def state():
-        with torch.no_grad():
-            out = rig.procedure(stacks)
-        return out.weights, channel_fit(out, stacks, won=True)[0].cpu()
-
-    weights, share = state()
+    out, share = _won_shares(rig, stacks)
+    weights = out.weights  # (N, m, S, S)
     for _ in range(events):
         lab = procedure.labels(weights)  # (N, S, S)
         cands = [c for c in recut_candidates(stacks[:, 0], weights, share >= min_share, tried) if c[0] < ratio
@@ -857,13 +853,13 @@ def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
         before = copy.deepcopy(rig.state_dict())
         with torch.enable_grad():
             teach_split(rig.net_a, stacks[:, 0], target, inside, [i, j], teach_steps)
-        after, share_after = state()
-        agree = [float((procedure.labels(w) == target)[region].float().mean()) for w in (weights, after)]
+        out, share_after = _won_shares(rig, stacks)
+        agree = [float((labels == target)[region].float().mean()) for labels in (lab, procedure.labels(out.weights))]
         if share_after[i] < min_share or share_after[j] < min_share or agree[1] - agree[0] < min_gain:
             rig.load_state_dict(before)
             continue
         made.append((i, j))
-        weights, share = after, share_after
+        weights, share = out.weights, share_after
     rig.train(was)
     return made
 
