@@ -9,6 +9,8 @@
 2. Per-character: one Dataset A character, 300 samples of it (10 % held out), for `--minutes`:
    part mIoU of its weights, and the reconstruction MSE of its held-out poses against the
    true-parts ceiling (idealised weights and ground-truth transforms through the same renderer as the rig).
+In both, the rig PSNR on novel poses (bar 3; `metrics.rig_error`): the learned weights (soft, and as a cut-out
+rig of their labels) and the idealised weights, each by exact LBS against the ground-truth render.
 Ends with one JSON line: `streaming_part_miou`, `streaming_grouped`, `character_part_miou`,
 `character_mse`, `seconds` (and more).
 """
@@ -44,17 +46,23 @@ def parse_overrides(items: list) -> dict:
     return out
 
 
+RIG_KEYS = ("rig_psnr", "rig_psnr_hard", "ideal_psnr")
+
+
 def held_out_set(size: int, n: int, seed: int) -> dict:
-    """The streaming regime's held-out characters: a seed the training stream never uses."""
-    return characters.generate(n, characters.CharacterConfig(size=size), seed=424_242 + seed)
+    """The streaming regime's held-out characters: a seed the training stream never uses (with `state`, to render new poses)."""
+    return characters.generate(n, characters.CharacterConfig(size=size), seed=424_242 + seed, return_state=True)
 
 
-def streaming_figures(rig, held: dict) -> dict:
-    """Part mIoU, grouped channels, split parts and the largest channel's share of a rig on held-out characters."""
+def streaming_figures(rig, held: dict, poses: int = 10) -> dict:
+    """Part mIoU, grouped channels, split parts and the largest channel's share of a rig on held-out characters,
+    and its rig PSNR on `poses` novel poses of each."""
+    held = dict(held)
+    state = held.pop("state")
     w = metrics.learned_weights(rig, held["bind"])
-    ev = metrics.evaluate_weights(w, held, poses=0)
+    ev = metrics.evaluate_weights(w, held, poses=poses, state=state)
     return {"part_miou": ev["part_miou"], "grouped": ev["grouped_channels"], "split": ev["split_parts"],
-            "largest_share": training.collapse_metrics(w, held["bind"][:, 3])["collapse"]}
+            "largest_share": training.collapse_metrics(w, held["bind"][:, 3])["collapse"], **{k: ev[k] for k in RIG_KEYS if k in ev}}
 
 
 def character_test_set(data, test_fraction: float, seed: int) -> dict:
@@ -79,6 +87,16 @@ def character_figures(rig, test: dict) -> dict:
             "ceiling_mse": float(ceiling)}
 
 
+def character_rig_figures(rig, size: int, seed: int, poses: int) -> dict:
+    """Rig PSNR of the per-character regime's weights on `poses` novel poses of its character, drawn afresh
+    (`generate` draws the character first, so one sample of the dataset's seed is the same character)."""
+    one = characters.generate(1, characters.CharacterConfig(size=size), seed=seed, return_state=True, same_character=True)
+    state = one.pop("state")
+    w = metrics.learned_weights(rig, one["bind"])
+    ev = metrics.evaluate_weights(w, one, poses=poses, state=state)
+    return {k: ev[k] for k in ("part_miou", *RIG_KEYS)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipe", default=training.DEFAULT_RECIPE, choices=sorted(training.RECIPES))
@@ -87,6 +105,8 @@ def main(argv=None):
     ap.add_argument("--held-out", type=int, default=8 if SMOKE else 64)
     ap.add_argument("--samples", type=int, default=40 if SMOKE else 300, help="per-character regime: samples")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--poses", type=int, default=2 if SMOKE else 10,
+                    help="novel poses per held-out character for the rig PSNR (per character: 32 times as many)")
     ap.add_argument("--out", help="keep the runs here (default: a temporary folder)")
     ap.add_argument("--regimes", nargs="+", default=["streaming", "character"])
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
@@ -106,12 +126,15 @@ def main(argv=None):
                                    snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
-        fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed))
+        t_train = time.perf_counter() - t0
+        fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed), args.poses)
         res.update(streaming_part_miou=round(fig["part_miou"], 4), streaming_grouped=round(fig["grouped"], 3),
                    streaming_split=round(fig["split"], 3), streaming_largest_share=round(fig["largest_share"], 4),
-                   streaming_steps=r["step"], streaming_seconds=round(time.perf_counter() - t0, 1))
+                   **{f"streaming_{k}": round(fig[k], 2) for k in RIG_KEYS},
+                   streaming_steps=r["step"], streaming_seconds=round(t_train, 1))
         print(f"streaming: {r['step']} steps, held-out part mIoU {fig['part_miou']:.3f}, grouped {fig['grouped']:.2f}, "
-              f"largest share {fig['largest_share']:.3f}", flush=True)
+              f"largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB (cut-out {fig['rig_psnr_hard']:.2f}, "
+              f"idealised {fig['ideal_psnr']:.2f})", flush=True)
 
     if "character" in args.regimes:
         data = work / "character.npz"
@@ -123,13 +146,17 @@ def main(argv=None):
                                    seed=args.seed, snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
+        t_train = time.perf_counter() - t0
         fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
+        rigf = character_rig_figures(r["rig"], S, args.seed + 7, 32 * args.poses)
         mse, ceiling = fig["mse"], fig["ceiling_mse"]
         res.update(character_part_miou=round(fig["part_miou"], 4), character_mse=round(mse, 6), character_ceiling_mse=round(ceiling, 6),
-                   character_mse_ratio=round(mse / ceiling, 2), character_grouped=fig["grouped"], character_steps=r["step"],
-                   character_seconds=round(time.perf_counter() - t0, 1))
+                   character_mse_ratio=round(mse / ceiling, 2), character_grouped=fig["grouped"],
+                   **{f"character_{k}": round(rigf[k], 2) for k in RIG_KEYS}, character_steps=r["step"],
+                   character_seconds=round(t_train, 1))
         print(f"per-character: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE {mse:.5f} "
-              f"(ceiling {ceiling:.5f}, ratio {mse / ceiling:.2f})", flush=True)
+              f"(ceiling {ceiling:.5f}, ratio {mse / ceiling:.2f}); rig PSNR {rigf['rig_psnr']:.2f} dB "
+              f"(cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
     res["seconds"] = round(time.perf_counter() - t_all, 1)
     if not args.out:
         shutil.rmtree(work, ignore_errors=True)

@@ -15,7 +15,7 @@ import torch
 
 from . import characters, metrics, rigging, training, viz
 
-SUMMARY_KEYS = ("part_miou", "grouped_channels", "split_parts", "psnr", "ssim", "rig_psnr", "disp_mean")
+SUMMARY_KEYS = ("part_miou", "grouped_channels", "split_parts", "psnr", "ssim", "rig_psnr", "rig_psnr_hard", "disp_mean")
 
 
 def weights_figure(sample: dict, weights: torch.Tensor, path: Path, k: int = 4):

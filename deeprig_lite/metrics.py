@@ -10,9 +10,11 @@ to ground-truth parts with the Hungarian algorithm on IoU.
 - weight properties: partition-of-unity error, the mean share of a channel's mass outside the
   silhouette, mean influences (channels with w > 0.05) per character pixel, unused channels;
 - reconstruction of target stacks: MSE, PSNR and SSIM;
-- rig error on novel poses: deform the bind image with the weights and the matched ground-truth
+- rig error on novel poses: deform the bind image with the weights (extended from the opaque pixels
+  outwards, as a rig moves its pixels) and the matched ground-truth
   transforms of poses never seen, against the idealised weights and the ground-truth render:
-  PSNR, and the mean / max displacement of the character's pixels.
+  PSNR (also of the cut-out rig: every pixel wholly on its largest channel), and the mean / max
+  displacement of the character's pixels.
 """
 
 import math
@@ -22,7 +24,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from . import characters, skeleton, skinning, transforms
+from . import characters, procedure, rigging, skeleton, skinning, transforms
 
 
 def iou_matrix(pred: np.ndarray, parts: np.ndarray, m: int, P: int) -> np.ndarray:
@@ -121,15 +123,19 @@ def _psnr(a, b):
 
 
 def rig_error(weights: torch.Tensor, sample: dict, assignments: list, poses: int = 10, seed: int = 0,
-              alpha_deg: float = 35.0, state=None) -> dict:
+              alpha_deg: float = 35.0, state=None, extend: bool = True) -> dict:
     """Rig error on novel poses (the RigNet avg/max-distance protocol over `poses` random poses).
 
     weights `(N, m, S, S)`; `sample` holds bind, parts, joints, parents (a Dataset A batch);
     `assignments[i]` maps part -> channel (from `part_metrics`). Each channel moves with the
     ground-truth transform of the part it is matched to (or, unmatched, the part it covers most).
+    With `extend` (and RGBA bind images) the weights are first those a rig moves its pixels with
+    (`rigging.extend_weights`, as `rigging.Rig.from_weights` builds a rig); the idealised weights are not.
     Reported: `rig_psnr` (learned weights vs the ground-truth render when `state` — the generator
     state of `characters.generate(..., return_state=True)` — is given, else vs the idealised rig),
-    `ideal_psnr` (idealised weights vs ground truth), `disp_mean`, `disp_max` (pixels, learned vs
+    `ideal_psnr` (idealised weights vs ground truth), `rig_psnr_hard` (as `rig_psnr`, with each pixel moved
+    wholly by its largest channel: the cut-out rig of the learned labels, which are what part mIoU scores,
+    as the idealised weights are one-hot), `disp_mean`, `disp_max` (pixels, learned vs
     ground-truth motion of the character's pixels)."""
     N, m, S, _ = weights.shape
     P = len(sample["parents"])
@@ -149,7 +155,10 @@ def rig_error(weights: torch.Tensor, sample: dict, assignments: list, poses: int
                 cov = torch.bincount(par[(pred == c) & (par >= 0)], minlength=P)
                 p = int(cov.argmax()) if cov.sum() > 0 else 0
             chan_T[i, :, c] = T[i, :, p]
+    if extend and sample["bind"].shape[1] == 4:
+        weights = rigging.extend_weights(weights, sample["bind"][:, 3])
     learned = skinning.render_lbs(sample["bind"], weights, chan_T, max_supersample=3)  # (N, poses, C, S, S)
+    cutout = skinning.render_lbs(sample["bind"], procedure.hard_weights(weights), chan_T, max_supersample=3)
     idealr = skinning.render_lbs(sample["bind"], ideal, T, max_supersample=3)
     if state is not None:
         world = T
@@ -166,13 +175,14 @@ def rig_error(weights: torch.Tensor, sample: dict, assignments: list, poses: int
     fg = (sample["parts"] >= 0).reshape(N, 1, S * S).expand(N, poses, S * S)
     d = (pos_l - pos_t).norm(dim=-1)[fg]
     return {"rig_psnr": _psnr(learned, ref), "ideal_psnr": _psnr(idealr, ref) if state is not None else math.inf,
+            "rig_psnr_hard": _psnr(cutout, ref),
             "disp_mean": float(d.mean()), "disp_max": float(d.max())}
 
 
-def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed: int = 0, state=None) -> dict:
+def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed: int = 0, state=None, extend: bool = True) -> dict:
     """All weight metrics over N characters with ground truth (means; per-part IoU averaged per part).
 
-    weights `(N, m, S, S)`; sample: a Dataset A batch (bind, parts, joints, parents)."""
+    weights `(N, m, S, S)`; sample: a Dataset A batch (bind, parts, joints, parents); `extend`: see `rig_error`."""
     P = len(sample["parents"])
     per = [part_metrics(weights[i], sample["parts"][i], P=P) for i in range(weights.shape[0])]
     props = [weight_properties(weights[i], sample["bind"][i, 3] if sample["bind"].shape[1] == 4 else
@@ -183,7 +193,7 @@ def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed:
         out["per_part_iou"] = np.nanmean([p["per_part_iou"] for p in per], 0).round(4).tolist()
     out.update({k: float(np.mean([p[k] for p in props])) for k in props[0]})
     if poses:
-        out.update(rig_error(weights, sample, [p["assignment"] for p in per], poses=poses, seed=seed, state=state))
+        out.update(rig_error(weights, sample, [p["assignment"] for p in per], poses=poses, seed=seed, state=state, extend=extend))
     return out
 
 

@@ -1,6 +1,7 @@
 """Rigging with generated weights (thesis §4.3, Fig. 4-8, Algorithm 3, Appendix A): joints from a
-weights block, a hierarchical skeleton from the channels' neighbourhoods, posing by forward
-kinematics, and animations (GIF/MP4, and "dissected" ones that draw each channel separately).
+weights block, a hierarchical skeleton from the channels' neighbourhoods, the weights a rig moves
+its pixels with (extended from the opaque pixels outwards), posing by forward kinematics, and
+animations (GIF/MP4, and "dissected" ones that draw each channel separately).
 
 Weights are `(m, H, W)` tensors (one character); positions are pixel (x, y).
 """
@@ -55,6 +56,31 @@ def _labels(weights: torch.Tensor, alpha: torch.Tensor | None) -> np.ndarray:
     if alpha is not None:
         lab = np.where(alpha.cpu().numpy() > 0.5, lab, -1)
     return lab
+
+
+def extend_weights(weights: torch.Tensor, alpha: torch.Tensor, opaque: float = 0.5) -> torch.Tensor:
+    """The weights a rig moves its pixels with: every pixel with alpha <= `opaque` takes the weights of the
+    nearest pixel above it. `(..., m, H, W)`, alpha `(..., H, W)` -> `(..., m, H, W)`.
+
+    Network A learns its weights through the alpha-premultiplied bind image (Eq. 3.2), so on the
+    silhouette's soft edge and on the canvas they are barely constrained; yet the exact renderer
+    moves the edge's pixels with them and, supersampling, blends them into the opaque pixels beside
+    (`skinning.render_skinned`). Extending the interior's weights outwards gives every edge pixel
+    the motion of the part it borders, as the idealised weights do. An image with no opaque pixel is
+    left as it is."""
+    from scipy import ndimage
+
+    if alpha.shape != weights.shape[:-3] + weights.shape[-2:]:
+        raise ValueError(f"alpha {tuple(alpha.shape)} does not match weights {tuple(weights.shape)}")
+    m, H, W = weights.shape[-3:]
+    w = weights.reshape(-1, m, H, W)
+    out = w.clone()
+    inside = (alpha.reshape(-1, H, W) > opaque).cpu().numpy()
+    for i in range(w.shape[0]):  # one distance transform per image (scipy works per array)
+        if inside[i].any() and not inside[i].all():
+            _, (iy, ix) = ndimage.distance_transform_edt(~inside[i], return_indices=True)
+            out[i] = w[i][:, torch.as_tensor(iy, device=w.device), torch.as_tensor(ix, device=w.device)]
+    return out.reshape(weights.shape)
 
 
 def boundary_pixels(lab: np.ndarray, i: int, j: int) -> np.ndarray:
@@ -225,13 +251,16 @@ class Rig:
 
     @classmethod
     def from_weights(cls, bind: torch.Tensor, weights: torch.Tensor, root: int | None = None, names=None,
-                     parents=None, joints=None):
-        """Build a rig from generated weights: hierarchy and joints read off the weights (or given)."""
+                     parents=None, joints=None, extend: bool = True):
+        """Build a rig from generated weights: hierarchy and joints read off the weights (or given);
+        with `extend` (and an RGBA bind image) the rig moves its pixels with `extend_weights`."""
         alpha = bind[3] if bind.shape[0] == 4 else None
         if parents is None:
             parents = hierarchy_from_weights(weights, alpha, root)
         if joints is None:
             joints = joints_from_weights(weights, parents, alpha)
+        if extend and alpha is not None:
+            weights = extend_weights(weights, alpha)
         order = topological_order(parents)
         inv = np.empty_like(order)
         inv[order] = np.arange(len(order))

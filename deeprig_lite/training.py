@@ -76,7 +76,7 @@ RECIPES = {
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
                    reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event",
-                   final_splits=0, final_recuts=0),
+                   final_splits=0, final_recuts=0, final_weak_share=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -91,19 +91,20 @@ RECIPES = {
     # in the stream the rig kept is the moving average of the weights over the steps after re-seeding ends (ema, decay 0.98),
     # after up to three split events that give dead channels the far side of the channel whose best cut is the most two-coloured
     # (final_splits, colour_cuts; round 18), then up to twelve boundary events that re-cut two neighbouring channels at their colour
-    # boundary (final_recuts; round 19); on one character's file re-seeding ends at half the run (FOR_FILES)
+    # boundary (final_recuts; round 19), the split events treating a channel that wins less than 3 % as weak, re-seeded where the
+    # labels get more of one colour each (final_weak_share; round 20); on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
                   reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs",
-                  final_splits=3, final_recuts=12),
+                  final_splits=3, final_recuts=12, final_weak_share=0.03),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
                  "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo", "final_splits",
-                 "final_recuts")
+                 "final_recuts", "final_weak_share")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -111,13 +112,13 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on five
 # characters by 0.033 on average, and the average of the weights (ema) lowered it there by 0.011 (round 12)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5,
-                           split_trial=0.0, final_splits=0, final_recuts=0)}
+                           split_trial=0.0, final_splits=0, final_recuts=0, final_weak_share=0.0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
                         "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event",
-                        "final_splits": 0, "final_recuts": 0}
+                        "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0}
 
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
 FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
@@ -197,6 +198,8 @@ class TrainConfig:
     # re-seeded as the far side of the channel whose best cut is the most unlike in colour; 0 = off; None: the recipe's)
     final_recuts: int | None = None  # then up to this many boundary events (final_recuts: two neighbouring channels re-cut at their
     # colour boundary; 0 = off; None: the recipe's)
+    final_weak_share: float | None = None  # the split events also re-seed a channel winning less than this share, where the labels get
+    # more of one colour each (final_splits' dead_share; 0 = only dead channels, below reseed_share; None: the recipe's)
     gain_steps: int = 5  # split gains: refinement steps of the transforms, one and two per channel (procedure.refine_transforms) ...
     gain_samples: int = 4  # ... on this many samples of the step's batch ...
     gain_size: int = 0  # ... pooled to this side (0 = as they are) ...
@@ -316,6 +319,8 @@ class TrainConfig:
         if self.final_splits < 0 or self.final_recuts < 0:
             raise ValueError(f"final_splits and final_recuts (events after training) must be >= 0, got {self.final_splits}, "
                              f"{self.final_recuts}")
+        if not 0 <= self.final_weak_share < 0.5:
+            raise ValueError(f"final_weak_share (a share of the pixels) must be in [0, 0.5), got {self.final_weak_share}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema (a decay per step) must be in [0, 1), got {self.ema}")
         if self.reseed_hold < 0 or self.reseed_hold_every < 1 or (self.reseed_hold and not self.reseed_teach):
@@ -733,7 +738,7 @@ def _won_shares(rig: "Rig", stacks: torch.Tensor) -> tuple:
 
 
 def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 10, seed: int = 0,
-                 merge_ratio: float = 0.0) -> list:
+                 merge_ratio: float = 0.0, dead_share: float | None = None) -> list:
     """Split events on a trained rig (results/rig_quality.md, round 18): up to `events` times, a dead channel
     (winning less than `min_share` of the pixels of `stacks`, fresh training stacks `(N, 1+n, C, S, S)`) is
     re-seeded as a copy of the live channel whose best cut is the most unlike in colour (`colour_cuts`), and
@@ -743,13 +748,23 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     after which the copy or its source wins less than `min_share` is undone, and that source is not split
     again. With `merge_ratio` > 0, an event with no dead channel frees one first: of the two neighbouring channels whose union
     is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
-    `merge_ratio` times that union's. Stops when no channel is dead (and none is freed). Returns the `(dead, source)` pairs kept."""
+    `merge_ratio` times that union's. With `dead_share` above `min_share` a *weak* channel, winning less than `dead_share`, is
+    re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits of several parts), but such an event is kept only
+    if the within-class colour spread of the labels inside the character falls (`_colour_spread` over all channels): re-seeding a
+    small part's own channel would fuse the part into its neighbour. A channel made or split by a kept event is not weak again.
+    Stops when no channel is dead or weak (and none is freed). Returns the `(dead, source)` pairs kept."""
     fg = procedure.bind_foreground(stacks)
     made, failed, merges_failed, was = [], [], set(), rig.training
+    dead_share = min_share if dead_share is None else dead_share
     rig.eval()
     out, share = _won_shares(rig, stacks)
+    inside = fg[:, 0] > 0.5  # (N, S, S)
+    colour = stacks[:, 0, :3] / stacks[:, 0, 3:4].clamp_min(1e-3)  # (N, 3, S, S) straight colours
+    m = share.shape[0]
     for event in range(events):
-        dead = bool((share < min_share).any())
+        share_d = share.clone()  # a channel a kept event made or split is not weak
+        share_d[[c for pair in made for c in pair]] = max(dead_share, min_share)
+        dead = bool((share_d < dead_share).any())
         if not dead and merge_ratio <= 0:
             break
         contrast, at = colour_cuts(stacks[:, 0], out.weights)  # (m,), (N, m)
@@ -762,7 +777,7 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
                 break
             freed = [merge[1] if share[merge[1]] <= share[merge[0]] else merge[0]]  # the smaller of the two is freed
         before = copy.deepcopy(rig.state_dict())
-        pairs = reseed_dead_channels(rig, None, share, contrast.cpu(), min_share, max_new=1, noise=0.0, seed=seed + event,
+        pairs = reseed_dead_channels(rig, None, share_d, contrast.cpu(), dead_share, max_new=1, noise=0.0, seed=seed + event,
                                      redundant=freed, source="colour")
         if not pairs or contrast[pairs[0][1]] < 0:
             rig.load_state_dict(before)
@@ -774,6 +789,9 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
         out_after, share_after = _won_shares(rig, stacks)
         (d, k), = pairs
         kept_partner = merge is None or min(share_after[merge[0]], share_after[merge[1]]) >= min_share
+        if share[d] >= min_share:  # a weak channel, not a dead one: kept only if the labels get more of one colour each
+            spread = [float(_colour_spread(colour, procedure.labels(o.weights), range(m), inside)) for o in (out, out_after)]
+            kept_partner = kept_partner and spread[1] < spread[0]
         if share_after[d] < min_share or share_after[k] < min_share or not kept_partner:  # the copy took its source's whole region,
             rig.load_state_dict(before)  # or won nothing, or the merged pair's other channel lost its pixels
             if merge is not None:
@@ -1573,11 +1591,13 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         if not quiet and is_main:  # ~10-30 s without a bar
             print(f"events after training, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, final_recuts "
                   f"{cfg.final_recuts}) ...", flush=True)
+        weak = max(cfg.final_weak_share, cfg.reseed_share)
         made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10,
-                            seed=cfg.seed * 7919 + total) if cfg.final_splits else []
+                            seed=cfg.seed * 7919 + total, dead_share=weak) if cfg.final_splits else []
         recut = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
         if recut and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
-            made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10, seed=cfg.seed * 7919 + total + 1)
+            made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10, seed=cfg.seed * 7919 + total + 1,
+                                 dead_share=weak)
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
             with torch.no_grad():
                 for tensor in kept.state_dict().values():

@@ -362,6 +362,23 @@ for name, rr in (("after final_splits", rig_split), ("after final_recuts", rig_r
 print("pairs re-cut:", recut or "none", "| then split (copy, source):", again or "none")
 
 # %% [markdown]
+# Some rigs end with no dead channel but with a weak one: two channels share a thigh, or one holds
+# scattered bits of several parts, with 1–3 % of the pixels, while two others each hold a shin and its
+# foot. With `dead_share` (the recipe's `final_weak_share`, 3 %, the stream only) the final splits
+# re-seed such a channel too, but keep the event only if the labels inside the character get more of
+# one colour each (the within-class colour spread over all channels falls): re-seeding a hand's own
+# channel would fuse the hand into the forearm and raise it. On four finished 64² rigs this took two
+# from 0.68 / 2.62 and 0.68 / 2.84 to 0.85 / 0.86 and 0.83 / 0.98 and left the other two as they were
+# (round 20 of the results). On the rig above:
+
+# %%
+rig_weak = copy.deepcopy(rig_recut)
+weak = training.final_splits(rig_weak, stacks, events=3, dead_share=0.03)
+ev = metrics.evaluate_weights(metrics.learned_weights(rig_weak, held["bind"]), held, poses=0)
+print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part mIoU {ev['part_miou']:.3f}, "
+      f"grouped {ev['grouped_channels']:.2f}")
+
+# %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
@@ -379,7 +396,8 @@ print("pairs re-cut:", recut or "none", "| then split (copy, source):", again or
 #   the copy its half (`reseed_source="gain"`, `reseed_teach`) and, in the second half of the run,
 #   undoes a split unless both halves still live half an interval later (`split_trial`); after training,
 #   dead channels become taught copies of the channels whose best cut is the most two-coloured
-#   (`final_splits`, `colour_cuts`), and pairs of neighbouring channels are re-cut at their colour
+#   (`final_splits`, `colour_cuts`; weak ones too where the labels get more of one colour,
+#   `final_weak_share`), and pairs of neighbouring channels are re-cut at their colour
 #   boundary (`final_recuts`, `recut_candidates`).
 #
 # ## Exercises

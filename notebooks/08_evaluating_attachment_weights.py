@@ -122,7 +122,8 @@ rows = {"ground truth": truth[0], "idealised": rigging.Rig(sample["bind"][i], id
         "bone heat": rigging.Rig(sample["bind"][i], bh[i], characters.skeleton_of(sample, i)).render(angles)}
 from deeprig_lite import skinning  # noqa: E402
 
-rows["generated"] = skinning.render_lbs(sample["bind"][i:i + 1], learned[i:i + 1], T[None][:, :, owner])[0]
+rig_w = rigging.extend_weights(learned[i:i + 1], sample["bind"][i:i + 1, 3])  # as a rig moves its pixels (section 3)
+rows["generated"] = skinning.render_lbs(sample["bind"][i:i + 1], rig_w, T[None][:, :, owner])[0]
 fig, axs = plt.subplots(len(rows), 3, figsize=(6.5, 2.2 * len(rows)))
 for r, (name, imgs) in enumerate(rows.items()):
     for k in range(3):
@@ -136,18 +137,37 @@ plt.show()
 # On the same held-out characters: learned weights, bone heat, nearest bone, inverse distance, and
 # the idealised weights (the ceiling). `psnr`/`ssim`: reconstruction of the held-out target stacks
 # (Procedure A for the learned weights; Eq. 3.2 with the ground-truth transforms for the others);
-# `rig_psnr`: novel poses by exact LBS against the ground-truth render; `disp_mean`/`disp_max`:
+# `rig_psnr`: novel poses by exact LBS against the ground-truth render; `rig_psnr_hard`: the same with
+# every pixel wholly on its largest channel (a cut-out rig of the labels, as the idealised weights are
+# one-hot; soft weights move a pixel between two parts' motions); `disp_mean`/`disp_max`:
 # how far the character's pixels land from where their part's true motion puts them.
 
 # %%
 t0 = time.perf_counter()
 table = metrics.compare_methods(rig_model, sample, state=state, poses=POSES, methods=("bone_heat", "nearest_bone", "inverse_distance"))
 print(f"(evaluated in {time.perf_counter() - t0:.1f} s)")
-keys = ["part_miou", "grouped_channels", "split_parts", "disconnected_channels", "psnr", "ssim", "rig_psnr", "disp_mean", "disp_max",
-        "pou_error", "influences", "seconds_per_character"]
+keys = ["part_miou", "grouped_channels", "split_parts", "disconnected_channels", "psnr", "ssim", "rig_psnr", "rig_psnr_hard", "disp_mean",
+        "disp_max", "pou_error", "influences", "seconds_per_character"]
 print(f"{'':>17}" + "".join(f"{k[:12]:>13}" for k in keys))
 for name, r in table.items():
     print(f"{name:>17}" + "".join(f"{r[k]:13.4f}" for k in keys))
+
+# %% [markdown]
+# ### The weights on the silhouette's soft edge (our addition; `results/rig_quality.md`, round 20)
+#
+# Network A learns its weights through the premultiplied bind image (Eq. 3.2), so where alpha is
+# small (the anti-aliased edge) or zero (the canvas) they are barely constrained. Yet the exact
+# renderer moves those pixels with them, and its supersampling blends them into the opaque pixels
+# beside. So a rig built by `rigging.Rig.from_weights` (and `rig_psnr` in the table) moves every
+# pixel with alpha ≤ 0.5 with the weights of the nearest opaque pixel (`rigging.extend_weights`);
+# the idealised weights do the same with the true parts. The same weights without and with it:
+
+# %%
+for name, wv in (("learned", learned), ("bone heat", bh)):
+    for ext in (False, True):
+        ev = metrics.evaluate_weights(wv, sample, poses=POSES, state=state, extend=ext)
+        print(f"{name:>9}, {'extended' if ext else 'as given':>8}: rig PSNR {ev['rig_psnr']:.2f} dB, cut-out {ev['rig_psnr_hard']:.2f} dB "
+              f"(idealised {ev['ideal_psnr']:.2f})")
 
 # %% [markdown]
 # Speed: Network A's inference against bone heat's solve, per character (the goal: Network A at
@@ -231,6 +251,9 @@ plt.show()
 #   the maximum spanning tree of boundary lengths; on idealised weights both match the ground truth.
 # - Algorithm 3 as printed returns sums of indices, not positions; divided by the channel's mass it
 #   gives centroids, which are not pivots.
+# - A rig moves the soft edge's pixels with the weights of the opaque pixels beside them: Network A's
+#   weights there are barely trained, and on the per-character regime's rig of round 20 this took the
+#   rig PSNR from 1.3 dB below the idealised weights' to 0.4 dB below.
 # - The table compares the learned weights with the classical baselines that are *given* the true
 #   skeleton; Network A needs no skeleton, and the timing cell above says how much faster than bone
 #   heat's sparse solve it runs here (the goal was 100×; on this CPU it is a few times).

@@ -68,12 +68,40 @@ def test_rig_error_is_zero_for_the_idealised_weights_and_grows_for_bad_ones(samp
     ideal = ch.idealised_weights(sample["parts"][:3])
     sub = {k: (v[:3] if torch.is_tensor(v) and v.shape[0] == 6 else v) for k, v in sample.items() if k != "state"}
     state = {g: {k: v[:3] for k, v in sample["state"][g].items()} for g in ("geom", "app")}
-    r = metrics.evaluate_weights(ideal, sub, poses=3, state=state)
+    r = metrics.evaluate_weights(ideal, sub, poses=3, state=state, extend=False)
     assert r["disp_mean"] == 0 and r["rig_psnr"] == pytest.approx(r["ideal_psnr"]) and r["rig_psnr"] > 20
+    assert r["rig_psnr_hard"] == pytest.approx(r["rig_psnr"])  # one-hot already
     blurred = torch.nn.functional.avg_pool2d(ideal, 9, 1, 4)
     blurred = blurred / blurred.sum(1, keepdim=True)
-    rb = metrics.evaluate_weights(blurred, sub, poses=3, state=state)
+    rb = metrics.evaluate_weights(blurred, sub, poses=3, state=state, extend=False)
     assert rb["disp_mean"] > 0.3 and rb["rig_psnr"] < r["rig_psnr"]
+    # the blur's largest channel is the part away from the thin tips: the cut-out rig wins most of it back
+    assert rb["rig_psnr"] + 1 < rb["rig_psnr_hard"] <= r["rig_psnr"] + 1e-6
+
+
+def test_extended_weights_copy_the_nearest_opaque_pixel_and_mend_a_scrambled_edge(sample):
+    alpha = sample["bind"][:3, 3]
+    ideal = ch.idealised_weights(sample["parts"][:3])
+    g = torch.Generator().manual_seed(0)
+    edge = alpha <= 0.5  # (3, S, S): the soft edge and the canvas
+    scrambled = torch.where(edge[:, None], torch.nn.functional.one_hot(torch.randint(0, 15, alpha.shape, generator=g), 15)
+                            .permute(0, 3, 1, 2).float(), ideal)
+    ext = rigging.extend_weights(scrambled, alpha)
+    torch.testing.assert_close(ext[~edge[:, None].expand_as(ext)], scrambled[~edge[:, None].expand_as(ext)])  # opaque: kept
+    ys, xs = torch.nonzero(~edge[0], as_tuple=True)
+    for y, x in ((0, 0), (63, 10), (30, 63)):  # a canvas pixel takes the weights of its nearest opaque pixel
+        d = (ys - y) ** 2 + (xs - x) ** 2
+        nearest = [(int(a), int(b)) for a, b in zip(ys[d == d.min()], xs[d == d.min()])]
+        assert any(torch.equal(ext[0, :, y, x], scrambled[0, :, a, b]) for a, b in nearest)
+    torch.testing.assert_close(rigging.extend_weights(scrambled[0], alpha[0]), ext[0])  # one character
+    sub = {k: (v[:3] if torch.is_tensor(v) and v.shape[0] == 6 else v) for k, v in sample.items() if k != "state"}
+    state = {k: {f: v[:3] for f, v in sample["state"][k].items()} for k in ("geom", "app")}
+    raw = metrics.evaluate_weights(scrambled, sub, poses=3, state=state, extend=False)
+    mended = metrics.evaluate_weights(scrambled, sub, poses=3, state=state)
+    assert raw["part_miou"] == mended["part_miou"] == 1.0  # the labels inside are the same
+    assert mended["rig_psnr"] > raw["rig_psnr"] + 1 and mended["rig_psnr"] > mended["ideal_psnr"] - 0.3
+    with pytest.raises(ValueError, match="does not match"):
+        rigging.extend_weights(scrambled, alpha[0])
 
 
 def test_bone_heat_is_a_partition_of_unity_and_one_on_its_own_bone(sample):
@@ -130,6 +158,13 @@ def test_rig_from_weights_poses_and_animations_decode(tmp_path, sample):
     ideal = ch.idealised_weights(sample["parts"][:1])[0]
     rig = rigging.Rig.from_weights(sample["bind"][0], ideal, root=0, names=ch.PART_NAMES)
     assert rig.skeleton.parents[0] == -1 and all(p < j for j, p in enumerate(rig.skeleton.parents) if j)
+    order = [ch.PART_NAMES.index(n) for n in rig.skeleton.names]
+    alpha = sample["bind"][0, 3]
+    torch.testing.assert_close(rig.weights, rigging.extend_weights(ideal, alpha)[order])  # the rig's weights: extended
+    raw = rigging.Rig.from_weights(sample["bind"][0], ideal, root=0, names=ch.PART_NAMES, extend=False)
+    torch.testing.assert_close(raw.weights, ideal[order])
+    assert not torch.equal(raw.weights, rig.weights)
+    torch.testing.assert_close(rig.weights[:, alpha > 0.5], raw.weights[:, alpha > 0.5])
     frames = rig.render(torch.zeros(3, 15))
     torch.testing.assert_close(frames, sample["bind"][:1].expand(3, 4, 64, 64), atol=2e-3, rtol=0)
     walk = rigging.walk_cycle(rig.skeleton.names, frames=6)

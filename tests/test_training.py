@@ -1047,7 +1047,7 @@ def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured
     names = d["part_names"]
     shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
     rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
-    upper = (torch.arange(32)[:, None] < 11).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
+    upper = (torch.arange(32)[:, None] < 10).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
     owner = torch.arange(15)  # the shin's channel holds the foot too; the foot's channel shares the chest with the chest's channel
     owner[foot] = shin
     rig.net_a = _PartsNetworkA(d["parts"], owner, extra=upper)  # a 17th feature: the upper rows ...
@@ -1066,6 +1066,39 @@ def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured
     true_foot, true_chest = d["parts"] == foot, d["parts"] == chest
     assert ((lab == foot) & true_foot).sum() / true_foot.sum() > 0.6  # the freed channel is the foot now ...
     assert ((lab == chest) & true_chest).sum() / true_chest.sum() > 0.9  # ... and the chest is one channel's again
+
+
+def test_final_splits_with_a_weak_share_re_seed_a_weak_channel_only_where_the_labels_get_more_of_one_colour():
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
+    rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    upper = (torch.arange(32)[:, None] < 10).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
+    owner = torch.arange(15)  # the shin's channel holds the foot too; the foot's channel holds a strip of the chest
+    owner[foot] = shin
+    rig.net_a = _PartsNetworkA(d["parts"], owner, extra=upper)
+    with torch.no_grad():
+        rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0
+        rig.net_a.weights_out.weight[foot, 16, 0, 0] = 0.1
+        share = training.channel_fit(rig.procedure(stacks), stacks, won=True)[0]
+    assert 0.01 <= share[foot] < 0.05 and share.min() >= 0.01, share  # weak, not dead: the default leaves it
+    assert training.final_splits(copy.deepcopy(rig), stacks, events=3) == []
+    made = training.final_splits(rig, stacks, events=3, dead_share=0.05)
+    assert made == [(foot, shin)], made  # the weak channel splits the two-coloured shin + foot, once
+    with torch.no_grad():
+        lab = rig.procedure(stacks).weights.argmax(1)
+    true_foot, true_chest = d["parts"] == foot, d["parts"] == chest
+    assert ((lab == foot) & true_foot).sum() / ((lab == foot) | true_foot).sum() > 0.6  # the copy is the foot now ...
+    assert ((lab == chest) & true_chest).sum() / true_chest.sum() > 0.9  # ... and the chest is one channel's again
+    # a rig whose every part has a channel: re-seeding its small hands and feet would fuse them into their neighbours
+    whole = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    whole.net_a = _PartsNetworkA(d["parts"], torch.arange(15))
+    before = copy.deepcopy(whole.state_dict())
+    assert training.final_splits(whole, stacks, events=3, dead_share=0.05) == []
+    assert all(torch.equal(v, whole.state_dict()[k]) for k, v in before.items())
 
 
 def test_final_recuts_move_a_boundary_that_fell_inside_a_part_to_the_parts_colour_boundary():
@@ -1125,8 +1158,8 @@ def test_a_final_split_that_takes_its_source_s_whole_region_is_undone(tmp_path):
 def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_path, monkeypatch):
     calls = []
 
-    def spy(rig, stacks, events, min_share, teach_steps, seed=0):  # the wiring only (final_splits itself is tested above)
-        calls.append((stacks.shape, events, min_share, teach_steps))
+    def spy(rig, stacks, events, min_share, teach_steps, seed=0, dead_share=None):  # the wiring only (final_splits is tested above)
+        calls.append((stacks.shape, events, min_share, teach_steps, dead_share))
         with torch.no_grad():
             rig.net_a.weights_out.bias[3] += 1.0  # a change the kept rig must carry
         return [(3, 0)]
@@ -1143,11 +1176,12 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
 
     monkeypatch.setattr(training, "final_splits", spy_splits)
     monkeypatch.setattr(training, "final_recuts", spy_recuts)
-    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5})
+    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5, "final_weak_share": 0.04})
     res = training.train(cfg, tmp_path / "run", quiet=True)
     shape = torch.Size([training.FINAL_SPLIT_BATCHES * SMALL["batch_size"], 3, 4, 16, 16])
-    # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead)
-    assert [c[:4] for c in calls] == [(shape, 2, cfg.reseed_share, 7), (shape, 5, cfg.reseed_share), (shape, 2, cfg.reseed_share, 7)]
+    # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead), the splits with the weak share
+    assert [c[:5] for c in calls] == [(shape, 2, cfg.reseed_share, 7, 0.04), (shape, 5, cfg.reseed_share),
+                                      (shape, 2, cfg.reseed_share, 7, 0.04)]
     last, before = res["history"][-1], res["history"][-2]
     assert [list(p) for p in last["final_splits"]] == [[3, 0], [3, 0]] and [list(p) for p in last["final_recuts"]] == [[1, 2]]
     assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before
@@ -1160,8 +1194,8 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 2.0) < 1e-5
     calls.clear()  # off: no call, no record
     parts, on_file = training.TrainConfig(recipe="parts").resolved(), training.TrainConfig(recipe="parts", data="x.npz").resolved()
-    assert (parts.final_splits, parts.final_recuts) == (3, 12)  # the recipe's, in the stream ...
-    assert (on_file.final_splits, on_file.final_recuts) == (0, 0)  # ... not on a file
+    assert (parts.final_splits, parts.final_recuts, parts.final_weak_share) == (3, 12, 0.03)  # the recipe's, in the stream ...
+    assert (on_file.final_splits, on_file.final_recuts, on_file.final_weak_share) == (0, 0, 0.0)  # ... not on a file
     res = training.train(training.TrainConfig(epochs=1, **{**SMALL, "m": 6}), tmp_path / "off", quiet=True)
     assert calls == [] and all("final_splits" not in h and "final_recuts" not in h for h in res["history"])
 
@@ -1179,6 +1213,7 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     ("reseed_source", "area", "reseed_source must be"),
     ("final_splits", -1, "final_splits .* must be >= 0"),
     ("final_recuts", -1, "final_recuts .* must be >= 0"),
+    ("final_weak_share", 0.6, r"final_weak_share \(a share of the pixels\) must be in"),
     ("a_lr", 0.0, "a_lr must be a positive number"),
     ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
     ("b_pivot", -0.1, "b_pivot must be >= 0"),
