@@ -1039,21 +1039,27 @@ def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_
     torch.testing.assert_close(b_last.bias[rows], b_last.bias[rows_src])  # Network B moves the copy as its source
 
 
-def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured_one_with_merge_ratio():
+def _foot_channel_on_the_chest(rows: int):
+    """Eight 32² characters, their stacks, and a rig whose shin channel holds the foot too while the foot's channel shares the chest
+    with the chest's channel on the image's upper `rows` (`_PartsNetworkA`): `(d, stacks, shin, foot, chest, rig)`."""
     from deeprig_lite import characters
 
     d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
-    stacks = training.stack_of(d)
     names = d["part_names"]
     shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
     rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
-    upper = (torch.arange(32)[:, None] < 10).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
-    owner = torch.arange(15)  # the shin's channel holds the foot too; the foot's channel shares the chest with the chest's channel
+    upper = (torch.arange(32)[:, None] < rows).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
+    owner = torch.arange(15)
     owner[foot] = shin
     rig.net_a = _PartsNetworkA(d["parts"], owner, extra=upper)  # a 17th feature: the upper rows ...
     with torch.no_grad():
-        rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0  # ... where the foot's channel wins the chest's upper half
+        rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0  # ... where the foot's channel wins the chest's upper part
         rig.net_a.weights_out.weight[foot, 16, 0, 0] = 0.1
+    return d, training.stack_of(d), shin, foot, chest, rig
+
+
+def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured_one_with_merge_ratio():
+    d, stacks, shin, foot, chest, rig = _foot_channel_on_the_chest(rows=11)
     with torch.no_grad():
         out = rig.procedure(stacks)
     share, _ = training.channel_fit(out, stacks, won=True)
@@ -1069,20 +1075,8 @@ def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured
 
 
 def test_final_splits_with_a_weak_share_re_seed_a_weak_channel_only_where_the_labels_get_more_of_one_colour():
-    from deeprig_lite import characters
-
-    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
-    stacks = training.stack_of(d)
-    names = d["part_names"]
-    shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
-    rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
-    upper = (torch.arange(32)[:, None] < 10).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
-    owner = torch.arange(15)  # the shin's channel holds the foot too; the foot's channel holds a strip of the chest
-    owner[foot] = shin
-    rig.net_a = _PartsNetworkA(d["parts"], owner, extra=upper)
+    d, stacks, shin, foot, chest, rig = _foot_channel_on_the_chest(rows=10)  # the foot's channel: a strip of the chest
     with torch.no_grad():
-        rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0
-        rig.net_a.weights_out.weight[foot, 16, 0, 0] = 0.1
         share = training.channel_fit(rig.procedure(stacks), stacks, won=True)[0]
     assert 0.01 <= share[foot] < 0.05 and share.min() >= 0.01, share  # weak, not dead: the default leaves it
     assert training.final_splits(copy.deepcopy(rig), stacks, events=3) == []
