@@ -121,6 +121,8 @@ BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "
                         "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0}
 
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
+FINAL_SPLIT_TEACH = 30  # teaching steps of a final split's copy (round 20: after 10, a weak channel's copy of a shin + foot channel
+# won 0.1 % of the pixels and the event was undone; after 30, the foot)
 FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
 # 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
 FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after four benchmark runs took
@@ -1592,11 +1594,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             print(f"events after training, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, final_recuts "
                   f"{cfg.final_recuts}) ...", flush=True)
         weak = max(cfg.final_weak_share, cfg.reseed_share)
-        made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10,
+        made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH,
                             seed=cfg.seed * 7919 + total, dead_share=weak) if cfg.final_splits else []
         recut = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
         if recut and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
-            made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, cfg.reseed_teach or 10, seed=cfg.seed * 7919 + total + 1,
+            made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=cfg.seed * 7919 + total + 1,
                                  dead_share=weak)
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
             with torch.no_grad():

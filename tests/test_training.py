@@ -1174,8 +1174,9 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     res = training.train(cfg, tmp_path / "run", quiet=True)
     shape = torch.Size([training.FINAL_SPLIT_BATCHES * SMALL["batch_size"], 3, 4, 16, 16])
     # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead), the splits with the weak share
-    assert [c[:5] for c in calls] == [(shape, 2, cfg.reseed_share, 7, 0.04), (shape, 5, cfg.reseed_share),
-                                      (shape, 2, cfg.reseed_share, 7, 0.04)]
+    teach = training.FINAL_SPLIT_TEACH  # (not reseed_teach's 7)
+    assert [c[:5] for c in calls] == [(shape, 2, cfg.reseed_share, teach, 0.04), (shape, 5, cfg.reseed_share),
+                                      (shape, 2, cfg.reseed_share, teach, 0.04)]
     last, before = res["history"][-1], res["history"][-2]
     assert [list(p) for p in last["final_splits"]] == [[3, 0], [3, 0]] and [list(p) for p in last["final_recuts"]] == [[1, 2]]
     assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before
