@@ -342,22 +342,15 @@ def idealised_weights(parts: torch.Tensor, num_parts: int = P, background: str =
     exact LBS) or all zeros ("zero")."""
     if parts.ndim != 3:
         raise ValueError(f"parts must be (B, H, W), got {tuple(parts.shape)}")
-    lab = parts.clone()
-    if background == "nearest":
-        from scipy import ndimage
-
-        arr = lab.cpu().numpy()
-        for i in range(arr.shape[0]):  # one distance transform per image (scipy works per array)
-            bg = arr[i] < 0
-            if bg.all():
-                continue
-            _, (iy, ix) = ndimage.distance_transform_edt(bg, return_indices=True)
-            arr[i] = arr[i][iy, ix]
-        lab = torch.as_tensor(arr, device=parts.device)
-    elif background != "zero":
+    if background not in ("nearest", "zero"):
         raise ValueError(f"background must be 'nearest' or 'zero', got {background!r}")
-    onehot = torch.nn.functional.one_hot(lab.clamp_min(0).long(), num_parts).permute(0, 3, 1, 2).float()
-    return onehot * (lab >= 0)[:, None].float()
+    inside = parts >= 0
+    onehot = torch.nn.functional.one_hot(parts.clamp_min(0).long(), num_parts).permute(0, 3, 1, 2).float() * inside[:, None]
+    if background == "zero":
+        return onehot
+    from . import rigging
+
+    return rigging.extend_weights(onehot, inside.float())  # each background pixel: its nearest part's
 
 
 def skeleton_of(sample: dict, i: int = 0) -> skeleton.Skeleton:

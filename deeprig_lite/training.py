@@ -626,6 +626,11 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: b
     return target, mask
 
 
+def _straight_colours(bind: torch.Tensor) -> torch.Tensor:
+    """The straight (not premultiplied) colours of bind images `(B, 4, S, S)` -> `(B, 3, S, S)`."""
+    return bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)
+
+
 def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tuple(i / 20 for i in range(2, 19)),
                 channels=None) -> tuple:
     """Per channel, how unlike in colour the two sides of its best straight cut are, and where that cut is:
@@ -640,7 +645,7 @@ def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tu
     the others 0)."""
     B, m, H, W = weights.shape
     fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
-    colour = (bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)).flatten(2).transpose(1, 2)  # (B, S·S, 3) straight colours
+    colour = _straight_colours(bind).flatten(2).transpose(1, 2)  # (B, S·S, 3)
     f = torch.tensor(fractions, dtype=weights.dtype, device=weights.device)  # (F,)
     contrast = torch.zeros(B, m, dtype=weights.dtype, device=weights.device)
     best = torch.full((B, m), 0.5, dtype=weights.dtype, device=weights.device)
@@ -750,22 +755,22 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     after which the copy or its source wins less than `min_share` is undone, and that source is not split
     again. With `merge_ratio` > 0, an event with no dead channel frees one first: of the two neighbouring channels whose union
     is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
-    `merge_ratio` times that union's. With `dead_share` above `min_share` a *weak* channel, winning less than `dead_share`, is
-    re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits of several parts), but such an event is kept only
-    if the within-class colour spread of the labels inside the character falls (`_colour_spread` over all channels): re-seeding a
+    `merge_ratio` times that union's. With `dead_share` above `min_share` (below it, or None, means `min_share`) a *weak*
+    channel, winning less than `dead_share`, is re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits
+    of several parts), but such an event is kept only if the within-class colour spread of the labels inside the character falls (`_colour_spread` over all channels): re-seeding a
     small part's own channel would fuse the part into its neighbour. A channel made or split by a kept event is not weak again.
     Stops when no channel is dead or weak (and none is freed). Returns the `(dead, source)` pairs kept."""
     fg = procedure.bind_foreground(stacks)
     made, failed, merges_failed, was = [], [], set(), rig.training
-    dead_share = min_share if dead_share is None else dead_share
+    dead_share = max(min_share, dead_share or 0.0)
     rig.eval()
     out, share = _won_shares(rig, stacks)
     inside = fg[:, 0] > 0.5  # (N, S, S)
-    colour = stacks[:, 0, :3] / stacks[:, 0, 3:4].clamp_min(1e-3)  # (N, 3, S, S) straight colours
+    colour = _straight_colours(stacks[:, 0])  # (N, 3, S, S)
     m = share.shape[0]
     for event in range(events):
         share_d = share.clone()  # a channel a kept event made or split is not weak
-        share_d[[c for pair in made for c in pair]] = max(dead_share, min_share)
+        share_d[[c for pair in made for c in pair]] = dead_share
         dead = bool((share_d < dead_share).any())
         if not dead and merge_ratio <= 0:
             break
@@ -829,7 +834,7 @@ def recut_candidates(bind: torch.Tensor, weights: torch.Tensor, live: torch.Tens
     fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
     inside = fg[:, 0] > 0.5
     lab = procedure.labels(weights)  # (B, S, S)
-    colour = bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)  # (B, 3, S, S) straight colours
+    colour = _straight_colours(bind)  # (B, 3, S, S)
     out = []
     for i, j, merged in _merged_pairs(weights, fg, live, skip):
         _, at = colour_cuts(bind, merged, channels=[i])  # (B, m) the union's best cut
@@ -1593,13 +1598,12 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         if not quiet and is_main:  # ~10-30 s without a bar
             print(f"events after training, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, final_recuts "
                   f"{cfg.final_recuts}) ...", flush=True)
-        weak = max(cfg.final_weak_share, cfg.reseed_share)
         made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH,
-                            seed=cfg.seed * 7919 + total, dead_share=weak) if cfg.final_splits else []
+                            seed=cfg.seed * 7919 + total, dead_share=cfg.final_weak_share) if cfg.final_splits else []
         recut = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
         if recut and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
             made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=cfg.seed * 7919 + total + 1,
-                                 dead_share=weak)
+                                 dead_share=cfg.final_weak_share)
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
             with torch.no_grad():
                 for tensor in kept.state_dict().values():
