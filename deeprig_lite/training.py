@@ -755,11 +755,12 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     after which the copy or its source wins less than `min_share` is undone, and that source is not split
     again. With `merge_ratio` > 0, an event with no dead channel frees one first: of the two neighbouring channels whose union
     is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
-    `merge_ratio` times that union's. With `dead_share` above `min_share` (below it, or None, means `min_share`) a *weak*
-    channel, winning less than `dead_share`, is re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits
-    of several parts), but such an event is kept only if the within-class colour spread of the labels inside the character falls (`_colour_spread` over all channels): re-seeding a
-    small part's own channel would fuse the part into its neighbour. A channel made or split by a kept event is not weak again.
-    Stops when no channel is dead or weak (and none is freed). Returns the `(dead, source)` pairs kept."""
+    `merge_ratio` times that union's. With `dead_share` above `min_share` (below it, or None, means `min_share`) a *weak* channel,
+    winning less than `dead_share`, is re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits of several
+    parts), but such an event is kept only if the within-class colour spread of the labels inside the character falls
+    (`_colour_spread` over all channels): re-seeding a small part's own channel would fuse the part into its neighbour. A channel made
+    or split by a kept event is not weak again. Stops when no channel is dead or weak (and none is freed). Returns the `(dead,
+    source)` pairs kept."""
     fg = procedure.bind_foreground(stacks)
     made, failed, merges_failed, was = [], [], set(), rig.training
     dead_share = max(min_share, dead_share or 0.0)
