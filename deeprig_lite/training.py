@@ -28,7 +28,8 @@ at the best of several cuts), and with
 interval later, as `reseed_trial` undoes merges — with `split_undo="pairs"` only the failed splits'
 channels, `restore_channels`; `reseed_source="colour"` splits the channel whose best cut is the most
 two-coloured, `colour_cuts`, and `final_splits` does so for dead channels on the rig a run keeps, after which
-`final_recuts` moves the boundary of two neighbouring channels to their colour boundary, `recut_candidates`), a size
+`final_recuts` moves the boundary of two neighbouring channels to their colour boundary, `recut_candidates`, in up to
+`FINAL_ROUNDS` rounds; `final_weak_share` and `final_merge_ratio` re-seed weak channels and one of two sharing a part), a size
 curriculum (`small_size`, `small_until`), an entropy term that sharpens the weights (`sharpen`), a
 falling learning rate (`lr_final`), the normalized composite of the moved layers (`composite`), rendering
 with hard weights late in the run (`hard_from`) or with
@@ -76,7 +77,7 @@ RECIPES = {
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
                    reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event",
-                   final_splits=0, final_recuts=0, final_weak_share=0.0),
+                   final_splits=0, final_recuts=0, final_weak_share=0.0, final_merge_ratio=0.0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -92,19 +93,21 @@ RECIPES = {
     # after up to three split events that give dead channels the far side of the channel whose best cut is the most two-coloured
     # (final_splits, colour_cuts; round 18), then up to twelve boundary events that re-cut two neighbouring channels at their colour
     # boundary (final_recuts; round 19), the split events treating a channel that wins less than 3 % as weak, re-seeded where the
-    # labels get more of one colour each (final_weak_share; round 20); on one character's file re-seeding ends at half the run (FOR_FILES)
+    # labels get more of one colour each (final_weak_share; round 20), and with no channel dead or weak, freeing the smaller of two
+    # channels that share one part for a channel whose best cut is 1.5 times as two-coloured (final_merge_ratio; round 21);
+    # on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
                   reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs",
-                  final_splits=3, final_recuts=12, final_weak_share=0.03),
+                  final_splits=3, final_recuts=12, final_weak_share=0.03, final_merge_ratio=1.5),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
                  "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo", "final_splits",
-                 "final_recuts", "final_weak_share")
+                 "final_recuts", "final_weak_share", "final_merge_ratio")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -112,21 +115,26 @@ assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # 0.15 of part mIoU on character 0 (round 10); re-seeding that stops at half the run, not 80 %, raised part mIoU on five
 # characters by 0.033 on average, and the average of the weights (ema) lowered it there by 0.011 (round 12)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, reseed_source="blame", reseed_teach=0, ema=0.0, reseed_until=0.5,
-                           split_trial=0.0, final_splits=0, final_recuts=0, final_weak_share=0.0)}
+                           split_trial=0.0, final_splits=0, final_recuts=0, final_weak_share=0.0, final_merge_ratio=0.0)}
 assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.items())
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
                         "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event",
-                        "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0}
+                        "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0, "final_merge_ratio": 0.0}
 
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
 FINAL_SPLIT_TEACH = 30  # teaching steps of a final split's copy (round 20: after 10, a weak channel's copy of a shin + foot channel
 # won 0.1 % of the pixels and the event was undone; after 30, the foot)
+FINAL_ROUNDS = 3  # rounds of the events after training (splits, re-cuts, splits), each on fresh batches, while one changes the rig
+# and the time budget has room for another as long (x 1.25) (round 21: a second round raised six of seven finished benchmark rigs,
+# part mIoU 0.747-0.836 -> 0.839-0.862, and left the seventh as it was; a third raised one of seven by 0.09 and two by 0.01)
 FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
 # 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
 FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after four benchmark runs took
-# 22-32 s with two threads; with 10 + 30 s kept, two runs ended at 593 and 597 s of 600); together at most 10 % of a budget
+# 22-32 s with two threads; with 10 + 30 s kept, two runs ended at 593 and 597 s of 600) ...
+FINAL_ROUND_SECONDS = 30.0  # ... and this much more for each further round (round 21: a first round took 8-32 s, a second 11-30 s);
+# together at most 15 % of a budget
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -202,6 +210,9 @@ class TrainConfig:
     # colour boundary; 0 = off; None: the recipe's)
     final_weak_share: float | None = None  # the split events also re-seed a channel winning less than this share, where the labels get
     # more of one colour each (final_splits' dead_share; 0 = only dead channels, below reseed_share; None: the recipe's)
+    final_merge_ratio: float | None = None  # with no channel dead or weak, a split event first frees one of the two neighbouring channels
+    # whose union is the most of one colour, where the most two-coloured channel's best cut is this many times as unlike in colour
+    # (final_splits' merge_ratio; 0 = off; None: the recipe's)
     gain_steps: int = 5  # split gains: refinement steps of the transforms, one and two per channel (procedure.refine_transforms) ...
     gain_samples: int = 4  # ... on this many samples of the step's batch ...
     gain_size: int = 0  # ... pooled to this side (0 = as they are) ...
@@ -323,6 +334,8 @@ class TrainConfig:
                              f"{self.final_recuts}")
         if not 0 <= self.final_weak_share < 0.5:
             raise ValueError(f"final_weak_share (a share of the pixels) must be in [0, 0.5), got {self.final_weak_share}")
+        if self.final_merge_ratio < 0:
+            raise ValueError(f"final_merge_ratio (a ratio of two colour contrasts) must be >= 0 (0 = off), got {self.final_merge_ratio}")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema (a decay per step) must be in [0, 1), got {self.ema}")
         if self.reseed_hold < 0 or self.reseed_hold_every < 1 or (self.reseed_hold and not self.reseed_teach):
@@ -1172,6 +1185,16 @@ def part_quality(rig: Rig, test: dict) -> dict:
     return {k: r[k] for k in ("part_miou", "grouped_channels", "split_parts", "disconnected_channels")}
 
 
+def event_reserve(cfg: TrainConfig) -> float:
+    """Seconds a time budget (`max_minutes`, of a resolved config) keeps free for the events after training: FINAL_SPLIT_SECONDS,
+    FINAL_RECUT_SECONDS and FINAL_ROUND_SECONDS for each further round, where those events are on, or 15 % of a short budget."""
+    if cfg.max_minutes is None or not (cfg.final_splits or cfg.final_recuts):
+        return 0.0
+    want = FINAL_SPLIT_SECONDS * bool(cfg.final_splits) + FINAL_RECUT_SECONDS * bool(cfg.final_recuts)
+    want += FINAL_ROUND_SECONDS * (FINAL_ROUNDS - 1)
+    return min(want, 9.0 * cfg.max_minutes)
+
+
 def _dist_info():
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -1262,9 +1285,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     ema = {name: ck["ema_model"][name].clone() for name, _ in rig.named_parameters()} if ck and ck.get("ema_model") else None
 
     final_model = None  # the rig kept after the events after training (final_splits, final_recuts), where they changed it
-    # the time a budget keeps free for them: FINAL_SPLIT_SECONDS and FINAL_RECUT_SECONDS, or 10 % of a short budget
-    split_reserve = (min(FINAL_SPLIT_SECONDS * bool(cfg.final_splits) + FINAL_RECUT_SECONDS * bool(cfg.final_recuts), 6 * cfg.max_minutes)
-                     if cfg.max_minutes is not None else 0.0)
+    split_reserve = event_reserve(cfg)
 
     def averaged():
         """The rig to evaluate and keep: the moving average of the parameters once it has started, else the rig."""
@@ -1594,17 +1615,27 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         stopped = f"max_steps={cfg.max_steps} reached"
     kept = averaged()
     if cfg.final_splits or cfg.final_recuts:  # split and boundary events on the rig kept, on batches the run has not drawn (the
-        t_splits = time.perf_counter()  # stream's next ones)
-        stacks = torch.cat([stack_of(data.batch(total + k)).to(device) for k in range(FINAL_SPLIT_BATCHES)])
-        if not quiet and is_main:  # ~10-30 s without a bar
-            print(f"events after training, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, final_recuts "
-                  f"{cfg.final_recuts}) ...", flush=True)
-        made = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH,
-                            seed=cfg.seed * 7919 + total, dead_share=cfg.final_weak_share) if cfg.final_splits else []
-        recut = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
-        if recut and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
-            made += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=cfg.seed * 7919 + total + 1,
-                                 dead_share=cfg.final_weak_share)
+        t_splits = time.perf_counter()  # stream's next ones), in up to FINAL_ROUNDS rounds
+        made, recut, rounds = [], [], 0
+        for rnd in range(FINAL_ROUNDS):
+            t_round = time.perf_counter()
+            stacks = torch.cat([stack_of(data.batch(total + FINAL_SPLIT_BATCHES * rnd + k)).to(device) for k in range(FINAL_SPLIT_BATCHES)])
+            if not quiet and is_main:  # ~10-30 s without a bar
+                print(f"events after training, round {rnd + 1}, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, "
+                      f"final_recuts {cfg.final_recuts}) ...", flush=True)
+            split_kw = dict(merge_ratio=cfg.final_merge_ratio, dead_share=cfg.final_weak_share)
+            seed = cfg.seed * 7919 + total + 2 * rnd
+            made_r = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=seed, **split_kw) \
+                if cfg.final_splits else []
+            recut_r = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
+            if recut_r and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
+                made_r += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH,
+                                       seed=seed + 1, **split_kw)
+            made, recut, rounds = made + made_r, recut + recut_r, rounds + 1
+            elapsed = seconds_before + time.perf_counter() - t_start
+            if not (made_r or recut_r) or (cfg.max_minutes is not None  # a round that changed nothing ends them, as does a budget
+                                           and elapsed + 1.25 * (time.perf_counter() - t_round) > 60 * cfg.max_minutes):  # too short
+                break  # for another round like it
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
             with torch.no_grad():
                 for tensor in kept.state_dict().values():
@@ -1619,7 +1650,8 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
             final_model = kept.state_dict()
             rec, _ = evaluated(kept.eval())
             history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, "final_splits": made,
-                            "final_recuts": recut, "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
+                            "final_recuts": recut, "final_rounds": rounds,
+                            "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
                             "split_seconds": round(time.perf_counter() - t_splits, 2)})
             if is_main:
                 write_history()

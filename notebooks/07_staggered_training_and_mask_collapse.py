@@ -379,6 +379,26 @@ print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part 
       f"grouped {ev['grouped_channels']:.2f}")
 
 # %% [markdown]
+# A rig can also end with every channel above 3 % and still two parts in one channel: then two other
+# channels share one part (a thigh), and their union is of one colour. With `merge_ratio` (the recipe's
+# `final_merge_ratio`, 1.5, the stream only) an event with no dead or weak channel frees the smaller of
+# the two neighbouring channels whose union is the most of one colour, where the most two-coloured
+# channel's best cut is at least 1.5 times as unlike in colour as that union, and keeps the event under the
+# same colour-spread test. On round 21's three finished benchmark rigs the ratio was 2.08 on the one with
+# a shared thigh and a fused shin + foot (0.763 → 0.849 part mIoU on other held-out characters) and
+# 0.57 and 0.65 on the two without. The trainer runs all these events (splits, re-cuts, splits) in up to
+# three rounds (`training.FINAL_ROUNDS`), each on fresh characters, while a round changes the rig and the
+# time budget has room: a round's re-cuts try each pair once, and new characters and a changed rig give new
+# candidates (a second round raised six of seven finished benchmark rigs). On the rig above:
+
+# %%
+rig_merge = copy.deepcopy(rig_weak)
+freed = training.final_splits(rig_merge, stacks, events=3, dead_share=0.03, merge_ratio=1.5)
+ev = metrics.evaluate_weights(metrics.learned_weights(rig_merge, held["bind"]), held, poses=0)
+print(f"channels freed and re-seeded (copy, source): {freed or 'none'}; held-out part mIoU {ev['part_miou']:.3f}, "
+      f"grouped {ev['grouped_channels']:.2f}")
+
+# %% [markdown]
 # In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
 # mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
 # part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
@@ -397,7 +417,7 @@ print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part 
 #   undoes a split unless both halves still live half an interval later (`split_trial`); after training,
 #   dead channels become taught copies of the channels whose best cut is the most two-coloured
 #   (`final_splits`, `colour_cuts`; weak ones too where the labels get more of one colour,
-#   `final_weak_share`), and pairs of neighbouring channels are re-cut at their colour
+#   `final_weak_share`, and one of two channels sharing a part, `final_merge_ratio`), and pairs of neighbouring channels are re-cut at their colour
 #   boundary (`final_recuts`, `recut_candidates`).
 #
 # ## Exercises

@@ -1092,6 +1092,7 @@ def test_final_splits_with_a_weak_share_re_seed_a_weak_channel_only_where_the_la
     whole.net_a = _PartsNetworkA(d["parts"], torch.arange(15))
     before = copy.deepcopy(whole.state_dict())
     assert training.final_splits(whole, stacks, events=3, dead_share=0.05) == []
+    assert training.final_splits(whole, stacks, events=3, dead_share=0.05, merge_ratio=1.5) == []  # nor is a part freed (the recipe's)
     assert all(torch.equal(v, whole.state_dict()[k]) for k, v in before.items())
 
 
@@ -1150,18 +1151,20 @@ def test_a_final_split_that_takes_its_source_s_whole_region_is_undone(tmp_path):
 
 
 def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_path, monkeypatch):
-    calls = []
+    calls, seen, changes = [], [], True
 
-    def spy(rig, stacks, events, min_share, teach_steps, seed=0, dead_share=None):  # the wiring only (final_splits is tested above)
-        calls.append((stacks.shape, events, min_share, teach_steps, dead_share))
+    def spy(rig, stacks, events, min_share, teach_steps, seed=0, merge_ratio=0.0, dead_share=None):  # the wiring only (tested above)
+        calls.append((stacks.shape, events, min_share, teach_steps, dead_share, merge_ratio))
+        seen.append(float(stacks.sum()))
         with torch.no_grad():
             rig.net_a.weights_out.bias[3] += 1.0  # a change the kept rig must carry
-        return [(3, 0)]
+        return [(3, 0)] if changes else []
 
     def spy_recuts(rig, stacks, events, min_share):  # after the splits, on the same stacks
         assert float(rig.net_a.weights_out.bias[3].detach()) == calls[-1][-1]  # (the split rig)
+        assert float(stacks.sum()) == seen[-1]
         calls.append((stacks.shape, events, min_share))
-        return [(1, 2)]
+        return [(1, 2)] if changes else []
 
     def spy_splits(*args, **kwargs):
         made = spy(*args, **kwargs)
@@ -1170,29 +1173,48 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
 
     monkeypatch.setattr(training, "final_splits", spy_splits)
     monkeypatch.setattr(training, "final_recuts", spy_recuts)
-    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5, "final_weak_share": 0.04})
+    cfg = training.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5, "final_weak_share": 0.04,
+                                                                   "final_merge_ratio": 2.5})
     res = training.train(cfg, tmp_path / "run", quiet=True)
     shape = torch.Size([training.FINAL_SPLIT_BATCHES * SMALL["batch_size"], 3, 4, 16, 16])
-    # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead), the splits with the weak share
+    # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead), the splits with the weak share and the
+    # merge ratio; a round that changed the rig is followed by another (FINAL_ROUNDS) on fresh batches
     teach = training.FINAL_SPLIT_TEACH  # (not reseed_teach's 7)
-    assert [c[:5] for c in calls] == [(shape, 2, cfg.reseed_share, teach, 0.04), (shape, 5, cfg.reseed_share),
-                                      (shape, 2, cfg.reseed_share, teach, 0.04)]
+    one_round = [(shape, 2, cfg.reseed_share, teach, 0.04, 2.5), (shape, 5, cfg.reseed_share), (shape, 2, cfg.reseed_share, teach, 0.04, 2.5)]
+    rounds = training.FINAL_ROUNDS
+    assert rounds >= 2 and [c[:6] for c in calls] == one_round * rounds
+    assert seen[0] == seen[1] != seen[2] == seen[3]  # the second round's characters are new
     last, before = res["history"][-1], res["history"][-2]
-    assert [list(p) for p in last["final_splits"]] == [[3, 0], [3, 0]] and [list(p) for p in last["final_recuts"]] == [[1, 2]]
-    assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before
-    assert json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])["final_splits"] == [[3, 0], [3, 0]]
+    assert [list(p) for p in last["final_splits"]] == [[3, 0]] * 2 * rounds and [list(p) for p in last["final_recuts"]] == [[1, 2]] * rounds
+    assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before and last["final_rounds"] == rounds
+    assert json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])["final_splits"] == [[3, 0]] * 2 * rounds
     kept = training.load_run(tmp_path / "run")[0].state_dict()  # the split rig is what the run keeps ...
     for k, v in res["rig"].state_dict().items():
         assert torch.equal(kept[k], v), k
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     trained = (ck.get("ema_model") or ck["model"])["net_a.weights_out.bias"][3]  # ... and the rig training ended with is kept too
-    assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 2.0) < 1e-5
+    assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 2.0 * rounds) < 1e-5
+    calls.clear()  # a round that changes nothing is the last (and re-cuts that change nothing call no second splits)
+    changes = False
+    res = training.train(cfg, tmp_path / "still", quiet=True)
+    assert [c[:6] for c in calls] == one_round[:2] and "final_splits" not in res["history"][-1]
     calls.clear()  # off: no call, no record
     parts, on_file = training.TrainConfig(recipe="parts").resolved(), training.TrainConfig(recipe="parts", data="x.npz").resolved()
-    assert (parts.final_splits, parts.final_recuts, parts.final_weak_share) == (3, 12, 0.03)  # the recipe's, in the stream ...
-    assert (on_file.final_splits, on_file.final_recuts, on_file.final_weak_share) == (0, 0, 0.0)  # ... not on a file
+    assert (parts.final_splits, parts.final_recuts, parts.final_weak_share, parts.final_merge_ratio) == (3, 12, 0.03, 1.5)  # the
+    assert (on_file.final_splits, on_file.final_recuts, on_file.final_weak_share, on_file.final_merge_ratio) == (0, 0, 0.0, 0.0)
+    # recipe's, in the stream, not on a file
     res = training.train(training.TrainConfig(epochs=1, **{**SMALL, "m": 6}), tmp_path / "off", quiet=True)
     assert calls == [] and all("final_splits" not in h and "final_recuts" not in h for h in res["history"])
+
+
+def test_a_time_budget_keeps_room_for_the_events_after_training():
+    want = training.FINAL_SPLIT_SECONDS + training.FINAL_RECUT_SECONDS + training.FINAL_ROUND_SECONDS * (training.FINAL_ROUNDS - 1)
+    assert training.event_reserve(training.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 40 + 30 per further round
+    assert training.event_reserve(training.TrainConfig(max_minutes=10.0).resolved()) == min(want, 90.0) == 90.0  # at most 15 %
+    assert training.event_reserve(training.TrainConfig(max_minutes=1.0).resolved()) == 9.0
+    assert training.event_reserve(training.TrainConfig(max_minutes=60.0, final_recuts=0).resolved()) == want - 40.0
+    assert training.event_reserve(training.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 0.0  # no events
+    assert training.event_reserve(training.TrainConfig().resolved()) == 0.0  # no budget
 
 
 @pytest.mark.parametrize("field, value, msg", [
@@ -1209,6 +1231,7 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     ("final_splits", -1, "final_splits .* must be >= 0"),
     ("final_recuts", -1, "final_recuts .* must be >= 0"),
     ("final_weak_share", 0.6, r"final_weak_share \(a share of the pixels\) must be in"),
+    ("final_merge_ratio", -1.0, r"final_merge_ratio \(a ratio of two colour contrasts\) must be >= 0"),
     ("a_lr", 0.0, "a_lr must be a positive number"),
     ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
     ("b_pivot", -0.1, "b_pivot must be >= 0"),
