@@ -133,7 +133,7 @@ FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this muc
 # 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
 FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after four benchmark runs took
 # 22-32 s with two threads; with 10 + 30 s kept, two runs ended at 593 and 597 s of 600) ...
-FINAL_ROUND_SECONDS = 30.0  # ... and this much more for each further round (round 21: a first round took 8-32 s, a second 11-30 s);
+FINAL_ROUND_SECONDS = 30.0  # ... and this much more for each further round (round 21: a first round took 8-38 s, a further one 2-30 s);
 # together at most 15 % of a budget
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
@@ -766,10 +766,12 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     output layer learns); Network B's rows of the copy are the source's, exactly, so the copy moves with it. No
     other training follows: the weights separate the parts, the reconstruction stays about what it was. An event
     after which the copy or its source wins less than `min_share` is undone, and that source is not split
-    again. With `merge_ratio` > 0, an event with no dead channel frees one first: of the two neighbouring channels whose union
-    is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
-    `merge_ratio` times that union's. With `dead_share` above `min_share` (below it, or None, means `min_share`) a *weak* channel,
-    winning less than `dead_share`, is re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits of several
+    again. With `merge_ratio` > 0, an event with no dead (or weak) channel frees one first: of the two neighbouring channels whose
+    union is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
+    `merge_ratio` times that union's (round 21: 2.08 on a rig with a shared thigh, 0.57 and 0.65 on rigs whose parts all had a
+    channel, 1.10 and 1.24 on rigs with other faults); the freed channel is a live one, so the event is judged as a weak channel's
+    is, below. With `dead_share` above `min_share` (below it, or None, means `min_share`) a *weak* channel, winning less than
+    `dead_share`, is re-seeded too (round 20: one of two channels sharing a thigh, or scattered bits of several
     parts), but such an event is kept only if the within-class colour spread of the labels inside the character falls
     (`_colour_spread` over all channels): re-seeding a small part's own channel would fuse the part into its neighbour. A channel made
     or split by a kept event is not weak again. Stops when no channel is dead or weak (and none is freed). Returns the `(dead,

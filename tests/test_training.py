@@ -1,4 +1,5 @@
 import copy
+import dataclasses
 import json
 import os
 import signal
@@ -1198,6 +1199,11 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     changes = False
     res = training.train(cfg, tmp_path / "still", quiet=True)
     assert [c[:6] for c in calls] == one_round[:2] and "final_splits" not in res["history"][-1]
+    calls.clear()  # a budget with no room left for a round as long as the first: one round
+    changes = True
+    monkeypatch.setattr(training, "final_recuts", lambda *a, **k: (time.sleep(1.0), spy_recuts(*a, **k))[1])
+    res = training.train(dataclasses.replace(cfg, epochs=1_000_000, max_minutes=0.05), tmp_path / "budget", quiet=True)
+    assert res["history"][-1]["final_rounds"] == 1 and [c[:6] for c in calls] == one_round
     calls.clear()  # off: no call, no record
     parts, on_file = training.TrainConfig(recipe="parts").resolved(), training.TrainConfig(recipe="parts", data="x.npz").resolved()
     assert (parts.final_splits, parts.final_recuts, parts.final_weak_share, parts.final_merge_ratio) == (3, 12, 0.03, 1.5)  # the
