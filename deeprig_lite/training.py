@@ -1619,20 +1619,22 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     if cfg.final_splits or cfg.final_recuts:  # split and boundary events on the rig kept, on batches the run has not drawn (the
         t_splits = time.perf_counter()  # stream's next ones), in up to FINAL_ROUNDS rounds
         made, recut, rounds = [], [], 0
+
+        def splits(stacks, seed):
+            return final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=seed,
+                                merge_ratio=cfg.final_merge_ratio, dead_share=cfg.final_weak_share) if cfg.final_splits else []
+
         for rnd in range(FINAL_ROUNDS):
             t_round = time.perf_counter()
             stacks = torch.cat([stack_of(data.batch(total + FINAL_SPLIT_BATCHES * rnd + k)).to(device) for k in range(FINAL_SPLIT_BATCHES)])
             if not quiet and is_main:  # ~10-30 s without a bar
                 print(f"events after training, round {rnd + 1}, on {len(stacks)} fresh characters (final_splits {cfg.final_splits}, "
                       f"final_recuts {cfg.final_recuts}) ...", flush=True)
-            split_kw = dict(merge_ratio=cfg.final_merge_ratio, dead_share=cfg.final_weak_share)
             seed = cfg.seed * 7919 + total + 2 * rnd
-            made_r = final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=seed, **split_kw) \
-                if cfg.final_splits else []
+            made_r = splits(stacks, seed)
             recut_r = final_recuts(kept, stacks, cfg.final_recuts, cfg.reseed_share) if cfg.final_recuts else []
-            if recut_r and cfg.final_splits:  # a channel the re-cuts left dead splits too (round 19)
-                made_r += final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH,
-                                       seed=seed + 1, **split_kw)
+            if recut_r:  # a channel the re-cuts left dead splits too (round 19)
+                made_r += splits(stacks, seed + 1)
             made, recut, rounds = made + made_r, recut + recut_r, rounds + 1
             elapsed = seconds_before + time.perf_counter() - t_start
             if not (made_r or recut_r) or (cfg.max_minutes is not None  # a round that changed nothing ends them, as does a budget
