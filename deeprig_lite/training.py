@@ -43,10 +43,11 @@ the cheapest to remove are switched off from `prune_start` to `prune_until`, and
 cut down to `m`, `keep_channels`), an articulation prior on Network B (`articulate`: neighbouring
 channels must turn about a shared joint), and Network A's logits averaged over the bind image's
 superpixels (`a_segments`, from `a_segments_from` of the run on and always in use; the `parts` recipe
-does so throughout). Schedules (coarse-to-fine blur, sharpening, the size curriculum, the learning rate,
-hard weights, re-seeding stops at `reseed_until`) follow the run's progress: the larger of steps done /
-step budget and time used / time budget (superpixel pooling too) — so a run under a time budget is not
-bit-reproducible on resume, one under a step budget is.
+does so throughout), and the rig a run keeps re-cutting its weights' boundary band by colour in eval mode (`a_band`,
+`networks.band_recut`; off in training and in the events after it). Schedules (coarse-to-fine blur, sharpening, the size
+curriculum, the learning rate, hard weights, re-seeding stops at `reseed_until`) follow the run's progress: the larger of steps
+done / step budget and time used / time budget (superpixel pooling too) — so a run under a time budget is not bit-reproducible on
+resume, one under a step budget is.
 
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs
 DistributedDataParallel (gloo on CPU, NCCL on GPU), each rank with its own data shard and seed;
@@ -77,7 +78,7 @@ RECIPES = {
                    b_design="regress", reseed_every=0, composite="sum", b_read_size=0,
                    small_size=0, small_until=0.0, a_segments=0.0, a_segments_from=0.0, reseed_won=False, reseed_source="blame",
                    reseed_teach=0, ema=0.0, reseed_until=0.8, split_trial=0.0, split_trial_from=0.0, split_undo="event",
-                   final_splits=0, final_recuts=0, final_weak_share=0.0, final_merge_ratio=0.0),
+                   final_splits=0, final_recuts=0, final_weak_share=0.0, final_merge_ratio=0.0, a_band=0),
     # the best we measured (results/rig_quality.md): Network B finds a keypoint and an orientation per
     # joint in every image with one shared network (networks.KeypointNetworkB), Adam at 1e-3, dead
     # channels are re-seeded every 50 steps as splits of the worst-fitting channel, and overlapping
@@ -95,19 +96,21 @@ RECIPES = {
     # boundary (final_recuts; round 19), the split events treating a channel that wins less than 3 % as weak, re-seeded where the
     # labels get more of one colour each (final_weak_share; round 20), and with no channel dead or weak, freeing the smaller of two
     # channels that share one part for a channel whose best cut is 1.5 times as two-coloured (final_merge_ratio; round 21);
+    # the rig kept gives each pixel on a boundary between two channels to the neighbouring channel nearest in colour (a_band, within
+    # 4 pixels; round 22);
     # on one character's file re-seeding ends at half the run (FOR_FILES)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", coarse_to_fine=0.0, alpha_warmup=0,
                   b_design="keypoints", reseed_every=50, composite="normalized", b_read_size=32,
                   small_size=32, small_until=0.5, a_segments=5.0, a_segments_from=0.0, reseed_won=True, reseed_source="gain",
                   reseed_teach=10, ema=0.98, reseed_until=0.8, split_trial=0.5, split_trial_from=0.5, split_undo="pairs",
-                  final_splits=3, final_recuts=12, final_weak_share=0.03, final_merge_ratio=1.5),
+                  final_splits=3, final_recuts=12, final_weak_share=0.03, final_merge_ratio=1.5, a_band=4),
 }
 
 
 RECIPE_FIELDS = ("lr", "batch_size", "regularizer", "init", "coarse_to_fine", "alpha_warmup", "b_design", "reseed_every", "composite",
                  "b_read_size", "small_size", "small_until", "a_segments", "a_segments_from", "reseed_won", "reseed_source", "reseed_teach",
                  "ema", "reseed_until", "split_trial", "split_trial_from", "split_undo", "final_splits",
-                 "final_recuts", "final_weak_share", "final_merge_ratio")
+                 "final_recuts", "final_weak_share", "final_merge_ratio", "a_band")
 assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh
 # characters (results/rig_quality.md): on one character the size curriculum lowered part mIoU (0.58 -> 0.51
@@ -121,7 +124,8 @@ assert all(set(r) <= set(RECIPE_FIELDS) and k in RECIPES for k, r in FOR_FILES.i
 BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "small_until": 0.0,
                         "a_segments": 0.0, "a_segments_from": 0.0, "reseed_won": False, "reseed_source": "blame", "reseed_teach": 0,
                         "ema": 0.0, "reseed_until": 0.8, "split_trial": 0.0, "split_trial_from": 0.0, "split_undo": "event",
-                        "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0, "final_merge_ratio": 0.0}
+                        "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0, "final_merge_ratio": 0.0,
+                        "a_band": 0}
 
 FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
 FINAL_SPLIT_TEACH = 30  # teaching steps of a final split's copy (round 20: after 10, a weak channel's copy of a shin + foot channel
@@ -175,6 +179,8 @@ class TrainConfig:
     a_norm: bool = False  # GroupNorm after each of Network A's convolutions (networks.NetworkAConfig.norm)
     a_segments: float | None = None  # > 0: Network A's logits averaged over the bind image's superpixels of this scale ...
     a_segments_from: float | None = None  # ... (networks.bind_segments) in training from this fraction of the run on (1 = only in use)
+    a_band: int | None = None  # > 0: the rig a run keeps re-cuts its weights' boundary band by colour within this radius in eval mode
+    # (networks.band_recut; off in training and in the events after it; 0 = off; None: the recipe's)
     activation: str = "softmax"  # Network A: softmax / sigmoid (thesis text)
     mask: bool = False  # Network A mask head (§3.3.2)
     lock_b_epochs: int = 0  # staggered training: Network B frozen for the first h epochs
@@ -294,6 +300,8 @@ class TrainConfig:
             raise ValueError(f"b_read_size must be 0 or >= 16, got {self.b_read_size}")
         if self.forward_fit < 0:
             raise ValueError(f"forward_fit must be >= 0, got {self.forward_fit}")
+        if self.a_band < 0:
+            raise ValueError(f"a_band (the radius of the weights' boundary band re-cut) must be >= 0, got {self.a_band}")
         if self.a_segments < 0 or not 0 <= self.a_segments_from <= 1:
             raise ValueError(f"a_segments must be >= 0 and a_segments_from in [0, 1], got {self.a_segments}, {self.a_segments_from}")
         if self.articulate < 0 or not math.isfinite(self.articulate):
@@ -384,7 +392,7 @@ class Rig(nn.Module):
         m = channels or cfg.m
         self.net_a = networks.NetworkA(m=m, in_channels=in_channels, fraction=cfg.fraction, width=cfg.a_width,
                                        norm=cfg.a_norm, activation=cfg.activation, mask=cfg.mask,
-                                       segments=cfg.a_segments)
+                                       segments=cfg.a_segments, band=cfg.a_band)
         self.net_b = networks.make_network_b(m=m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.composite = cfg.composite
@@ -1249,6 +1257,7 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
         rig = rig.to(memory_format=torch.channels_last)
     if cfg.grow_from:
         rig.net_a.active[cfg.grow_from:] = False
+    rig.net_a.band_in_use = False  # the band's re-cut (a_band) is the kept rig's, after training and its events
     groups = rig.parameters() if cfg.a_lr == 1 else [{"params": list(rig.net_a.parameters()), "lr": cfg.lr * cfg.a_lr},
                                                      {"params": list(rig.net_b.parameters())}]
     opt = torch.optim.Adam(groups, lr=cfg.lr)
@@ -1616,9 +1625,9 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     if step >= total and cfg.max_steps is not None and total == cfg.max_steps:
         stopped = f"max_steps={cfg.max_steps} reached"
     kept = averaged()
+    t_splits, made, recut, rounds = time.perf_counter(), [], [], 0
     if cfg.final_splits or cfg.final_recuts:  # split and boundary events on the rig kept, on batches the run has not drawn (the
-        t_splits = time.perf_counter()  # stream's next ones), in up to FINAL_ROUNDS rounds
-        made, recut, rounds = [], [], 0
+        # stream's next ones), in up to FINAL_ROUNDS rounds
 
         def splits(stacks, seed):
             return final_splits(kept, stacks, cfg.final_splits, cfg.reseed_share, FINAL_SPLIT_TEACH, seed=seed,
@@ -1652,13 +1661,15 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
                   flush=True)
         if made or recut:
             final_model = kept.state_dict()
-            rec, _ = evaluated(kept.eval())
-            history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, "final_splits": made,
-                            "final_recuts": recut, "final_rounds": rounds,
-                            "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
-                            "split_seconds": round(time.perf_counter() - t_splits, 2)})
-            if is_main:
-                write_history()
+    kept.net_a.band_in_use = True
+    if final_model is not None or cfg.a_band:  # the figures of the rig kept, where they are not the last ones evaluated
+        rec, _ = evaluated(kept.eval())
+        history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, "final_splits": made,
+                        "final_recuts": recut, "final_rounds": rounds, "band": cfg.a_band,
+                        "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
+                        "split_seconds": round(time.perf_counter() - t_splits, 2)})
+        if is_main:
+            write_history()
     save(step)
     if distributed:
         dist.barrier()

@@ -202,11 +202,13 @@ print(f"{S}²: Network A {1e3 * t_net:.2f} ms, bone heat {1e3 * t_bh:.2f} ms per
 scale_before = rig_model.net_a.config.segments
 SCALE = scale_before or 5.0  # the rig's own superpixel scale (the recipe's 5 for a rig trained without)
 pooled = {}
+rig_model.net_a.band_in_use = False  # Network A's own weights (the band's re-cut, section 5, is off here)
 for scale in (0.0, SCALE):
     rig_model.net_a.config.segments = scale
     w = metrics.learned_weights(rig_model, sample["bind"])
     pooled[scale] = (w, metrics.evaluate_weights(w, sample, poses=0))
 rig_model.net_a.config.segments = scale_before
+rig_model.net_a.band_in_use = True
 for scale, (_, ev) in pooled.items():
     print(f"superpixel scale {scale:4.0f}: part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, "
           f"split {ev['split_parts']:.2f}")
@@ -229,7 +231,60 @@ for ax in axs:
 plt.show()
 
 # %% [markdown]
-# ## 5. Animation: a walk, and a dissected walk (Appendix A-4/A-5)
+# ## 5. Re-cutting the boundary band by colour (our addition; `results/rig_quality.md`, round 22)
+#
+# The superpixels decide where two channels meet, and Felzenszwalb's segmentation merges the antialiased
+# pixels along a boundary into one side or the other. On good streaming rigs 6-7 % of the character's
+# pixels were wrong, and 86-91 % of those touched a part boundary (round 21). An antialiased pixel is a
+# blend of its two parts' colours, nearer in colour to the part that covers more of it — the part it is
+# labelled with. `networks.band_recut` gives each *band* pixel (one whose 3x3 neighbourhood holds another
+# channel) to the neighbouring channel with the nearest-coloured pixel inside it (not in the band) within a
+# radius; the pixel's weights of the two channels trade places, so the partition of unity and the soft values
+# stay. Network A does this in eval mode (`NetworkAConfig.band`, `TrainConfig.a_band`: the `parts` recipe's
+# rig re-cuts within 4 pixels, in `networks.BAND_PASSES` passes; training and its events see Network A's own
+# weights). Step by step, checked against the library, and measured on the same held-out characters:
+
+# %%
+RADIUS = rig_model.net_a.config.band or 4  # the rig's own radius (the recipe's 4 for a rig trained without)
+rig_model.net_a.band_in_use = False
+own = metrics.learned_weights(rig_model, sample["bind"])  # (N, m, S, S) Network A's own weights
+rig_model.net_a.band_in_use = True
+alpha = sample["bind"][:, 3]
+colour = sample["bind"][:, :3] / alpha[:, None].clamp_min(1e-3)  # straight colour
+lab = own.argmax(1)  # (N, S, S)
+onehot = torch.nn.functional.one_hot(lab, own.shape[1]).permute(0, 3, 1, 2).float() * (alpha > 0.5)[:, None]
+band = (alpha > 0.5) & ((torch.nn.functional.max_pool2d(onehot, 3, 1, 1) > 0).sum(1) > 1)  # (N, S, S) the band
+print(f"the band holds {float(band.sum() / (alpha > 0.5).sum()):.1%} of the characters' pixels")
+recut = networks.band_recut(sample["bind"], own, RADIUS, networks.BAND_PASSES)
+if rig_model.net_a.config.band == RADIUS:  # the rig's eval mode is this re-cut
+    torch.testing.assert_close(learned, recut)
+moved = recut.argmax(1) != lab
+one_pass = networks.band_recut(sample["bind"], own, RADIUS, 1)
+assert not ((one_pass.argmax(1) != lab) & ~band).any()  # a pass moves band pixels only (the next pass, the band it left)
+torch.testing.assert_close(recut.sum(1), own.sum(1))  # the partition of unity stays
+for name, w in (("Network A's own weights", own), (f"band re-cut within {RADIUS} px", recut)):
+    ev = metrics.evaluate_weights(w, sample, poses=POSES, state=state)
+    print(f"{name:26s} part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, rig PSNR {ev['rig_psnr']:.2f} dB "
+          f"(idealised {ev['ideal_psnr']:.2f})")
+print(f"moved {float(moved.sum() / (alpha > 0.5).sum()):.1%} of the pixels")
+
+# %%
+fig, axs = plt.subplots(1, 4, figsize=(12, 3.2))
+outside = (sample["parts"][i] < 0).numpy()
+for ax, (title, im) in zip(axs, [("bind image", None), ("true parts", sample["parts"][i]), ("Network A's own", lab[i]),
+                                 ("band re-cut (moved: white)", recut[i].argmax(0))]):
+    if im is None:
+        ax.imshow(sample["bind"][i, :3].permute(1, 2, 0).clamp(0, 1).numpy())
+    else:
+        ax.imshow(np.ma.masked_where(outside, im.numpy()), cmap="tab20", vmin=0, vmax=19, interpolation="nearest")
+    ax.set_title(title)
+axs[3].imshow(np.ma.masked_where(~moved[i].numpy(), np.ones(moved[i].shape)), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+for ax in axs:
+    ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# ## 6. Animation: a walk, and a dissected walk (Appendix A-4/A-5)
 
 # %%
 char = rigging.Rig.from_weights(sample["bind"][i], learned[i])
@@ -260,6 +315,10 @@ plt.show()
 # - Averaging Network A's logits over the bind image's superpixels takes the pixel-by-pixel hedging
 #   out of the weights: applied to three streaming runs trained without it (round 8), it raised
 #   held-out part mIoU by 0.07 on each; trained with it, the recipe's weights isolate the parts better still.
+# - The superpixels still put the antialiased pixels along a boundary on one side or the other. Giving
+#   each boundary pixel to the neighbouring channel nearest in colour (the rig's eval mode) raised two
+#   10-minute streaming rigs' held-out mIoU from 0.877 and 0.866 to 0.919 and 0.925 (round 22); the rig
+#   PSNR moved by a few hundredths of a dB.
 #
 # ## Exercises
 # 1. Use the argmax variant of `joints_from_weights` and compare the pivot errors.

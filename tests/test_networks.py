@@ -335,3 +335,68 @@ def test_superpixel_pooling_makes_the_weights_constant_on_segments_that_follow_t
     assert nw.NetworkA(m=5)(d["bind"]).detach().flatten(2).std(2).mean() > 0  # off by default: per-pixel weights
     with pytest.raises(ValueError, match="superpixel scale"):
         nw.NetworkA(m=5, segments=-1.0)
+
+
+def _two_colour_bind(S=16, boundary=8, blend=None):
+    """An opaque-alpha RGBA bind image: red left of column `boundary`, blue from it on; `blend` (a red share) on that column."""
+    bind = torch.zeros(1, 4, S, S)
+    bind[0, 0, :, :boundary] = 1.0
+    bind[0, 2, :, boundary:] = 1.0
+    if blend is not None:
+        bind[0, :3, :, boundary] = torch.tensor([blend, 0.0, 1 - blend])[:, None]
+    bind[0, 3] = 1.0
+    return bind
+
+
+def _soft_split(S, column, m=3):
+    """Weights `(1, m, S, S)`: channel 0 left of `column`, channel 1 from it on (0.8 / 0.15 / 0.05), channel 2 nowhere."""
+    w = torch.full((1, m, S, S), 0.05)
+    w[0, 0], w[0, 1] = 0.15, 0.15
+    w[0, 0, :, :column], w[0, 1, :, column:] = 0.8, 0.8
+    return w / w.sum(1, keepdim=True)
+
+
+def test_band_recut_moves_a_boundary_one_pixel_off_onto_the_colour_boundary_and_keeps_the_partition():
+    S = 16
+    bind = _two_colour_bind(S, boundary=8)
+    for column in (7, 9):  # the weights' boundary a pixel left of the colour boundary, and a pixel right of it
+        w = _soft_split(S, column)
+        out = nw.band_recut(bind, w, radius=3, passes=1)
+        assert (out.argmax(1)[0, :, :8] == 0).all() and (out.argmax(1)[0, :, 8:] == 1).all()
+        torch.testing.assert_close(out.sum(1), w.sum(1))  # the partition of unity stays
+        moved = (out != w).any(1)[0]
+        assert moved[:, min(column, 8):max(column, 8)].all() and moved.sum() == S  # only the wrong column: its two channels trade
+        torch.testing.assert_close(out[0, :, 0, 7 if column == 9 else 8].sort().values, w[0, :, 0, 0].sort().values)
+    aligned = _soft_split(S, 8)
+    assert torch.equal(nw.band_recut(bind, aligned), aligned)  # weights already on the colour boundary: untouched
+    # an antialiased column goes to the colour it is nearer, from the other side: 70 % red -> the red channel, 30 % -> the blue one
+    for blend, want, column in ((0.7, 0, 8), (0.3, 1, 9)):
+        w = _soft_split(S, column)
+        assert (w.argmax(1)[0, :, 8] != want).all()
+        assert (nw.band_recut(_two_colour_bind(S, 8, blend), w, 3, 1).argmax(1)[0, :, 8] == want).all()
+    # outside the character (alpha 0) nothing moves, and an opaque RGB image works as one whose alpha is 1
+    clear = bind.clone()
+    clear[:, 3] = 0
+    assert torch.equal(nw.band_recut(clear, _soft_split(S, 7)), _soft_split(S, 7))
+    torch.testing.assert_close(nw.band_recut(bind[:, :3], _soft_split(S, 7)), nw.band_recut(bind, _soft_split(S, 7)))
+    with pytest.raises(ValueError, match="radius must be >= 1"):
+        nw.band_recut(bind, w, radius=0)
+    with pytest.raises(ValueError, match="must agree in batch and size"):
+        nw.band_recut(bind, w[..., :8])
+
+
+def test_network_a_re_cuts_its_band_in_eval_mode_only_while_band_in_use():
+    d = ch.generate(2, ch.CharacterConfig(size=32, n=1), seed=1)
+    torch.manual_seed(0)
+    net = nw.NetworkA(m=5, segments=5.0, band=3)
+    plain = nw.NetworkA(m=5, segments=5.0)
+    plain.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(net.train()(d["bind"]), plain.train()(d["bind"]))  # training mode: Network A's own weights
+        own = plain.eval()(d["bind"])
+        torch.testing.assert_close(net.eval()(d["bind"]), nw.band_recut(d["bind"], own, 3, nw.BAND_PASSES))
+        net.band_in_use = False
+        torch.testing.assert_close(net(d["bind"]), own)
+    assert nw.config_dict(net)["band"] == 3
+    with pytest.raises(ValueError, match="band .* must be >= 0"):
+        nw.NetworkA(m=5, band=-1)

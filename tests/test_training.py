@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from deeprig_lite import procedure, training
+from deeprig_lite import characters, metrics, networks, procedure, training
 
 ROOT = Path(__file__).resolve().parent.parent
 # final_splits and final_recuts off unless a test turns them on: they change the rig after the run, which the tests of re-seeding
 # in training would count
 SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3, final_splits=0,
-             final_recuts=0)
+             final_recuts=0, a_band=0)
 
 RUN = """
 import sys, deeprig_lite
@@ -1641,3 +1641,34 @@ def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_wi
     assert 0 <= res["streaming_part_miou"] <= 1 and res["streaming_steps"] >= 1 and (tmp_path / "streaming" / "history.jsonl").exists()
     with pytest.raises(SystemExit, match="--set takes FIELD=VALUE"):
         bench.parse_overrides(["no_such_field=1"])
+
+
+def test_the_band_re_cut_is_the_kept_rig_s_only_and_leaves_training_and_its_events_as_they_were(tmp_path, monkeypatch):
+    seen = []
+    real_splits = training.final_splits
+
+    def spy(rig, *args, **kwargs):  # the events after training see Network A's own weights
+        seen.append(rig.net_a.band_in_use)
+        return real_splits(rig, *args, **kwargs)
+
+    monkeypatch.setattr(training, "final_splits", spy)
+    base = {**SMALL, "m": 6, "final_splits": 2, "ema": 0.9, "reseed_until": 0.5}
+    runs = {band: training.train(training.TrainConfig(epochs=2, seed=1, **{**base, "a_band": band}), tmp_path / f"band_{band}", quiet=True)
+            for band in (0, 3)}
+    assert seen and not any(seen)
+    off, on = runs[0]["rig"], runs[3]["rig"]
+    for k, v in off.state_dict().items():  # the same training, the same events: the same parameters
+        torch.testing.assert_close(on.state_dict()[k], v, rtol=0, atol=0, msg=k)
+    assert on.net_a.band_in_use and on.net_a.config.band == 3 and off.net_a.config.band == 0
+    held = characters.generate(3, characters.CharacterConfig(size=16, n=2), seed=99)
+    own = metrics.learned_weights(off, held["bind"])
+    recut = metrics.learned_weights(on, held["bind"])
+    torch.testing.assert_close(recut, networks.band_recut(held["bind"], own, 3, networks.BAND_PASSES))
+    assert not torch.equal(recut.argmax(1), own.argmax(1))  # (it moved pixels here: 3 of 146)
+    loaded = training.load_run(tmp_path / "band_3")[0]  # a saved run comes back with its band
+    torch.testing.assert_close(metrics.learned_weights(loaded, held["bind"]), recut)
+    last = runs[3]["history"][-1]  # the last record is the kept rig's, with the band
+    assert last["band"] == 3 and last["step"] == runs[3]["history"][-2]["step"] and "band" not in runs[0]["history"][-1]
+    with pytest.raises(ValueError, match="a_band .* must be >= 0"):
+        training.TrainConfig(a_band=-1).resolved()
+    assert (training.TrainConfig(recipe="parts").resolved().a_band, training.TrainConfig(recipe="thesis").resolved().a_band) == (4, 0)
