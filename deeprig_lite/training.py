@@ -1664,10 +1664,11 @@ def train(cfg: TrainConfig, out_dir, resume: bool = False, quiet: bool = False, 
     kept.net_a.band_in_use = True
     if final_model is not None or cfg.a_band:  # the figures of the rig kept, where they are not the last ones evaluated
         rec, _ = evaluated(kept.eval())
-        history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, "final_splits": made,
-                        "final_recuts": recut, "final_rounds": rounds, "band": cfg.a_band,
-                        "seconds": round(seconds_before + time.perf_counter() - t_start, 2),
-                        "split_seconds": round(time.perf_counter() - t_splits, 2)})
+        events = {"final_splits": made, "final_recuts": recut, "final_rounds": rounds,
+                  "split_seconds": round(time.perf_counter() - t_splits, 2)} if cfg.final_splits or cfg.final_recuts else {}
+        band = {"band": cfg.a_band} if cfg.a_band else {}
+        history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, **events, **band,
+                        "seconds": round(seconds_before + time.perf_counter() - t_start, 2)})
         if is_main:
             write_history()
     save(step)

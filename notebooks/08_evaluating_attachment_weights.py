@@ -316,9 +316,10 @@ plt.show()
 #   out of the weights: applied to three streaming runs trained without it (round 8), it raised
 #   held-out part mIoU by 0.07 on each; trained with it, the recipe's weights isolate the parts better still.
 # - The superpixels still put the antialiased pixels along a boundary on one side or the other. Giving
-#   each boundary pixel to the neighbouring channel nearest in colour (the rig's eval mode) raised two
-#   10-minute streaming rigs' held-out mIoU from 0.877 and 0.866 to 0.919 and 0.925 (round 22); the rig
-#   PSNR moved by a few hundredths of a dB.
+#   each boundary pixel to the neighbouring channel nearest in colour (the rig's eval mode) raised the
+#   held-out mIoU of eight 10-minute streaming rigs by 0.03-0.06 (0.85-0.88 -> 0.89-0.93 where every part
+#   had a channel) and a per-character rig's from 0.907 to 0.971 (round 22); the rig PSNR moved by a few
+#   hundredths of a dB.
 #
 # ## Exercises
 # 1. Use the argmax variant of `joints_from_weights` and compare the pivot errors.

@@ -1671,4 +1671,5 @@ def test_the_band_re_cut_is_the_kept_rig_s_only_and_leaves_training_and_its_even
     assert last["band"] == 3 and last["step"] == runs[3]["history"][-2]["step"] and "band" not in runs[0]["history"][-1]
     with pytest.raises(ValueError, match="a_band .* must be >= 0"):
         training.TrainConfig(a_band=-1).resolved()
-    assert (training.TrainConfig(recipe="parts").resolved().a_band, training.TrainConfig(recipe="thesis").resolved().a_band) == (4, 0)
+    resolved = [training.TrainConfig(recipe=r, data=d).resolved().a_band for r, d in (("parts", None), ("parts", "x.npz"), ("thesis", None))]
+    assert resolved == [4, 4, 0]  # the recipe's, in the stream and on a file (round 22: 0.907 -> 0.971 there)
