@@ -250,7 +250,6 @@ rig_model.net_a.band_in_use = False
 own = metrics.learned_weights(rig_model, sample["bind"])  # (N, m, S, S) Network A's own weights
 rig_model.net_a.band_in_use = True
 alpha = sample["bind"][:, 3]
-colour = sample["bind"][:, :3] / alpha[:, None].clamp_min(1e-3)  # straight colour
 lab = own.argmax(1)  # (N, S, S)
 onehot = torch.nn.functional.one_hot(lab, own.shape[1]).permute(0, 3, 1, 2).float() * (alpha > 0.5)[:, None]
 band = (alpha > 0.5) & ((torch.nn.functional.max_pool2d(onehot, 3, 1, 1) > 0).sum(1) > 1)  # (N, S, S) the band
