@@ -28,7 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import transforms
+from . import procedure, transforms
 
 
 def coord_channels(B: int, H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -130,21 +130,18 @@ def band_recut(bind: torch.Tensor, weights: torch.Tensor, radius: int = 4, passe
         raise ValueError(f"bind {tuple(bind.shape)} and weights {tuple(weights.shape)} must agree in batch and size")
     if radius < 1 or passes < 0:
         raise ValueError(f"radius must be >= 1 and passes >= 0, got {radius}, {passes}")
-    if bind.shape[1] == 4:
-        alpha = bind[:, 3]  # (B, S, W)
-        colour = bind[:, :3] / alpha[:, None].clamp_min(1e-3)  # (B, 3, S, W) straight colour
-    else:
-        alpha, colour = torch.ones_like(bind[:, 0]), bind[:, :3]
-    inside_char = alpha > 0.5  # (B, S, W)
+    rgba = bind.shape[1] == 4
+    colour = procedure.straight_colours(bind) if rgba else bind[:, :3]  # (B, 3, S, W)
+    inside_char = bind[:, 3] > 0.5 if rgba else torch.ones_like(bind[:, 0], dtype=torch.bool)  # (B, S, W)
     r, inf = radius, torch.tensor(float("inf"), dtype=colour.dtype, device=colour.device)
+    colour_p = F.pad(colour, (r, r, r, r))  # (B, 3, S+2r, W+2r)
     for _ in range(passes):
-        lab = weights.max(1).indices  # (B, S, W)
+        lab = procedure.labels(weights)  # (B, S, W)
         onehot = F.one_hot(lab, m).permute(0, 3, 1, 2).to(colour.dtype) * inside_char[:, None]  # (B, m, S, W)
         near = F.max_pool2d(onehot, 3, 1, 1) > 0  # (B, m, S, W) the channels in each 3x3 neighbourhood
         band = inside_char & (near.sum(1) > 1)  # (B, S, W)
         inner = torch.where(inside_char & ~band, lab, m)  # (B, S, W) label of each inside pixel; m: none
         inner_p = F.pad(inner[:, None].float(), (r, r, r, r), value=m)[:, 0].long()  # (B, S+2r, W+2r)
-        colour_p = F.pad(colour, (r, r, r, r))  # (B, 3, S+2r, W+2r)
         dist = torch.full((B, m + 1, S, W), float("inf"), dtype=colour.dtype, device=colour.device)
         for dy in range(2 * r + 1):  # a short loop over the window's offsets: (2r+1)² batched steps
             for dx in range(2 * r + 1):

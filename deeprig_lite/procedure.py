@@ -199,6 +199,11 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     return y.reshape(shape)
 
 
+def straight_colours(bind: torch.Tensor) -> torch.Tensor:
+    """The straight (not premultiplied) colours of bind images `(B, 4, S, S)` -> `(B, 3, S, S)`."""
+    return bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)
+
+
 def bind_foreground(stack: torch.Tensor) -> torch.Tensor:
     """The bind image's coverage `(B, 1, S, S)`: its alpha for RGBA stacks, ones for opaque ones."""
     return stack[:, 0, 3:4] if stack.shape[2] == 4 else torch.ones_like(stack[:, 0, :1])
@@ -422,5 +427,5 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
 
 __all__ = ["procedure_a", "training_loss", "forward_warp_error", "articulation_error", "channel_adjacency",
            "refine_transforms", "keypoint_pivot_tie", "channel_centres",
-           "hard_weights", "gumbel_sample", "bind_foreground", "weight_entropy", "edge_aware_smoothness",
+           "hard_weights", "gumbel_sample", "bind_foreground", "straight_colours", "weight_entropy", "edge_aware_smoothness",
            "keypoint_equivariance", "l2", "ProcedureOutput", "REGULARIZERS"]

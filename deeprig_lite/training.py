@@ -647,11 +647,6 @@ def split_targets(weights: torch.Tensor, fg: torch.Tensor, pairs: list, union: b
     return target, mask
 
 
-def _straight_colours(bind: torch.Tensor) -> torch.Tensor:
-    """The straight (not premultiplied) colours of bind images `(B, 4, S, S)` -> `(B, 3, S, S)`."""
-    return bind[:, :3] / bind[:, 3:4].clamp_min(1e-3)
-
-
 def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tuple(i / 20 for i in range(2, 19)),
                 channels=None) -> tuple:
     """Per channel, how unlike in colour the two sides of its best straight cut are, and where that cut is:
@@ -666,7 +661,7 @@ def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tu
     the others 0)."""
     B, m, H, W = weights.shape
     fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
-    colour = _straight_colours(bind).flatten(2).transpose(1, 2)  # (B, S·S, 3)
+    colour = procedure.straight_colours(bind).flatten(2).transpose(1, 2)  # (B, S·S, 3)
     f = torch.tensor(fractions, dtype=weights.dtype, device=weights.device)  # (F,)
     contrast = torch.zeros(B, m, dtype=weights.dtype, device=weights.device)
     best = torch.full((B, m), 0.5, dtype=weights.dtype, device=weights.device)
@@ -790,7 +785,7 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     rig.eval()
     out, share = _won_shares(rig, stacks)
     inside = fg[:, 0] > 0.5  # (N, S, S)
-    colour = _straight_colours(stacks[:, 0])  # (N, 3, S, S)
+    colour = procedure.straight_colours(stacks[:, 0])  # (N, 3, S, S)
     m = share.shape[0]
     for event in range(events):
         share_d = share.clone()  # a channel a kept event made or split is not weak
@@ -858,7 +853,7 @@ def recut_candidates(bind: torch.Tensor, weights: torch.Tensor, live: torch.Tens
     fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
     inside = fg[:, 0] > 0.5
     lab = procedure.labels(weights)  # (B, S, S)
-    colour = _straight_colours(bind)  # (B, 3, S, S)
+    colour = procedure.straight_colours(bind)  # (B, 3, S, S)
     out = []
     for i, j, merged in _merged_pairs(weights, fg, live, skip):
         _, at = colour_cuts(bind, merged, channels=[i])  # (B, m) the union's best cut
