@@ -243,6 +243,16 @@ class NetworkA(nn.Module):
         z = self.weights_out(h) if self.mask_out is None else torch.cat([self.weights_out(h), self.mask_out(h)], 1)
         return F.interpolate(z, size=tuple(size), mode="bilinear", align_corners=False)  # (B, m [+1], S, S)
 
+    def row_inputs(self, h: torch.Tensor, bind: torch.Tensor) -> torch.Tensor:
+        """What each row of the output layer reads at each pixel: `features` `h (B, c2, h2, w2)` resized to the bind image's size
+        and averaged over its superpixels where this network pools -> `(B, c2, S, S)`. Both steps are linear and keep constants,
+        so `weights_out` (a 1x1 convolution) applied to this gives `weight_logits(output_logits(h)[:, :m], bind)` (switched-off
+        channels aside); `training.teach_split` trains rows of the output layer on it."""
+        x = F.interpolate(h, size=tuple(bind.shape[-2:]), mode="bilinear", align_corners=False)  # (B, c2, S, S)
+        if self.config.segments > 0 and (self.pool_in_training or not self.training):
+            x = segment_mean(x, self.segments(bind))
+        return x
+
     def forward(self, bind: torch.Tensor, hints: torch.Tensor | None = None):
         """`bind (B, C, S, S)` -> `weights (B, m, S, S)`, or `(weights, mask (B, 1, S, S))` with a mask head."""
         z = self.logits(bind, hints)

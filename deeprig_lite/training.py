@@ -127,18 +127,22 @@ BEFORE_RECIPE_FIELDS = {"composite": "sum", "b_read_size": 0, "small_size": 0, "
                         "final_splits": 0, "final_recuts": 0, "final_weak_share": 0.0, "final_merge_ratio": 0.0,
                         "a_band": 0}
 
-FINAL_SPLIT_BATCHES = 4  # final_splits judge and teach on this many batches of fresh training characters (32 in the stream)
-FINAL_SPLIT_TEACH = 30  # teaching steps of a final split's copy (round 20: after 10, a weak channel's copy of a shin + foot channel
-# won 0.1 % of the pixels and the event was undone; after 30, the foot)
-FINAL_ROUNDS = 3  # rounds of the events after training (splits, re-cuts, splits), each on fresh batches, while one changes the rig
+FINAL_SPLIT_BATCHES = 8  # final_splits judge and teach on this many batches of fresh training characters (64 in the stream)
+# (round 23: replayed on two finished benchmark rigs of seed 0 that kept a channel spanning pelvis, chest and upper arms, 8
+# batches instead of 4 gave part mIoU 0.906 and 0.900 against 0.707 and 0.882 after five rounds; 16 gave 0.907 and 0.808)
+FINAL_SPLIT_TEACH = 100  # teaching steps of a final split's copy (round 20: after 10, a weak channel's copy of a shin + foot channel
+# won 0.1 % of the pixels and the event was undone; after 30, the foot; round 23, taught on the whole character: on eight finished
+# benchmark rigs, after the events, part mIoU 0.895-0.922 with 100 steps, 0.811-0.914 with 30, 0.755-0.927 with 30 on the source's
+# pixels alone)
+FINAL_ROUNDS = 5  # rounds of the events after training (splits, re-cuts, splits), each on fresh batches, while one changes the rig
 # and the time budget has room for another as long (x 1.25) (round 21: a second round raised six of seven finished benchmark rigs,
-# part mIoU 0.747-0.836 -> 0.839-0.862, and left the seventh as it was; a third raised one of seven by 0.09 and two by 0.01)
-FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on: the events took
-# 2-10 s at 64² (one thread, round 18), so the run's rig is ready within its budget ...
-FINAL_RECUT_SECONDS = 40.0  # ... and this much earlier with final_recuts on (round 19: the events after four benchmark runs took
-# 22-32 s with two threads; with 10 + 30 s kept, two runs ended at 593 and 597 s of 600) ...
-FINAL_ROUND_SECONDS = 30.0  # ... and this much more for each further round (round 21: a first round took 8-38 s, a further one 2-30 s);
-# together at most 15 % of a budget
+# part mIoU 0.747-0.836 -> 0.839-0.862, and left the seventh as it was; a third raised one of seven by 0.09 and two by 0.01;
+# round 23, with 8 batches: a fourth and a fifth took a rig from 0.807 to 0.898 and 0.906, and left three others as they were)
+FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on ...
+FINAL_RECUT_SECONDS = 20.0  # ... and this much earlier with final_recuts on ...
+FINAL_ROUND_SECONDS = 15.0  # ... and this much more for each further round; together at most 15 % of a budget (round 23: with
+# Network A alone judging the events and teach_split 6x faster, a first round on 8 batches took 5-10 s on five finished benchmark
+# rigs, a further one 3-19 s, five rounds at most 60 s)
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -416,6 +420,14 @@ class Rig(nn.Module):
 # little noise so that the two copies can tell their pixels apart
 
 
+def channel_shares(weights: torch.Tensor, fg: torch.Tensor, won: bool = False) -> torch.Tensor:
+    """Each channel's share of the characters' weight mass `(m,)`, the mean over the batch of weights `(B, m, S, S)` inside the
+    characters' coverage `fg (B, 1, S, S)`; with `won`, its share of the pixels where it is the largest channel."""
+    held = procedure.hard_weights(weights) if won else weights  # (B, m, S, S)
+    mass = (held * fg).sum((2, 3))  # (B, m)
+    return (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
+
+
 def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor, won: bool = False) -> tuple:
     """Per channel: its share of the characters' weight mass `(m,)` — with `won`, its share of the
     character's pixels where it is the largest channel (a channel can hold a thin spread of mass
@@ -425,9 +437,7 @@ def channel_fit(out: "procedure.ProcedureOutput", stack: torch.Tensor, won: bool
     B, m, H, W = w.shape
     n = tinv.shape[1]
     fg = procedure.bind_foreground(stack)  # (B, 1, S, S)
-    held = procedure.hard_weights(w) if won else w  # (B, m, S, S)
-    mass = (held * fg).sum((2, 3))  # (B, m)
-    share = (mass / mass.sum(1, keepdim=True).clamp_min(1e-9)).mean(0)
+    share = channel_shares(w, fg, won)
     err = (out.output - stack[:, 1:]).square().sum(2)  # (B, n, S, S)
     theta = transforms.to_normalized(tinv, H, W).reshape(B * n * m, 2, 3).to(w.dtype)
     grid = skinning.sampling_grid(theta, H, W)  # (B*n*m, H, W, 2)
@@ -754,20 +764,27 @@ def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tens
 
 
 def _won_shares(rig: "Rig", stacks: torch.Tensor) -> tuple:
-    """The rig's output on `stacks` (no gradients) and each channel's share of the pixels it wins `(m,)` (`channel_fit`)."""
+    """Network A's weights of the bind images of `stacks` `(N, m, S, S)` (no gradients) and each channel's share of the pixels it
+    wins `(m,)` (`channel_shares`). The events after training judge by these alone: Network B and the renderer are not run
+    (round 23: they were 30 % of the events' time)."""
     with torch.no_grad():
-        out = rig.procedure(stacks)
-    return out, channel_fit(out, stacks, won=True)[0].cpu()
+        a = rig.net_a(stacks[:, 0])
+    weights = a[0] if isinstance(a, tuple) else a
+    return weights, channel_shares(weights, procedure.bind_foreground(stacks), won=True).cpu()
 
 
 def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 10, seed: int = 0,
-                 merge_ratio: float = 0.0, dead_share: float | None = None) -> list:
+                 merge_ratio: float = 0.0, dead_share: float | None = None, teach_on: str = "character") -> list:
     """Split events on a trained rig (results/rig_quality.md, round 18): up to `events` times, a dead channel
     (winning less than `min_share` of the pixels of `stacks`, fresh training stacks `(N, 1+n, C, S, S)`) is
     re-seeded as a copy of the live channel whose best cut is the most unlike in colour (`colour_cuts`), and
     taught the far side of that cut on each character (`teach_split`: only the copy's row of Network A's
-    output layer learns); Network B's rows of the copy are the source's, exactly, so the copy moves with it. No
-    other training follows: the weights separate the parts, the reconstruction stays about what it was. An event
+    output layer learns; with `teach_on="character"`, on every pixel of the character, the pixels outside the source's region
+    taught to keep their labels — a weak or freed channel's own old pixels to go to the channel next in line there —, so that
+    the copy does not rise above other channels there; `"source"`, round 18's, on the
+    source's pixels alone — round 23: on a rig with one channel over the chest and both upper arms, such a copy won 24 % of the
+    pixels and its source 5 %, and the event was undone); Network B's rows of the copy are the source's, exactly, so the copy
+    moves with it. No other training follows: the weights separate the parts, the reconstruction stays about what it was. An event
     after which the copy or its source wins less than `min_share` is undone, and that source is not split
     again. With `merge_ratio` > 0, an event with no dead (or weak) channel frees one first: of the two neighbouring channels whose
     union is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is at least
@@ -779,11 +796,13 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     (`_colour_spread` over all channels): re-seeding a small part's own channel would fuse the part into its neighbour. A channel made
     or split by a kept event is not weak again. Stops when no channel is dead or weak (and none is freed). Returns the `(dead,
     source)` pairs kept."""
+    if teach_on not in ("character", "source"):
+        raise ValueError(f"teach_on must be 'character' or 'source', got {teach_on!r}")
     fg = procedure.bind_foreground(stacks)
     made, failed, merges_failed, was = [], [], set(), rig.training
     dead_share = max(min_share, dead_share or 0.0)
     rig.eval()
-    out, share = _won_shares(rig, stacks)
+    weights, share = _won_shares(rig, stacks)
     inside = fg[:, 0] > 0.5  # (N, S, S)
     colour = procedure.straight_colours(stacks[:, 0])  # (N, 3, S, S)
     m = share.shape[0]
@@ -793,12 +812,12 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
         dead = bool((share_d < dead_share).any())
         if not dead and merge_ratio <= 0:
             break
-        contrast, at = colour_cuts(stacks[:, 0], out.weights)  # (m,), (N, m)
+        contrast, at = colour_cuts(stacks[:, 0], weights)  # (m,), (N, m)
         contrast[failed] = -1.0  # a source whose split failed is not split again
         freed, merge = [], None
         if not dead:
             live = share >= min_share
-            merge = _one_colour_pair(out.weights, stacks[:, 0], live, merges_failed)
+            merge = _one_colour_pair(weights, stacks[:, 0], live, merges_failed)
             if merge is None or float(contrast.masked_fill(~live, -1.0).max()) < merge_ratio * merge[2]:
                 break
             freed = [merge[1] if share[merge[1]] <= share[merge[0]] else merge[0]]  # the smaller of the two is freed
@@ -808,15 +827,20 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
         if not pairs or contrast[pairs[0][1]] < 0:
             rig.load_state_dict(before)
             break
+        copies = [d for d, _ in pairs]
         with torch.no_grad():
-            target, where = split_targets(out.weights, fg, pairs, cuts={d: at[:, k] for d, k in pairs})
+            target, where = split_targets(weights, fg, pairs, cuts={d: at[:, k] for d, k in pairs})
+            if teach_on == "character":  # a copy's own old pixels (a weak or freed channel's) go to the channel next in line
+                gone = torch.tensor(copies, device=weights.device)  # there: its row is its source's now
+                next_best = procedure.labels(weights.index_fill(1, gone, 0.0))  # (N, S, S)
+                target = torch.where(~where & torch.isin(target, gone), next_best, target)
         with torch.enable_grad():
-            teach_split(rig.net_a, stacks[:, 0], target, where, [d for d, _ in pairs], teach_steps)
-        out_after, share_after = _won_shares(rig, stacks)
+            teach_split(rig.net_a, stacks[:, 0], target, inside if teach_on == "character" else where, copies, teach_steps)
+        after, share_after = _won_shares(rig, stacks)
         (d, k), = pairs
         kept_partner = merge is None or min(share_after[merge[0]], share_after[merge[1]]) >= min_share
         if share[d] >= min_share:  # a weak channel, not a dead one: kept only if the labels get more of one colour each
-            spread = [float(_colour_spread(colour, procedure.labels(o.weights), range(m), inside)) for o in (out, out_after)]
+            spread = [float(_colour_spread(colour, procedure.labels(w), range(m), inside)) for w in (weights, after)]
             kept_partner = kept_partner and spread[1] < spread[0]
         if share_after[d] < min_share or share_after[k] < min_share or not kept_partner:  # the copy took its source's whole region,
             rig.load_state_dict(before)  # or won nothing, or the merged pair's other channel lost its pixels
@@ -826,7 +850,7 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
                 failed.append(k)
             continue
         made.append((d, k))
-        out, share = out_after, share_after
+        weights, share = after, share_after
     rig.train(was)
     return made
 
@@ -884,8 +908,7 @@ def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (N, S, S)
     made, tried, was = [], set(), rig.training
     rig.eval()
-    out, share = _won_shares(rig, stacks)
-    weights = out.weights  # (N, m, S, S)
+    weights, share = _won_shares(rig, stacks)  # (N, m, S, S), (m,)
     for _ in range(events):
         lab = procedure.labels(weights)  # (N, S, S)
         cands = [c for c in recut_candidates(stacks[:, 0], weights, share >= min_share, tried) if c[0] < ratio
@@ -897,13 +920,13 @@ def final_recuts(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
         before = copy.deepcopy(rig.state_dict())
         with torch.enable_grad():
             teach_split(rig.net_a, stacks[:, 0], target, inside, [i, j], teach_steps)
-        out, share_after = _won_shares(rig, stacks)
-        agree = [float((labels == target)[region].float().mean()) for labels in (lab, procedure.labels(out.weights))]
+        after, share_after = _won_shares(rig, stacks)
+        agree = [float((labels == target)[region].float().mean()) for labels in (lab, procedure.labels(after))]
         if share_after[i] < min_share or share_after[j] < min_share or agree[1] - agree[0] < min_gain:
             rig.load_state_dict(before)
             continue
         made.append((i, j))
-        weights, share = out.weights, share_after
+        weights, share = after, share_after
     rig.train(was)
     return made
 
@@ -915,12 +938,36 @@ def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Ten
     Network A uses, pooled where it pools): each copy starts on its half of the source's pixels
     instead of sharing them, and no other channel's weights change. (Taught through the whole of
     Network A instead, 10 steps at 1e-3 re-labelled 67 % of the other channels' pixels: a fresh Adam
-    moves every parameter by about lr per step.) Returns the last cross-entropy."""
-    m = net_a.config.m
+    moves every parameter by about lr per step.) The output layer is a 1x1 convolution and what follows it up to the softmax
+    (resizing, superpixel pooling) is linear and keeps constants, so the steps run on what its rows read at the `mask` pixels
+    (`NetworkA.row_inputs`), with the other rows' logits found once (round 23: five teachings in the events after training took
+    2.4 s instead of 14.5 s, with the same steps). Returns the last cross-entropy."""
+    m, rows = net_a.config.m, list(channels)
+    layer = net_a.weights_out
+    if not mask.any():
+        return 0.0
     with torch.no_grad():
-        feats = net_a.features(bind)  # (B, c, h2, w2) what the output layer reads: fixed while only it learns
-    return _train_rows(net_a.weights_out, channels, lambda: F.cross_entropy(
-        net_a.weight_logits(net_a.output_logits(feats, bind.shape[-2:])[:, :m], bind), target, reduction="none")[mask].mean(), steps, lr)
+        x = net_a.row_inputs(net_a.features(bind), bind).permute(0, 2, 3, 1)[mask]  # (P, c) at the pixels taught
+        fixed = x @ layer.weight[:m, :, 0, 0].T + layer.bias[:m]  # (P, m) every row's logits
+        active = getattr(net_a, "active", None)
+    weight = layer.weight[rows, :, 0, 0].detach().clone().requires_grad_()  # (k, c) the rows that learn
+    bias = layer.bias[rows].detach().clone().requires_grad_()  # (k,)
+    index = torch.tensor(rows, device=x.device)
+    labels = target[mask]  # (P,)
+    opt = torch.optim.Adam([weight, bias], lr=lr)
+    loss = torch.zeros(())
+    for _ in range(steps):
+        z = fixed.index_copy(1, index, x @ weight.T + bias)  # (P, m)
+        if active is not None and not active.all():
+            z = z.masked_fill(~active, float("-inf"))
+        loss = F.cross_entropy(z, labels)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        layer.weight[rows, :, 0, 0] = weight
+        layer.bias[rows] = bias
+    return float(loss.detach())
 
 
 def _train_rows(layer: nn.Module, rows: list, loss_fn, steps: int, lr: float) -> float:

@@ -298,6 +298,21 @@ def test_network_a_runs_once_on_one_characters_batch_with_the_same_values_and_gr
         torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.parametrize("segments", [0.0, 5.0])
+def test_the_output_layer_applied_to_row_inputs_gives_the_weight_logits(segments):
+    d = ch.generate(2, ch.CharacterConfig(size=32, n=1), seed=4)
+    torch.manual_seed(0)
+    net = nw.NetworkA(m=6, segments=segments).eval()
+    with torch.no_grad():
+        h = net.features(d["bind"])  # (2, c2, 24, 24)
+        x = net.row_inputs(h, d["bind"])  # (2, c2, 32, 32)
+        want = net.weight_logits(net.output_logits(h, (32, 32))[:, :6], d["bind"])
+    assert x.shape == (2, h.shape[1], 32, 32)
+    torch.testing.assert_close(net.weights_out(x), want, rtol=1e-4, atol=1e-5)
+    if segments:  # pooled: one value per superpixel
+        torch.testing.assert_close(nw.segment_mean(x, net.segments(d["bind"])), x)
+
+
 def test_superpixel_pooling_makes_the_weights_constant_on_segments_that_follow_the_parts():
     d = ch.generate(2, ch.CharacterConfig(size=64, n=1), seed=3)
     seg = nw.bind_segments(d["bind"])  # (2, 64, 64)

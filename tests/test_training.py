@@ -774,6 +774,48 @@ def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
     assert torch.equal(net.weights_out.weight[:2], params["weights_out.weight"][:2]) and torch.equal(net.weights_out.bias[:2], params["weights_out.bias"][:2])
 
 
+def test_teach_split_takes_the_same_steps_as_resizing_and_pooling_the_logits_every_step():
+    d = characters.generate(4, characters.CharacterConfig(size=32, n=1), seed=2)
+    bind = d["bind"]
+    torch.manual_seed(0)
+    net = networks.NetworkA(m=6, segments=5.0).eval()
+    with torch.no_grad():
+        net.active[5] = False  # a switched-off channel keeps -inf
+        lab = net(bind).argmax(1)
+    target = torch.where(torch.rand(lab.shape, generator=torch.Generator().manual_seed(1)) < 0.5, lab, 2)  # (4, S, S)
+    mask = bind[:, 3] > 0.5
+    ref, before = copy.deepcopy(net), net.weights_out.weight.detach().clone()
+    with torch.no_grad():
+        feats = ref.features(bind)
+
+    def ce():  # the cross-entropy the layer's output goes through, every step
+        return torch.nn.functional.cross_entropy(ref.weight_logits(ref.output_logits(feats, bind.shape[-2:])[:, :6], bind), target,
+                                                 reduction="none")[mask].mean()
+
+    want = training._train_rows(ref.weights_out, [2, 4], ce, 20, 1e-2)
+    got = training.teach_split(net, bind, target, mask, [2, 4], steps=20)
+    assert abs(got - want) < 1e-4 * want
+    torch.testing.assert_close(net.weights_out.weight, ref.weights_out.weight, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(net.weights_out.bias, ref.weights_out.bias, rtol=1e-4, atol=1e-5)
+    moved = (net.weights_out.weight - before).flatten(1).abs().amax(1) > 0  # (6,) only the taught rows
+    assert moved.tolist() == [False, False, True, False, True, False]
+    assert training.teach_split(net, bind, target, torch.zeros_like(mask), [2]) == 0.0  # nothing to teach: nothing changes
+    torch.testing.assert_close(net.weights_out.bias, ref.weights_out.bias, rtol=1e-4, atol=1e-5)
+
+
+def test_the_events_judge_by_network_as_weights_alone():
+    d = characters.generate(4, characters.CharacterConfig(size=32, n=2), seed=6)
+    stacks = training.stack_of(d)
+    torch.manual_seed(0)
+    rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 6}).resolved()).eval()
+    weights, share = training._won_shares(rig, stacks)
+    with torch.no_grad():
+        out = rig.procedure(stacks)
+    torch.testing.assert_close(weights, out.weights)
+    torch.testing.assert_close(share, training.channel_fit(out, stacks, won=True)[0])
+    torch.testing.assert_close(share.sum(), torch.tensor(1.0))
+
+
 def test_teaching_a_split_moves_whole_superpixels_when_network_a_pools():
     from deeprig_lite import characters, networks
 
@@ -1005,6 +1047,9 @@ class _PartsNetworkA(torch.nn.Module):
     def output_logits(self, feats, size):
         return self.weights_out(feats)
 
+    def row_inputs(self, feats, bind):
+        return feats
+
     def weight_logits(self, logits, bind):
         return logits
 
@@ -1038,6 +1083,36 @@ def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_
     assert torch.equal(rig.net_a.weights_out.weight[keep], a_before["weights_out.weight"][keep])  # only the copy's row learned
     _, rows_src = training._joint_rows(rig.net_b, [shin])
     torch.testing.assert_close(b_last.bias[rows], b_last.bias[rows_src])  # Network B moves the copy as its source
+
+
+def test_final_splits_teach_the_copy_on_the_whole_character_or_on_its_sources_pixels(monkeypatch):
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot = names.index("l_shin"), names.index("l_foot")
+    inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (8, S, S)
+    seen, teach = [], training.teach_split
+    monkeypatch.setattr(training, "teach_split", lambda net_a, bind, target, mask, *a: (seen.append((mask, target)), teach(net_a, bind, target,
+                                                                                                                             mask, *a))[1])
+    results = {}
+    for teach_on in ("character", "source"):
+        rig = training.Rig(training.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+        owner = torch.arange(15)
+        owner[foot] = shin
+        rig.net_a = _PartsNetworkA(d["parts"], owner)
+        with torch.no_grad():
+            lab = rig.net_a(stacks[:, 0]).argmax(1)  # (8, S, S) the labels before
+        source = inside & (lab == shin)  # the shin channel's pixels: shin and foot
+        assert source.sum() > (inside & (d["parts"] == shin)).sum()
+        seen.clear()
+        results[teach_on] = training.final_splits(rig, stacks, events=1, teach_steps=10, seed=1, teach_on=teach_on)
+        (mask, target), = seen
+        assert torch.equal(mask, inside if teach_on == "character" else source), teach_on
+        assert torch.equal(target[inside & ~source], lab[inside & ~source])  # outside the source: the labels as they were
+        assert set(target[source].unique().tolist()) == {shin, foot}  # the source's pixels: its two sides
+    assert results["character"] == results["source"] == [(foot, shin)]
+    with pytest.raises(ValueError, match="teach_on"):
+        training.final_splits(rig, stacks, events=1, teach_on="everywhere")
 
 
 def _foot_channel_on_the_chest(rows: int):
@@ -1215,10 +1290,10 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
 
 def test_a_time_budget_keeps_room_for_the_events_after_training():
     want = training.FINAL_SPLIT_SECONDS + training.FINAL_RECUT_SECONDS + training.FINAL_ROUND_SECONDS * (training.FINAL_ROUNDS - 1)
-    assert training.event_reserve(training.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 40 + 30 per further round
+    assert training.event_reserve(training.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 20 + 15 per further round
     assert training.event_reserve(training.TrainConfig(max_minutes=10.0).resolved()) == min(want, 90.0) == 90.0  # at most 15 %
     assert training.event_reserve(training.TrainConfig(max_minutes=1.0).resolved()) == 9.0
-    assert training.event_reserve(training.TrainConfig(max_minutes=60.0, final_recuts=0).resolved()) == want - 40.0
+    assert training.event_reserve(training.TrainConfig(max_minutes=60.0, final_recuts=0).resolved()) == want - training.FINAL_RECUT_SECONDS
     assert training.event_reserve(training.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 0.0  # no events
     assert training.event_reserve(training.TrainConfig().resolved()) == 0.0  # no budget
 
