@@ -131,9 +131,9 @@ FINAL_SPLIT_BATCHES = 8  # final_splits judge and teach on this many batches of 
 # (round 23: replayed on two finished benchmark rigs of seed 0 that kept a channel spanning pelvis, chest and upper arms, 8
 # batches instead of 4 gave part mIoU 0.906 and 0.900 against 0.707 and 0.882 after five rounds; 16 gave 0.907 and 0.808)
 FINAL_SPLIT_TEACH = 100  # teaching steps of a final split's copy (round 20: after 10, a weak channel's copy of a shin + foot channel
-# won 0.1 % of the pixels and the event was undone; after 30, the foot; round 23, taught on the whole character: on eight finished
-# benchmark rigs, after the events, part mIoU 0.895-0.922 with 100 steps, 0.811-0.914 with 30, 0.755-0.927 with 30 on the source's
-# pixels alone)
+# won 0.1 % of the pixels and the event was undone; after 30, the foot; round 23, taught on the whole character, on seven finished
+# benchmark rigs after the events: part mIoU 0.900-0.921 with 100 steps, 0.811-0.914 with 30; on the source's pixels alone with
+# 30, 0.894-0.927, and 0.755 on an eighth rig, which the whole character's teaching took to 0.897)
 FINAL_ROUNDS = 5  # rounds of the events after training (splits, re-cuts, splits), each on fresh batches, while one changes the rig
 # and the time budget has room for another as long (x 1.25) (round 21: a second round raised six of seven finished benchmark rigs,
 # part mIoU 0.747-0.836 -> 0.839-0.862, and left the seventh as it was; a third raised one of seven by 0.09 and two by 0.01;
@@ -141,8 +141,8 @@ FINAL_ROUNDS = 5  # rounds of the events after training (splits, re-cuts, splits
 FINAL_SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with final_splits on ...
 FINAL_RECUT_SECONDS = 20.0  # ... and this much earlier with final_recuts on ...
 FINAL_ROUND_SECONDS = 15.0  # ... and this much more for each further round; together at most 15 % of a budget (round 23: with
-# Network A alone judging the events and teach_split 6x faster, a first round on 8 batches took 5-10 s on five finished benchmark
-# rigs, a further one 3-19 s, five rounds at most 60 s)
+# Network A alone judging the events and teach_split 6x faster, the events on 8 batches took 15-28 s in all, in two to four rounds,
+# on eight finished benchmark rigs, and 19 s in two benchmark runs)
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -781,9 +781,9 @@ def final_splits(rig: "Rig", stacks: torch.Tensor, events: int, min_share: float
     taught the far side of that cut on each character (`teach_split`: only the copy's row of Network A's
     output layer learns; with `teach_on="character"`, on every pixel of the character, the pixels outside the source's region
     taught to keep their labels — a weak or freed channel's own old pixels to go to the channel next in line there —, so that
-    the copy does not rise above other channels there; `"source"`, round 18's, on the
-    source's pixels alone — round 23: on a rig with one channel over the chest and both upper arms, such a copy won 24 % of the
-    pixels and its source 5 %, and the event was undone); Network B's rows of the copy are the source's, exactly, so the copy
+    the copy does not rise above other channels there; with `"source"`, round 18's, on the source's pixels alone — round 23: on
+    a rig with one channel over the chest and both upper arms, such a copy won 24 % of the pixels and its source 5 %, and the
+    event was undone); Network B's rows of the copy are the source's, exactly, so the copy
     moves with it. No other training follows: the weights separate the parts, the reconstruction stays about what it was. An event
     after which the copy or its source wins less than `min_share` is undone, and that source is not split
     again. With `merge_ratio` > 0, an event with no dead (or weak) channel frees one first: of the two neighbouring channels whose
