@@ -318,9 +318,9 @@ print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g
 # rig). The recipe uses it after training (`final_splits` 3, the stream only): on 64 characters the
 # run never trained on, a dead channel is re-seeded as an exact copy of the channel with the largest
 # contrast — Network B moves the copy as its source —, and only the copy's row of Network A's output
-# layer is taught the far side of each character's cut (on every pixel of the character, the rest to keep
-# its labels: taught on its source's pixels alone, a copy can rise above other channels elsewhere — round 23
-# of the results saw one take 24 % of the pixels —; `teach_on="source"` is that variant); an event whose copy or source is left with
+# layer is taught the far side of each character's cut, on every pixel of the character, the rest to keep
+# its labels (taught on its source's pixels alone, a copy can rise above other channels elsewhere: round 23
+# of the results saw one take 35 % of the pixels; `teach_on="source"` is that variant); an event whose copy or source is left with
 # less than 1 % of the pixels is undone. No training follows, so the reconstruction stays about what it
 # was. On the finished 64² rigs of eight step-budgeted runs it raised held-out part mIoU on the five
 # that had a dead channel (+0.05 to +0.12; grouping 1.97 → 1.03, 2.53 → 1.55, 1.88 → 1.36, 3.06 → 1.38,
@@ -391,9 +391,9 @@ print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part 
 # 0.57 and 0.65 on the two without. The trainer runs all these events (splits, re-cuts, splits) in up to
 # five rounds (`training.FINAL_ROUNDS`), each on fresh characters (`training.FINAL_SPLIT_BATCHES` batches), while a
 # round changes the rig and the time budget has room: a round's re-cuts try each pair once, and new characters
-# and a changed rig give new candidates (a second round raised six of seven finished benchmark rigs; on a rig with
-# one channel over pelvis, chest and both upper arms, the fourth and fifth rounds on 64 characters took it from
-# 0.807 to 0.906). On the rig above:
+# and a changed rig give new candidates (a second round raised six of seven finished benchmark rigs). On a
+# finished benchmark rig with one channel over the pelvis, the chest and both upper arms, the first round on 64
+# characters took held-out part mIoU from 0.644 to 0.904 (round 23 of the results). On the rig above:
 
 # %%
 rig_merge = copy.deepcopy(rig_weak)
