@@ -143,6 +143,8 @@ FINAL_RECUT_SECONDS = 20.0  # ... and this much earlier with final_recuts on ...
 FINAL_ROUND_SECONDS = 15.0  # ... and this much more for each further round; together at most 15 % of a budget (round 23: with
 # Network A alone judging the events and teach_split 6x faster, the events on 8 batches took 15-28 s in all, in two to four rounds,
 # on eight finished benchmark rigs, and 19 s in two benchmark runs)
+FINAL_EVAL_SECONDS = 10.0  # and a time budget ends training this much earlier for the kept rig's closing evaluation and checkpoint
+# (round 23: without it, the per-character benchmark's 10-minute runs of rounds 22 and 23 took 602.3 and 603.2 s)
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot cost ~0.5 s, a
 # third of an epoch's evaluation (results/rig_quality.md, round 14)
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -1238,12 +1240,15 @@ def part_quality(rig: Rig, test: dict) -> dict:
 
 
 def event_reserve(cfg: TrainConfig) -> float:
-    """Seconds a time budget (`max_minutes`, of a resolved config) keeps free for the events after training: FINAL_SPLIT_SECONDS,
-    FINAL_RECUT_SECONDS and FINAL_ROUND_SECONDS for each further round, where those events are on, or 15 % of a short budget."""
-    if cfg.max_minutes is None or not (cfg.final_splits or cfg.final_recuts):
+    """Seconds a time budget (`max_minutes`, of a resolved config) keeps free for what follows training: the kept rig's closing
+    evaluation and checkpoint (FINAL_EVAL_SECONDS) and, where they are on, the events after training (FINAL_SPLIT_SECONDS,
+    FINAL_RECUT_SECONDS and FINAL_ROUND_SECONDS for each further round); at most 15 % of the budget."""
+    if cfg.max_minutes is None:
         return 0.0
-    want = FINAL_SPLIT_SECONDS * bool(cfg.final_splits) + FINAL_RECUT_SECONDS * bool(cfg.final_recuts)
-    want += FINAL_ROUND_SECONDS * (FINAL_ROUNDS - 1)
+    want = FINAL_EVAL_SECONDS
+    if cfg.final_splits or cfg.final_recuts:
+        want += FINAL_SPLIT_SECONDS * bool(cfg.final_splits) + FINAL_RECUT_SECONDS * bool(cfg.final_recuts)
+        want += FINAL_ROUND_SECONDS * (FINAL_ROUNDS - 1)
     return min(want, 9.0 * cfg.max_minutes)
 
 

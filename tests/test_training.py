@@ -1289,12 +1289,14 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
 
 
 def test_a_time_budget_keeps_room_for_the_events_after_training():
-    want = training.FINAL_SPLIT_SECONDS + training.FINAL_RECUT_SECONDS + training.FINAL_ROUND_SECONDS * (training.FINAL_ROUNDS - 1)
-    assert training.event_reserve(training.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 20 + 15 per further round
+    want = training.FINAL_EVAL_SECONDS + training.FINAL_SPLIT_SECONDS + training.FINAL_RECUT_SECONDS
+    want += training.FINAL_ROUND_SECONDS * (training.FINAL_ROUNDS - 1)
+    assert training.event_reserve(training.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 10 + 20 + 15 per further round
     assert training.event_reserve(training.TrainConfig(max_minutes=10.0).resolved()) == min(want, 90.0) == 90.0  # at most 15 %
     assert training.event_reserve(training.TrainConfig(max_minutes=1.0).resolved()) == 9.0
     assert training.event_reserve(training.TrainConfig(max_minutes=60.0, final_recuts=0).resolved()) == want - training.FINAL_RECUT_SECONDS
-    assert training.event_reserve(training.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 0.0  # no events
+    assert training.event_reserve(training.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 10.0  # no events: the closing
+    assert training.event_reserve(training.TrainConfig(max_minutes=10.0, data="x.npz").resolved()) == 10.0  # evaluation's 10 s
     assert training.event_reserve(training.TrainConfig().resolved()) == 0.0  # no budget
 
 
