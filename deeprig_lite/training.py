@@ -952,24 +952,16 @@ def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Ten
         x = net_a.row_inputs(net_a.features(bind), bind).permute(0, 2, 3, 1)[mask]  # (P, c) at the pixels taught
         fixed = x @ layer.weight[:m, :, 0, 0].T + layer.bias[:m]  # (P, m) every row's logits
         active = getattr(net_a, "active", None)
-    weight = layer.weight[rows, :, 0, 0].detach().clone().requires_grad_()  # (k, c) the rows that learn
-    bias = layer.bias[rows].detach().clone().requires_grad_()  # (k,)
     index = torch.tensor(rows, device=x.device)
     labels = target[mask]  # (P,)
-    opt = torch.optim.Adam([weight, bias], lr=lr)
-    loss = torch.zeros(())
-    for _ in range(steps):
-        z = fixed.index_copy(1, index, x @ weight.T + bias)  # (P, m)
+
+    def loss():  # only the taught rows' logits are computed again
+        z = fixed.index_copy(1, index, x @ layer.weight[rows, :, 0, 0].T + layer.bias[rows])  # (P, m)
         if active is not None and not active.all():
             z = z.masked_fill(~active, float("-inf"))
-        loss = F.cross_entropy(z, labels)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        layer.weight[rows, :, 0, 0] = weight
-        layer.bias[rows] = bias
-    return float(loss.detach())
+        return F.cross_entropy(z, labels)
+
+    return _train_rows(layer, rows, loss, steps, lr)
 
 
 def _train_rows(layer: nn.Module, rows: list, loss_fn, steps: int, lr: float) -> float:
