@@ -26,22 +26,30 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import characters, dataset, metrics, procedure, skinning, training, transforms
+from deeprig_lite import characters, dataset, metrics, procedure, recipes, skinning, training, transforms
 from deeprig_lite.config import SMOKE
 
 
 def parse_overrides(items: list) -> dict:
-    """`["composite=normalized", "reseed_every=0"]` -> TrainConfig keyword arguments (values read as
-    JSON where they parse, else as strings); an unknown field is a clear error."""
-    names = {f.name for f in fields(training.TrainConfig)}
+    """`["composite=normalized", "reseed.every=0"]` -> TrainConfig keyword arguments (values read as
+    JSON where they parse, else as strings; `GROUP.FIELD` for the fields of `reseed` and `events`); an
+    unknown field is a clear error."""
+    groups = {"reseed": recipes.Reseeding, "events": recipes.Events}
+    names = {f.name for f in fields(recipes.TrainConfig)} - set(groups)
+    names |= {f"{g}.{f.name}" for g, cls in groups.items() for f in fields(cls)}
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in names:
-            raise SystemExit(f"--set takes FIELD=VALUE with a TrainConfig field, got {item!r}")
+            raise SystemExit(f"--set takes FIELD=VALUE with a TrainConfig field (or reseed.FIELD, events.FIELD), got {item!r}")
         try:
-            out[key] = json.loads(value)
+            value = json.loads(value)
         except json.JSONDecodeError:
+            pass
+        group, _, name = key.rpartition(".")
+        if group:
+            out.setdefault(group, {})[name] = value
+        else:
             out[key] = value
     return out
 
@@ -62,7 +70,7 @@ def streaming_figures(rig, held: dict, poses: int = 10) -> dict:
     w = metrics.learned_weights(rig, held["bind"])
     ev = metrics.evaluate_weights(w, held, poses=poses, state=state)
     return {"part_miou": ev["part_miou"], "grouped": ev["grouped_channels"], "split": ev["split_parts"],
-            "largest_share": training.collapse_metrics(w, held["bind"][:, 3])["collapse"], **{k: ev[k] for k in RIG_KEYS if k in ev}}
+            "largest_share": metrics.collapse_metrics(w, held["bind"][:, 3])["collapse"], **{k: ev[k] for k in RIG_KEYS if k in ev}}
 
 
 def character_test_set(data, test_fraction: float, seed: int) -> dict:
@@ -99,7 +107,7 @@ def character_rig_figures(rig, size: int, seed: int, poses: int) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--recipe", default=training.DEFAULT_RECIPE, choices=sorted(training.RECIPES))
+    ap.add_argument("--recipe", default=recipes.DEFAULT_RECIPE, choices=sorted(recipes.RECIPES))
     ap.add_argument("--minutes", type=float, default=0.2 if SMOKE else 10.0, help="budget of each regime")
     ap.add_argument("--size", type=int, default=32 if SMOKE else 64)
     ap.add_argument("--held-out", type=int, default=8 if SMOKE else 64)
@@ -110,7 +118,7 @@ def main(argv=None):
     ap.add_argument("--out", help="keep the runs here (default: a temporary folder)")
     ap.add_argument("--regimes", nargs="+", default=["streaming", "character"])
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
-                    help="override TrainConfig fields (JSON values: reseed_every=0 composite=normalized)")
+                    help="override TrainConfig fields (JSON values: reseed.every=0 composite=normalized)")
     args = ap.parse_args(argv)
     overrides = parse_overrides(args.set)
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rig_quality_"))
@@ -122,7 +130,7 @@ def main(argv=None):
     if "streaming" in args.regimes:
         run = work / "streaming"
         shutil.rmtree(run, ignore_errors=True)
-        cfg = training.TrainConfig(recipe=args.recipe, size=S, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
+        cfg = recipes.TrainConfig(recipe=args.recipe, size=S, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
                                    snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
@@ -142,7 +150,7 @@ def main(argv=None):
                                   same_character=True)
         run = work / "character"
         shutil.rmtree(run, ignore_errors=True)
-        cfg = training.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
+        cfg = recipes.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
                                    seed=args.seed, snapshot=False, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import characters, metrics, training, viz
+from deeprig_lite import characters, metrics, recipes, training, viz
 from deeprig_lite.config import SMOKE
 
 POSE_VARIANTS = {"low": dict(alpha=35.0, coupling=1.0), "moderate": dict(alpha=35.0, coupling=0.0), "high": dict(alpha=90.0, coupling=0.0)}
@@ -36,7 +36,7 @@ def train_and_measure(out_dir: Path, m: int, size: int, minutes: float, alpha: f
     import shutil
 
     shutil.rmtree(out_dir, ignore_errors=True)
-    cfg = training.TrainConfig(recipe=recipe, size=size, m=m, alpha=alpha, coupling=coupling, epochs=1_000_000,
+    cfg = recipes.TrainConfig(recipe=recipe, size=size, m=m, alpha=alpha, coupling=coupling, epochs=1_000_000,
                                max_minutes=minutes, seed=seed, snapshot=False)
     t0 = time.perf_counter()
     r = training.train(cfg, out_dir, quiet=True)
@@ -48,7 +48,7 @@ def train_and_measure(out_dir: Path, m: int, size: int, minutes: float, alpha: f
         out = rig.procedure(stack)
     ev = metrics.evaluate_weights(out.weights, held, poses=0)
     rec = metrics.reconstruction(out.output, held["targets"])
-    share = training.collapse_metrics(out.weights, held["bind"][:, 3])
+    share = metrics.collapse_metrics(out.weights, held["bind"][:, 3])
     return {"m": m, "alpha": alpha, "coupling": coupling, "steps": r["step"], "train_seconds": round(secs, 1),
             "part_miou": ev["part_miou"], "grouped_channels": ev["grouped_channels"], "split_parts": ev["split_parts"],
             "disconnected_channels": ev["disconnected_channels"], "unused_channels": ev["unused_channels"],
@@ -89,7 +89,7 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=32 if SMOKE else 64)
     ap.add_argument("--ms", type=int, nargs="+", default=[5, 10, 15] if SMOKE else [5, 10, 13, 15, 20])
     ap.add_argument("--held-out", type=int, default=8 if SMOKE else 32)
-    ap.add_argument("--recipe", default=training.DEFAULT_RECIPE, choices=sorted(training.RECIPES))
+    ap.add_argument("--recipe", default=recipes.DEFAULT_RECIPE, choices=sorted(recipes.RECIPES))
     ap.add_argument("--elbow", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results/ablations")

@@ -16,7 +16,7 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 from rig_quality import character_figures, character_test_set, held_out_set, streaming_figures  # this folder's benchmark
 
-from deeprig_lite import training
+from deeprig_lite import runs
 
 
 def main(argv=None):
@@ -27,14 +27,14 @@ def main(argv=None):
     args = ap.parse_args(argv)
     for folder in args.folders:
         if (folder / "streaming" / "config.json").exists():
-            rig, cfg = training.load_run(folder / "streaming")
+            rig, cfg = runs.load_run(folder / "streaming")
             held = held_out_set(cfg.size, args.held_out, cfg.seed)
             for scale in args.scales:
                 rig.net_a.config.segments = scale
                 fig = streaming_figures(rig, held)
                 print(f"{folder} streaming scale {scale:g}: part mIoU {fig['part_miou']:.3f}, grouped {fig['grouped']:.2f}")
         if (folder / "character" / "config.json").exists():
-            rig, cfg = training.load_run(folder / "character")
+            rig, cfg = runs.load_run(folder / "character")
             test = character_test_set(folder / "character.npz", cfg.test_fraction, cfg.seed)
             for scale in args.scales:
                 rig.net_a.config.segments = scale

@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from . import skeleton, transforms
+from . import dataset, skeleton, transforms
 
 PART_NAMES = [
     "pelvis", "chest", "head",
@@ -367,7 +367,7 @@ def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, see
     other parameters is an error unless `force`."""
     from pathlib import Path
 
-    from . import __version__, dataset
+    from . import __version__
 
     cfg = (config or CharacterConfig()).validate()
     if samples < 1:
@@ -391,3 +391,30 @@ def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, see
     if not quiet:
         print(f"wrote {out}: {samples} samples, S={cfg.size}, n={cfg.n} ({out.stat().st_size / 2**20:.1f} MiB)")
     return out
+
+
+class StreamingDatasetA(torch.utils.data.IterableDataset):
+    """An endless stream of fresh Dataset A batches (a new character every sample).
+
+    Batch k of stream `seed` is a pure function of `(seed, rank, k)` — `batch(k)` returns it
+    directly — so a resumed run sees exactly the batches it would have seen, and DataLoader worker
+    w of W yields batches w, w + W, w + 2W, … (the DataLoader interleaves them back in order).
+    Use with `DataLoader(stream, batch_size=None, num_workers=W)`."""
+
+    def __init__(self, batch_size: int = 8, config=None, seed: int = 0, rank: int = 0, start: int = 0):
+        self.batch_size, self.seed, self.rank, self.start = batch_size, seed, rank, start
+        self.config = (config or CharacterConfig()).validate()
+
+    def batch_seed(self, k: int) -> int:
+        return int(np.random.SeedSequence([self.seed, self.rank, k]).generate_state(1)[0])
+
+    def batch(self, k: int) -> dict:
+        return generate(self.batch_size, self.config, seed=self.batch_seed(k))
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        k = self.start + wid
+        while True:
+            yield self.batch(k)
+            k += nw

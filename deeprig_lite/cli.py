@@ -110,11 +110,11 @@ def _cmd_make_dataset(args) -> int:
 
 
 def _load_run(run_dir):
-    from . import training
+    from . import runs
 
     try:
-        return training.load_run(run_dir)
-    except (FileNotFoundError, training.TrainingError) as e:
+        return runs.load_run(run_dir)
+    except (FileNotFoundError, runs.TrainingError) as e:
         raise UserError(str(e)) from e
 
 
@@ -162,7 +162,7 @@ def _read_image(path, S):
 
 
 def _cmd_train(args) -> int:
-    from . import training
+    from . import recipes, runs, training
 
     if bool(args.data) == bool(args.stream):
         raise UserError("give exactly one of --data FILE.npz or --stream")
@@ -177,12 +177,12 @@ def _cmd_train(args) -> int:
         if getattr(args, k) is not None:
             fields[k] = getattr(args, k)
     try:
-        cfg = training.TrainConfig(**fields)
+        cfg = recipes.TrainConfig(**fields)
         res = training.train(cfg, args.out, resume=args.resume, quiet=args.quiet)
-    except (ValueError, training.TrainingError) as e:
+    except (ValueError, runs.TrainingError) as e:
         raise UserError(str(e)) from e
     h = res["history"][-1] if res["history"] else {}
-    if training._dist_info()[0] != 0:  # under torchrun the first process speaks for all
+    if training.dist_info()[0] != 0:  # under torchrun the first process speaks for all
         return 0
     print(f"{res['stopped']} after {res['step']} steps: test loss {h.get('test_loss', float('nan')):.5f}, "
           f"part mIoU {h.get('part_miou', float('nan')):.3f}; run in {args.out}")
@@ -306,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=_cmd_make_dataset)
 
-    from .training import DEFAULT_RECIPE, RECIPES
+    from .recipes import DEFAULT_RECIPE, RECIPES
 
     t = sub.add_parser("train", help="train Network A and Network B")
     t.add_argument("--data", help="dataset .npz (Dataset A or B)")

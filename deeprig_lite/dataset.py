@@ -1,5 +1,5 @@
 """The `.npz` sample format shared by Dataset A and Dataset B, its loader and validator, and the torch
-datasets over it: a fixed file, or a stream of fresh Dataset A characters.
+datasets over a fixed file (the stream of fresh Dataset A characters is `characters.StreamingDatasetA`).
 
 Schema (version 1). N samples, n targets, S x S pixels, P ground-truth parts:
 
@@ -217,34 +217,3 @@ def split_indices(N: int, test_fraction: float = 0.1, seed: int = 0) -> tuple:
     perm = np.random.default_rng(seed).permutation(N)
     k = max(1, int(round(N * test_fraction)))
     return np.sort(perm[k:]), np.sort(perm[:k])
-
-
-class StreamingDatasetA(torch.utils.data.IterableDataset):
-    """An endless stream of fresh Dataset A batches (a new character every sample).
-
-    Batch k of stream `seed` is a pure function of `(seed, rank, k)` — `batch(k)` returns it
-    directly — so a resumed run sees exactly the batches it would have seen, and DataLoader worker
-    w of W yields batches w, w + W, w + 2W, … (the DataLoader interleaves them back in order).
-    Use with `DataLoader(stream, batch_size=None, num_workers=W)`."""
-
-    def __init__(self, batch_size: int = 8, config=None, seed: int = 0, rank: int = 0, start: int = 0):
-        from .characters import CharacterConfig
-
-        self.batch_size, self.seed, self.rank, self.start = batch_size, seed, rank, start
-        self.config = (config or CharacterConfig()).validate()
-
-    def batch_seed(self, k: int) -> int:
-        return int(np.random.SeedSequence([self.seed, self.rank, k]).generate_state(1)[0])
-
-    def batch(self, k: int) -> dict:
-        from .characters import generate
-
-        return generate(self.batch_size, self.config, seed=self.batch_seed(k))
-
-    def __iter__(self):
-        info = torch.utils.data.get_worker_info()
-        wid, nw = (info.id, info.num_workers) if info else (0, 1)
-        k = self.start + wid
-        while True:
-            yield self.batch(k)
-            k += nw

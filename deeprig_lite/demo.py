@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from . import characters, metrics, rigging, training, viz
+from . import characters, metrics, recipes, rigging, training, viz
 
 SUMMARY_KEYS = ("part_miou", "grouped_channels", "split_parts", "psnr", "ssim", "rig_psnr", "rig_psnr_hard", "disp_mean")
 
@@ -82,7 +82,7 @@ def run_demo(out="runs/demo", minutes: float = 10.0, held_out: int = 16, seed: i
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     resume = (run_dir / "checkpoints" / "last.pt").exists()
-    cfg = training.TrainConfig(recipe=recipe or training.DEFAULT_RECIPE, size=size, m=15, max_minutes=minutes,
+    cfg = recipes.TrainConfig(recipe=recipe or recipes.DEFAULT_RECIPE, size=size, m=15, max_minutes=minutes,
                                max_steps=max_steps, seed=seed, epochs=100000)
     t0 = time.perf_counter()
     if not quiet:

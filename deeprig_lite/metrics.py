@@ -197,13 +197,24 @@ def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed:
     return out
 
 
-def learned_weights(rig, bind: torch.Tensor, batch: int = 64) -> torch.Tensor:
-    """Network A's weights for bind images `(N, C, S, S)` -> `(N, m, S, S)` (no grad, in batches)."""
+def collapse_metrics(weights: torch.Tensor, alpha: torch.Tensor) -> dict:
+    """The collapse metric of §3.4.2 / Fig. 3-15: the largest channel's share of the foreground
+    weight mass (1.0 = one channel holds the whole character) and the number of channels holding
+    at least 2 % of it. weights `(B, m, S, S)`, alpha `(B, S, S)` (foreground where > 0.5)."""
+    fg = (alpha > 0.5).to(weights.dtype)[:, None]
+    mass = (weights * fg).sum((2, 3))  # (B, m)
+    share = mass / mass.sum(1, keepdim=True).clamp_min(1e-9)
+    return {"collapse": float(share.amax(1).mean()), "channels_2pct": float((share >= 0.02).sum(1).float().mean())}
+
+
+def learned_weights(rig, bind: torch.Tensor, batch: int = 64, band: bool = True) -> torch.Tensor:
+    """The attachment weights a trained rig (`model.RigModel`, in eval mode) gives bind images `(N, C, S, S)` ->
+    `(N, m, S, S)` (no grad, in batches; with `band`, the band's re-cut where the rig has one)."""
     dev = next(rig.parameters()).device
     out = []
     with torch.no_grad():
         for k in range(0, bind.shape[0], batch):
-            a = rig.net_a(bind[k:k + batch].to(dev))
+            a = rig.attachment_weights(bind[k:k + batch].to(dev), band=band)
             out.append((a[0] if isinstance(a, tuple) else a).cpu())
     return torch.cat(out)
 

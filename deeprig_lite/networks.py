@@ -8,9 +8,7 @@ Partition of unity comes from a **softmax over the m channels**; the thesis says
 it, which it does not — `activation="sigmoid"` keeps that variant so the notebook can measure it.
 With `segments` > 0 (our addition) the logits are averaged over superpixels of the bind image before
 the softmax (`bind_segments`, `segment_mean`), so a whole superpixel goes to one channel: weights free
-per pixel learn to hedge Network B's sub-pixel errors (results/rig_quality.md, round 8). With `band` > 0 (ours too), in
-eval mode each pixel on a boundary between two channels goes to the neighbouring channel nearest to it in colour
-(`band_recut`): the superpixels put the antialiased pixels along a boundary on one side or the other (round 22).
+per pixel learn to hedge Network B's sub-pixel errors (results/rig_quality.md).
 
 Network B: the whole input stack `(B, n+1, C, S, S)` -> θ, Δx, Δy for every (target, joint) ->
 inverse transforms `tinv (B, n, m, 2, 3)` in the renderer's convention (pixel space, see
@@ -28,7 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import procedure, transforms
+from . import transforms
 
 
 def coord_channels(B: int, H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -74,13 +72,9 @@ class NetworkAConfig:
     coords: bool = True  # append x, y coordinate channels to the input (CoordConv)
     norm: bool = False  # GroupNorm after every convolution
     segments: float = 0.0  # > 0: the weights' logits are averaged over superpixels of the bind image (Felzenszwalb's scale; 0 = off)
-    # in eval mode always, in training mode while `NetworkA.pool_in_training` (training's `a_segments_from` schedule)
-    band: int = 0  # > 0: in eval mode, the weights' boundary band is re-cut by colour within this radius (`band_recut`; 0 = off),
-    # while `NetworkA.band_in_use` (training keeps it off until the rig it keeps)
 
 
 _SEGMENT_CACHE = 2  # bind-image batches whose superpixels NetworkA keeps
-BAND_PASSES = 2  # passes of band_recut in Network A's eval mode (round 22: radius 4, one pass 0.877 -> 0.917, two 0.919, three 0.920)
 
 
 def bind_segments(bind: torch.Tensor, scale: float = 5.0) -> torch.Tensor:
@@ -114,50 +108,6 @@ def segment_mean(z: torch.Tensor, segments: torch.Tensor) -> torch.Tensor:
     return (total / count[:, None])[ids].view(B, H, W, k).permute(0, 3, 1, 2)  # (B, k, S, S)
 
 
-def band_recut(bind: torch.Tensor, weights: torch.Tensor, radius: int = 4, passes: int = 2) -> torch.Tensor:
-    """The weights' boundary band re-cut by colour (our addition; results/rig_quality.md, round 22).
-
-    `bind (B, C, S, S)` (RGBA premultiplied, or opaque RGB), `weights (B, m, S, S)` -> weights of the same shape. A *band*
-    pixel is one of the character whose 3x3 neighbourhood holds another channel's pixels (argmax labels). It goes to the
-    channel, of those in that neighbourhood, that has the pixel nearest to it in colour among its *inside* (not band) pixels
-    within `radius`; where that is another channel than its own, the pixel's weights of the two channels trade places (the
-    partition of unity and the soft values stay). `passes` times, each on the labels the last one left. Why: the superpixels
-    that Network A pools over merge the antialiased pixels along a boundary into one side or the other, and 86-91 % of a
-    good rig's wrong pixels touch a boundary (round 21); an antialiased pixel is a blend of the two parts' colours, nearer
-    to the part that covers more of it, which is the part it is labelled with."""
-    B, m, S, W = weights.shape
-    if bind.shape[0] != B or bind.shape[-2:] != weights.shape[-2:]:
-        raise ValueError(f"bind {tuple(bind.shape)} and weights {tuple(weights.shape)} must agree in batch and size")
-    if radius < 1 or passes < 0:
-        raise ValueError(f"radius must be >= 1 and passes >= 0, got {radius}, {passes}")
-    rgba = bind.shape[1] == 4
-    colour = procedure.straight_colours(bind) if rgba else bind[:, :3]  # (B, 3, S, W)
-    inside_char = bind[:, 3] > 0.5 if rgba else torch.ones_like(bind[:, 0], dtype=torch.bool)  # (B, S, W)
-    r, inf = radius, torch.tensor(float("inf"), dtype=colour.dtype, device=colour.device)
-    colour_p = F.pad(colour, (r, r, r, r))  # (B, 3, S+2r, W+2r)
-    for _ in range(passes):
-        lab = procedure.labels(weights)  # (B, S, W)
-        onehot = F.one_hot(lab, m).permute(0, 3, 1, 2).to(colour.dtype) * inside_char[:, None]  # (B, m, S, W)
-        near = F.max_pool2d(onehot, 3, 1, 1) > 0  # (B, m, S, W) the channels in each 3x3 neighbourhood
-        band = inside_char & (near.sum(1) > 1)  # (B, S, W)
-        inner = torch.where(inside_char & ~band, lab, m)  # (B, S, W) label of each inside pixel; m: none
-        inner_p = F.pad(inner[:, None].float(), (r, r, r, r), value=m)[:, 0].long()  # (B, S+2r, W+2r)
-        dist = torch.full((B, m + 1, S, W), float("inf"), dtype=colour.dtype, device=colour.device)
-        for dy in range(2 * r + 1):  # a short loop over the window's offsets: (2r+1)² batched steps
-            for dx in range(2 * r + 1):
-                d = (colour_p[:, :, dy:dy + S, dx:dx + W] - colour).square().sum(1)  # (B, S, W)
-                dist.scatter_reduce_(1, inner_p[:, None, dy:dy + S, dx:dx + W], d[:, None], "amin")
-        dist = torch.where(near, dist[:, :m], inf)  # (B, m, S, W) only channels next to the pixel
-        best = dist.min(1).indices  # (B, S, W)
-        move = band & torch.isfinite(dist).any(1) & (best != lab)  # (B, S, W)
-        if not move.any():
-            break
-        w_own, w_best = weights.gather(1, lab[:, None]), weights.gather(1, best[:, None])  # (B, 1, S, W)
-        swapped = weights.scatter(1, lab[:, None], w_best).scatter(1, best[:, None], w_own)
-        weights = torch.where(move[:, None], swapped, weights)
-    return weights
-
-
 class NetworkA(nn.Module):
     """Bind image -> attachment weights (and mask). See the module docstring."""
 
@@ -172,8 +122,6 @@ class NetworkA(nn.Module):
             raise ValueError(f"fraction (weights-texture size / input size) must be in (0, 1], got {cfg.fraction}")
         if not (cfg.segments >= 0 and math.isfinite(cfg.segments)):
             raise ValueError(f"segments (a superpixel scale) must be >= 0, got {cfg.segments}")
-        if cfg.band < 0:
-            raise ValueError(f"band (the radius of the boundary band's re-cut) must be >= 0, got {cfg.band}")
         if cfg.activation not in ("softmax", "sigmoid"):
             raise ValueError(f"activation must be 'softmax' or 'sigmoid', got {cfg.activation!r}")
         self.config = cfg
@@ -188,17 +136,9 @@ class NetworkA(nn.Module):
         self.head = nn.Sequential(nn.Conv2d(2 * c1 + (2 if cfg.coords else 0), c2, 1), nn.ReLU(inplace=True))  # at w2
         self.weights_out = nn.Conv2d(c2, cfg.m, 1)
         self.mask_out = nn.Conv2d(c2, 1, 1) if cfg.mask else None  # the mask head (§3.3.2), its own sigmoid
-        # channels in use: the others get weight 0 (training's growing schedule switches them on one by one)
-        self.register_buffer("active", torch.ones(cfg.m, dtype=torch.bool))
-        self._register_load_state_dict_pre_hook(self._default_active)
-        self.pool_in_training = True  # superpixel pooling (config.segments) also in training mode
-        self.band_in_use = True  # the band's re-cut (config.band) in eval mode
         # the superpixels of the last bind images found or given, the latest first: (bind, scale, segments); two entries, so that a
         # fixed test set and the batch that training passes keep theirs (one character's file: computed once)
         self._segments_cache = []
-
-    def _default_active(self, state_dict, prefix, *args):
-        state_dict.setdefault(prefix + "active", torch.ones(self.config.m, dtype=torch.bool))  # runs saved before it existed
 
     @property
     def min_size(self) -> int:
@@ -246,10 +186,10 @@ class NetworkA(nn.Module):
     def row_inputs(self, h: torch.Tensor, bind: torch.Tensor) -> torch.Tensor:
         """What each row of the output layer reads at each pixel: `features` `h (B, c2, h2, w2)` resized to the bind image's size
         and averaged over its superpixels where this network pools -> `(B, c2, S, S)`. Both steps are linear and keep constants,
-        so `weights_out` (a 1x1 convolution) applied to this gives `weight_logits(output_logits(h)[:, :m], bind)` (switched-off
-        channels aside); `training.teach_split` trains rows of the output layer on it."""
+        so `weights_out` (a 1x1 convolution) applied to this gives `weight_logits(output_logits(h)[:, :m], bind)`;
+        `reseeding.teach_split` trains rows of the output layer on it."""
         x = F.interpolate(h, size=tuple(bind.shape[-2:]), mode="bilinear", align_corners=False)  # (B, c2, S, S)
-        if self.config.segments > 0 and (self.pool_in_training or not self.training):
+        if self.config.segments > 0:
             x = segment_mean(x, self.segments(bind))
         return x
 
@@ -259,19 +199,15 @@ class NetworkA(nn.Module):
         m = self.config.m
         wz = self.weight_logits(z[:, :m], bind)
         weights = torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
-        if self.config.band and self.band_in_use and not self.training:
-            weights = band_recut(bind, weights, self.config.band, BAND_PASSES)
         if self.config.mask:
             return weights, torch.sigmoid(z[:, m:])
         return weights
 
     def weight_logits(self, z: torch.Tensor, bind: torch.Tensor) -> torch.Tensor:
         """What the softmax reads: the m weight logits `z (B, m, S, S)` averaged over the bind image's
-        superpixels where this network pools, with switched-off channels at -inf."""
-        if self.config.segments > 0 and (self.pool_in_training or not self.training):
+        superpixels where this network pools."""
+        if self.config.segments > 0:
             z = segment_mean(z, self.segments(bind))  # (B, m, S, S) one value per superpixel
-        if not self.active.all():
-            z = z.masked_fill(~self.active[None, :, None, None], float("-inf"))
         return z
 
     def segments(self, bind: torch.Tensor) -> torch.Tensor:

@@ -118,3 +118,36 @@ def savefig(fig, name: str) -> Path:
     path = fig_dir() / f"{name}.png"
     fig.savefig(path, dpi=110, bbox_inches="tight")
     return path
+
+
+def plot_history(history: list, path: Path):
+    """A run's `loss.png` (Fig. 4-2/4-4): train loss blue, test loss orange, per epoch (the epochs' records of
+    `history.jsonl`; the kept rig's closing record has no train loss)."""
+    history = [h for h in history if "train_loss" in h]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ep = [h["epoch"] for h in history]
+    ax.plot(ep, [h["train_loss"] for h in history], color="tab:blue", label="train")
+    ax.plot(ep, [h["test_loss"] for h in history], color="tab:orange", label="test")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("L2 loss (Eq. 3.3)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title("Loss per epoch (cf. Fig. 4-2)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def save_snapshot(stack, out, path: Path, title: str):
+    """A run's snapshot (Fig. 4-1) of the first test stack `(B, n+1, C, S, S)` and Procedure A's output `out` of it."""
+    n = stack.shape[1] - 1
+    fig, axs = plt.subplots(2, n + 1, figsize=(1.8 * (n + 1), 3.8))
+    show(axs[0, 0], stack[0, 0], "bind")
+    show(axs[1, 0], colorize_weights(out.weights[0], stack[0, 0, 3] if stack.shape[2] == 4 else None), "weights")
+    for k in range(n):
+        show(axs[0, k + 1], stack[0, k + 1], f"target {k + 1}")
+        show(axs[1, k + 1], out.output[0, k].clamp(0, 1), f"output {k + 1}")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -176,7 +176,7 @@ plt.show()
 # opaque. The normalized composite removes about a third of the true parts' error — error that no
 # partition could fix — while the wrong grouping adds about as much error as before: it becomes a
 # larger share of the loss, so less of the gradient goes to what cannot be fixed. It is the
-# `composite` option of `training.TrainConfig`; results/rig_quality.md measures what it does to
+# `composite` option of `recipes.TrainConfig`; results/rig_quality.md measures what it does to
 # part discovery.
 
 # %% [markdown]

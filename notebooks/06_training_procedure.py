@@ -33,7 +33,7 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
 
-from deeprig_lite import characters, metrics, training, viz
+from deeprig_lite import characters, metrics, recipes, runs, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -58,17 +58,17 @@ SEED = 0
 # %%
 data_file = OUT / "dataset_a_fixed.npz"
 characters.make_dataset_a(data_file, N_FIXED, characters.CharacterConfig(size=S), seed=SEED, force=True, quiet=True)
-runs = {}
+trained = {}
 for name, kw in {"fixed": dict(data=str(data_file)), "stream": dict(steps_per_epoch=STEPS_PER_EPOCH)}.items():
-    cfg = training.TrainConfig(recipe="thesis", size=S, m=M, epochs=100_000, max_minutes=MINUTES, seed=SEED, **kw)
+    cfg = recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=100_000, max_minutes=MINUTES, seed=SEED, **kw)
     run_dir = OUT / name
     if run_dir.exists():
         import shutil
 
         shutil.rmtree(run_dir)
-    runs[name] = training.train(cfg, run_dir, quiet=True)
-    h = runs[name]["history"][-1]
-    print(f"{name:6s}: {runs[name]['step']} steps in {h['seconds']:.0f} s; train {h['train_loss']:.5f}, test {h['test_loss']:.5f} "
+    trained[name] = training.train(cfg, run_dir, quiet=True)
+    h = trained[name]["history"][-1]
+    print(f"{name:6s}: {trained[name]['step']} steps in {h['seconds']:.0f} s; train {h['train_loss']:.5f}, test {h['test_loss']:.5f} "
           f"(gap {h['test_loss'] - h['train_loss']:+.5f}); part mIoU {h['part_miou']:.3f}, largest channel {h['collapse']:.2f}")
 
 # %% [markdown]
@@ -80,15 +80,15 @@ for name, kw in {"fixed": dict(data=str(data_file)), "stream": dict(steps_per_ep
 
 # %%
 fig, axs = plt.subplots(1, 2, figsize=(10, 3.2))
-for ax, name in zip(axs, runs):
-    hist = runs[name]["history"]
+for ax, name in zip(axs, trained):
+    hist = trained[name]["history"]
     ax.plot([h["epoch"] for h in hist], [h["train_loss"] for h in hist], color="tab:blue", label="train")
     ax.plot([h["epoch"] for h in hist], [h["test_loss"] for h in hist], color="tab:orange", label="test")
     ax.set_title(f"{name}: loss per epoch"); ax.set_xlabel("epoch"); ax.set_ylabel("L2"); ax.legend()
 viz.savefig(fig, "06_loss_curves")
 plt.show()
-for name in runs:
-    hist = runs[name]["history"]
+for name in trained:
+    hist = trained[name]["history"]
     gap = [h["test_loss"] - h["train_loss"] for h in hist]
     print(f"{name:6s}: train/test gap at the last epoch {gap[-1]:+.5f}, mean over the last third {sum(gap[-max(1, len(gap) // 3):]) / max(1, len(gap) // 3):+.5f}")
 
@@ -114,11 +114,11 @@ plt.show()
 # weights — resuming from a checkpoint reproduces an uninterrupted run exactly.
 
 # %%
-one = training.train(training.TrainConfig(recipe="thesis", size=S, m=M, epochs=1, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED),
-                     OUT / "one_epoch", quiet=True) if not (OUT / "one_epoch").exists() else {"rig": training.load_run(OUT / "one_epoch")[0]}
+one = training.train(recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=1, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED),
+                     OUT / "one_epoch", quiet=True) if not (OUT / "one_epoch").exists() else {"rig": runs.load_run(OUT / "one_epoch")[0]}
 held = characters.generate(4, characters.CharacterConfig(size=S), seed=4242)
 w1 = metrics.learned_weights(one["rig"], held["bind"])
-wn = metrics.learned_weights(runs["stream"]["rig"], held["bind"])
+wn = metrics.learned_weights(trained["stream"]["rig"], held["bind"])
 fig, axs = plt.subplots(2, 4, figsize=(8, 4.2))
 for i in range(4):
     viz.show(axs[0, i], viz.colorize_weights(w1[i] ** 0.5, held["bind"][i, 3]), "after 1 epoch (exposure up)" if i == 0 else None)
@@ -137,8 +137,8 @@ for label, w in (("after 1 epoch", w1), ("after training", wn)):
 # of the character's weight mass, and the channels holding ≥ 2 % of it) and the part metrics.
 
 # %%
-print(json.dumps(runs["stream"]["history"][-1], indent=1))
-print("run directory:", sorted(p.name for p in Path(runs["stream"]["run_dir"]).iterdir()))
+print(json.dumps(trained["stream"]["history"][-1], indent=1))
+print("run directory:", sorted(p.name for p in Path(trained["stream"]["run_dir"]).iterdir()))
 
 # %% [markdown]
 # Training on Dataset B (real footage, Fig. 4-3/4-4/4-7) uses the same trainer with a Dataset B

@@ -37,7 +37,7 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.pyplot as plt
 import torch
 
-from deeprig_lite import characters, metrics, training, viz
+from deeprig_lite import characters, metrics, recipes, refinement, reseeding, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -57,7 +57,7 @@ SEED = 0
 def run(name, **kw):
     d = OUT / name
     shutil.rmtree(d, ignore_errors=True)
-    cfg = training.TrainConfig(recipe="thesis", size=S, m=M, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
+    cfg = recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
                                background=BACKGROUND, snapshot=False, **kw)
     return training.train(cfg, d, quiet=True)
 
@@ -129,12 +129,12 @@ for name, r in runs_b.items():
 #
 # Softmax channels compete for pixels. A channel that loses all of them gets no gradient from the
 # reconstruction (nothing it moves is visible), so it stays dead, and the parts it could have held
-# stay grouped with their neighbours. `reseed_every` restarts dead channels every so many steps as
-# a noisy copy of the channel whose pixels fit worst (`training.channel_fit` blames each channel for
+# stay grouped with their neighbours. `reseed.every` restarts dead channels every so many steps as
+# a noisy copy of the channel whose pixels fit worst (`reseeding.channel_fit` blames each channel for
 # the reconstruction error its moved layer covers): the two copies share that channel's pixels, and
 # the noise lets each drift to the pixels its transform fits — the "split" move of k-means (which
 # channel to copy, and how the copy starts, are refined below). The recipe calls a channel dead
-# when it wins (argmax) less than 1 % of the character's pixels (`reseed_won`): with Network A's
+# when it wins (argmax) less than 1 % of the character's pixels (`reseeding.channel_shares`): with Network A's
 # weights pooled over superpixels, a channel can keep a soft share of a large superpixel without
 # winning any of it (results/rig_quality.md, round 8). Two runs of the `parts` recipe (keypoint
 # Network B), without and with it:
@@ -146,15 +146,15 @@ RESEED = 3 if SMOKE else 50  # steps between re-seedings
 def run_parts(name, **kw):
     d = OUT / name
     shutil.rmtree(d, ignore_errors=True)
-    kw = {"final_splits": 0, "final_recuts": 0, **kw}  # the recipe's events after training are shown on their own at the end of this section
-    cfg = training.TrainConfig(recipe="parts", size=S, m=15, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
-                               snapshot=False, **kw)
+    # the recipe's events after training are shown on their own at the end of this section
+    cfg = recipes.TrainConfig(recipe="parts", size=S, m=15, epochs=EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
+                              snapshot=False, events=recipes.Events(splits=0, recuts=0), **kw)
     return training.train(cfg, d, quiet=True)
 
 
-# (split_trial=0: the figures quoted below were measured before the recipe judged its splits; see the end of this section)
-runs_r = {"no re-seeding": run_parts("parts_plain", reseed_every=0),
-          f"re-seed every {RESEED} steps": run_parts("parts_reseed", reseed_every=RESEED, split_trial=0)}
+# (trial=0: the figures quoted below were measured before the recipe judged its splits; see the end of this section)
+runs_r = {"no re-seeding": run_parts("parts_plain", reseed=recipes.Reseeding(every=0)),
+          f"re-seed every {RESEED} steps": run_parts("parts_reseed", reseed=recipes.Reseeding(every=RESEED, trial=0))}
 held = characters.generate(16, characters.CharacterConfig(size=S), seed=4242)
 fig, ax = plt.subplots(figsize=(5, 3))
 for name, r in runs_r.items():
@@ -173,10 +173,10 @@ plt.show()
 # A copy that shares its source's pixels can lose all of them again before the next re-seeding: in
 # the 10-minute streaming runs of round 8 one or two channels were dead at *every* re-seeding event,
 # and the three channels it left spare were the same on every character (shin + foot twice,
-# forearm + hand). `reseed_teach` gives the copy its own half from the start: the source's region
-# is cut across its principal axis at its centroid (`training.split_targets`: the half farther from
+# forearm + hand). `reseed.teach` gives the copy its own half from the start: the source's region
+# is cut across its principal axis at its centroid (`reseeding.split_targets`: the half farther from
 # the character's centre, a limb's distal end, goes to the copy), and a few Adam steps train the
-# copy's row of Network A's output layer alone towards it (`training.teach_split`), so no other
+# copy's row of Network A's output layer alone towards it (`reseeding.teach_split`), so no other
 # channel's row changes (the copy can still rise above them outside its source's region: the cell
 # counts those pixels). On the trained rig above, with its smallest channel taken as dead:
 
@@ -189,16 +189,16 @@ rig0 = runs_r[f"re-seed every {RESEED} steps"]["rig"]
 stack = torch.cat([held["bind"][:8, None], held["targets"][:8]], 1)  # (8, n+1, C, S, S)
 with torch.no_grad():
     out = rig0.procedure(stack)
-share, blame = training.channel_fit(out, stack, won=True)
+share, blame = reseeding.channel_fit(out, stack)
 fg = procedure.bind_foreground(stack)  # (8, 1, S, S)
 for teach in (0, 10):
     rig = copy.deepcopy(rig0)
     opt = torch.optim.Adam(rig.parameters(), lr=1e-3)
-    pairs = training.reseed_dead_channels(rig, opt, share, blame, min_share=float(share.min()) + 1e-6, max_new=1)
+    pairs = reseeding.reseed_dead_channels(rig, opt, share, blame, min_share=float(share.min()) + 1e-6, max_new=1)
     (new, src), = pairs
-    target, where = training.split_targets(out.weights, fg, pairs)  # (8, S, S) labels, and the source's pixels
+    target, where = reseeding.split_targets(out.weights, fg, pairs)  # (8, S, S) labels, and the source's pixels
     if teach:
-        training.teach_split(rig.net_a, stack[:, 0], target, where, [new], steps=teach)
+        reseeding.teach_split(rig.net_a, stack[:, 0], target, where, [new], steps=teach)
     with torch.no_grad():
         lab = rig.net_a(stack[:, 0]).argmax(1)  # (8, S, S)
     far, near = (target == new) & where, (target == src) & where
@@ -224,12 +224,12 @@ for teach in (0, 10):
 # %% [markdown]
 # Which channel to split? The blamed error favours large channels (a chest carries more error than a
 # hand because it covers more pixels), so the copies went to a second chest channel. Split-and-merge
-# EM ranks split candidates by how much the split would gain (Ueda et al. 2000): `training.split_gains`
+# EM ranks split candidates by how much the split would gain (Ueda et al. 2000): `reseeding.split_gains`
 # cuts each channel as `split_targets` would, gives its far half a transform of its own, refines the
 # two transforms per sample through the renderer for a few steps (`procedure.refine_transforms`
 # with `free` joints) and compares the error with the channel refined alone. A channel that holds a
 # shin and its foot gains; one whose pixels all move alike gains nothing, however large it is
-# (`reseed_source="gain"`). What the two rankings pick on the rig above, with the true parts each
+# (`reseed.source="gain"`). What the two rankings pick on the rig above, with the true parts each
 # channel holds most of:
 
 # %%
@@ -242,7 +242,7 @@ def holds(j):  # the true parts that make up at least a quarter of channel j's p
     return "+".join(characters.PART_NAMES[p] for p in torch.argsort(count, descending=True)[:2] if count[p] > 0.25 * count.sum()) or "-"
 
 
-gain = training.split_gains(out, stack, steps=5, samples=8, composite=rig0.composite)
+gain = reseeding.split_gains(out, stack, steps=5, samples=8, composite=rig0.composite)
 for name, score in (("blamed error", blame), ("split gain", gain)):
     alive = [int(j) for j in torch.argsort(score, descending=True) if share[j] >= 0.01]
     print(f"{name:>12}: " + ", ".join(f"{j} ({holds(j)}, {float(score[j]):.3g})" for j in alive[:4]))
@@ -259,32 +259,32 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
 # 10-minute streaming runs, ranking the splits by gain and teaching the copy its half raised part
 # mIoU on five of seven paired seeds (mean 0.696 vs 0.653) and the grouped channels from 3.45 to
 # 2.85 per character (round 10 of the results), so
-# the `parts` recipe does both in the stream (`reseed_source="gain"`, `reseed_teach` 10); on one
+# the `parts` recipe does both in the stream (`reseed.source="gain"`, `reseed.teach` 10); on one
 # character's poses, where every re-seeding event is at full size, the gains cost too many steps and
 # the recipe keeps the blamed error there.
 
 # %% [markdown]
 # A taught copy still moves like its source, so the pair is a near tie: within a few dozen steps one
 # of the two often takes the whole region back, and the event has relabelled a region instead of
-# adding a part. Split-and-merge EM keeps a move only if it pays; `split_trial` makes each event's
-# splits a trial. Half an interval later (`split_trial` 0.5 of `reseed_every`), every copy and its
-# source must still win `reseed_share` of the pixels, or the networks and the optimiser go back to
+# adding a part. Split-and-merge EM keeps a move only if it pays; `reseed.trial` makes each event's
+# splits a trial. Half an interval later (`reseed.trial` 0.5 of `reseed.every`), every copy and its
+# source must still win `reseed.share` of the pixels, or the networks and the optimiser go back to
 # the state before the event and the failed sources are not split again until a split is kept. In
 # step-budgeted streaming runs at 64² (round 15 of the results), trials over the second half of the
 # run raised held-out part mIoU / grouping from 0.630 / 3.80 to 0.710 / 2.52 (seed 0) and from
 # 0.786 / 1.72 to 0.834 / 1.28 (seed 1); on two more seeds by +0.017 and −0.015 of mIoU (a modest gain
 # on average: 0.647 → 0.679, grouping 3.45 → 2.97). The same trials from the first step did worse (0.583 / 4.45,
 # 0.704 / 2.88): early on most splits fail, and undoing them leaves channels dead while the parts are
-# found. So the `parts` recipe judges its splits from half the run on (`split_trial_from` 0.5). An
+# found. So the `parts` recipe judges its splits from half the run on (`reseed.trial_from` 0.5). An
 # event with two splits, one failing, was undone whole; the recipe now puts back only the failed
-# pair's channels (`split_undo="pairs"`, `training.restore_channels`) and keeps the other split
+# pair's channels (`reseeding.restore_channels`) and keeps the other split
 # (round 16: seed 0 0.710 / 2.52 → 0.774 / 1.97, seed 2 0.630 / 3.72 → 0.754 / 2.20; seeds 1 and 3
 # never had such an event). Those gains are within a run's own spread, though: round 17 trained the same
 # recipe with two threads instead of one, which changes nothing but the order of the sums, and seeds 0 and
 # 1 moved by −0.07 and −0.05 of mIoU. The verdicts are in `steps.jsonl`:
 
 # %%
-r = run_parts("parts_trial", reseed_every=RESEED)  # the recipe's split trials
+r = run_parts("parts_trial", reseed=recipes.Reseeding(every=RESEED))  # the recipe's split trials
 trials = [json.loads(line) for line in (Path(r["run_dir"]) / "steps.jsonl").read_text().splitlines() if "split_trial" in line]
 for t in trials:
     v = t["split_trial"]
@@ -300,14 +300,14 @@ print(f"{len(trials)} events judged, {sum(t['split_trial']['kept'] for t in tria
 # first held two parts on 2 of the 9 (round 17 of the results); a foot or a hand often comes first,
 # because refining its transform fits Network B's error there. The bind image says more. A channel
 # that holds a shin and its foot holds two colours, one on each side of the boundary between them;
-# a part, or one of two channels sharing a part, holds one (with its texture). `training.colour_cuts`
+# a part, or one of two channels sharing a part, holds one (with its texture). `refinement.colour_cuts`
 # cuts each channel's region across its principal axis at 17 fractions, keeps the cut whose two sides
 # differ most in colour (Otsu's between-class variance, n₁n₂/n² · |μ₁ − μ₂|²) and returns that
 # contrast and each character's cut. A bottom-up cue like the superpixels: it needs parts to differ
 # in colour. On the rig above:
 
 # %%
-contrast, cut_at = training.colour_cuts(stack[:, 0], out.weights)  # (m,), (8, m)
+contrast, cut_at = refinement.colour_cuts(stack[:, 0], out.weights)  # (m,), (8, m)
 alive = [int(j) for j in torch.argsort(contrast, descending=True) if share[j] >= 0.01]
 print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g}, cut {float(cut_at[:, j].mean()):.2f})"
                                       for j in alive[:4]))
@@ -315,7 +315,7 @@ print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g
 # %% [markdown]
 # On eight finished 64² rigs (round 18) the colour contrast put a channel with two parts first on every rig that
 # had one (7 of 7), and the channels with two parts filled its first places (five of five on the worst
-# rig). The recipe uses it after training (`final_splits` 3, the stream only): on 64 characters the
+# rig). The recipe uses it after training (`events.splits` 3, the stream only): on 64 characters the
 # run never trained on, a dead channel is re-seeded as an exact copy of the channel with the largest
 # contrast — Network B moves the copy as its source —, and only the copy's row of Network A's output
 # layer is taught the far side of each character's cut, on every pixel of the character, the rest to keep
@@ -329,7 +329,7 @@ print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g
 # %%
 rig_split = copy.deepcopy(r["rig"])
 stacks = torch.cat([training.stack_of(characters.generate(8, characters.CharacterConfig(size=S), seed=9000 + k)) for k in range(4)])
-made = training.final_splits(rig_split, stacks, events=3)
+made = refinement.final_splits(rig_split, stacks, events=3)
 for name, rr in (("as trained", r["rig"]), ("after final_splits", rig_split)):
     ev = metrics.evaluate_weights(metrics.learned_weights(rr, held["bind"]), held, poses=0)
     print(f"{name:>18}: held-out part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}")
@@ -339,11 +339,11 @@ print("splits made (copy, source):", made or "none (no channel was dead)")
 # A split gives a spare channel to a channel that holds two parts; it cannot mend a boundary that fell
 # inside a part. On the benchmark's rigs most of the grouping left is of that kind (round 19 of the
 # results): every part has a channel of its own, but the foot's channel also holds the lower third of
-# the shin, so it covers ≥ 30 % of two parts. `training.recut_candidates` gives the union of two
+# the shin, so it covers ≥ 30 % of two parts. `refinement.recut_candidates` gives the union of two
 # neighbouring channels the cut `colour_cuts` finds for it, each side to the channel that holds more of
 # it on that character, and ranks the pairs by how much more of one colour each channel is after the
 # re-cut (the two classes' colour spread, after over before). The recipe re-cuts after its splits
-# (`final_recuts` 12, the stream only): up to twelve times the best pair below 0.9 whose re-cut moves at
+# (`events.recuts` 12, the stream only): up to twelve times the best pair below 0.9 whose re-cut moves at
 # least 2 % of its pixels is re-cut by teaching the two channels' rows of Network A's output layer the
 # new labels on every pixel of the character (on the pair's pixels only, the two grew into other
 # channels' parts: −0.02 of mIoU on the first rig tried). An event is undone if the layer cannot draw the
@@ -356,8 +356,8 @@ print("splits made (copy, source):", made or "none (no channel was dead)")
 
 # %%
 rig_recut = copy.deepcopy(rig_split)
-recut = training.final_recuts(rig_recut, stacks, events=12)
-again = training.final_splits(rig_recut, stacks, events=3) if recut else []
+recut = refinement.final_recuts(rig_recut, stacks, events=12)
+again = refinement.final_splits(rig_recut, stacks, events=3) if recut else []
 for name, rr in (("after final_splits", rig_split), ("after final_recuts", rig_recut)):
     ev = metrics.evaluate_weights(metrics.learned_weights(rr, held["bind"]), held, poses=0)
     print(f"{name:>18}: held-out part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}")
@@ -366,7 +366,7 @@ print("pairs re-cut:", recut or "none", "| then split (copy, source):", again or
 # %% [markdown]
 # Some rigs end with no dead channel but with a weak one: two channels share a thigh, or one holds
 # scattered bits of several parts, with 1–3 % of the pixels, while two others each hold a shin and its
-# foot. With `dead_share` (the recipe's `final_weak_share`, 3 %, the stream only) the final splits
+# foot. With `dead_share` (the recipe's `events.weak_share`, 3 %, the stream only) the final splits
 # re-seed such a channel too, but keep the event only if the labels inside the character get more of
 # one colour each (the within-class colour spread over all channels falls): re-seeding a hand's own
 # channel would fuse the hand into the forearm and raise it. On four finished 64² rigs this took two
@@ -375,7 +375,7 @@ print("pairs re-cut:", recut or "none", "| then split (copy, source):", again or
 
 # %%
 rig_weak = copy.deepcopy(rig_recut)
-weak = training.final_splits(rig_weak, stacks, events=3, dead_share=0.03)
+weak = refinement.final_splits(rig_weak, stacks, events=3, dead_share=0.03)
 ev = metrics.evaluate_weights(metrics.learned_weights(rig_weak, held["bind"]), held, poses=0)
 print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part mIoU {ev['part_miou']:.3f}, "
       f"grouped {ev['grouped_channels']:.2f}")
@@ -383,13 +383,13 @@ print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part 
 # %% [markdown]
 # A rig can also end with every channel above 3 % and still two parts in one channel: then two other
 # channels share one part (a thigh), and their union is of one colour. With `merge_ratio` (the recipe's
-# `final_merge_ratio`, 1.5, the stream only) an event with no dead or weak channel frees the smaller of
+# `events.merge_ratio`, 1.5, the stream only) an event with no dead or weak channel frees the smaller of
 # the two neighbouring channels whose union is the most of one colour, where the most two-coloured
 # channel's best cut is at least 1.5 times as unlike in colour as that union, and keeps the event under the
 # same colour-spread test. On round 21's three finished benchmark rigs the ratio was 2.08 on the one with
 # a shared thigh and a fused shin + foot (0.763 → 0.849 part mIoU on other held-out characters) and
 # 0.57 and 0.65 on the two without. The trainer runs all these events (splits, re-cuts, splits) in up to
-# five rounds (`training.FINAL_ROUNDS`), each on fresh characters (`training.FINAL_SPLIT_BATCHES` batches), while a
+# five rounds (`refinement.ROUNDS`), each on fresh characters (`refinement.BATCHES` batches), while a
 # round changes the rig and the time budget has room: a round's re-cuts try each pair once, and new characters
 # and a changed rig give new candidates (a second round raised six of seven finished benchmark rigs). On a
 # finished benchmark rig with one channel over the pelvis, the chest and both upper arms, the first round on 64
@@ -397,7 +397,7 @@ print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part 
 
 # %%
 rig_merge = copy.deepcopy(rig_weak)
-freed = training.final_splits(rig_merge, stacks, events=3, dead_share=0.03, merge_ratio=1.5)
+freed = refinement.final_splits(rig_merge, stacks, events=3, dead_share=0.03, merge_ratio=1.5)
 ev = metrics.evaluate_weights(metrics.learned_weights(rig_merge, held["bind"]), held, poses=0)
 print(f"channels freed and re-seeded (copy, source): {freed or 'none'}; held-out part mIoU {ev['part_miou']:.3f}, "
       f"grouped {ev['grouped_channels']:.2f}")
@@ -416,12 +416,12 @@ print(f"channels freed and re-seeded (copy, source): {freed or 'none'}; held-out
 # - Locking the mask head (and, separately, Network B) are options of the trainer
 #   (`lock_mask_epochs`, `lock_b_epochs`); the tables above say what they did in this budget.
 # - Single channels die too; re-seeding them as splits of another channel keeps all of them in use
-#   (`reseed_every`); in the stream the recipe splits the channel that gains most from it, teaches
-#   the copy its half (`reseed_source="gain"`, `reseed_teach`) and, in the second half of the run,
-#   undoes a split unless both halves still live half an interval later (`split_trial`); after training,
+#   (`reseed.every`); in the stream the recipe splits the channel that gains most from it, teaches
+#   the copy its half (`reseed.source="gain"`, `reseed.teach`) and, in the second half of the run,
+#   undoes a split unless both halves still live half an interval later (`reseed.trial`); after training,
 #   dead channels become taught copies of the channels whose best cut is the most two-coloured
 #   (`final_splits`, `colour_cuts`; weak ones too where the labels get more of one colour,
-#   `final_weak_share`, and one of two channels sharing a part, `final_merge_ratio`), and pairs of neighbouring channels are re-cut at their colour
+#   `events.weak_share`, and one of two channels sharing a part, `events.merge_ratio`), and pairs of neighbouring channels are re-cut at their colour
 #   boundary (`final_recuts`, `recut_candidates`).
 #
 # ## Exercises

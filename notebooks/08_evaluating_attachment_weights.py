@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from deeprig_lite import baselines, characters, metrics, networks, rigging, training, viz
+from deeprig_lite import baselines, characters, metrics, networks, recipes, refinement, rigging, runs, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -48,18 +48,18 @@ POSES = 2 if SMOKE else 10  # novel poses for the rig error (RigNet protocol: 10
 SEED = 0
 
 # %%
-if (RUN / "checkpoints" / "last.pt").exists() and training.load_run(RUN)[1].size == S:
-    rig_model, cfg = training.load_run(RUN)
+if (RUN / "checkpoints" / "last.pt").exists() and runs.load_run(RUN)[1].size == S:
+    rig_model, cfg = runs.load_run(RUN)
     print(f"using the trained run in {RUN} (recipe {cfg.recipe!r})")
 else:
     run_dir = viz.fig_dir() / "08_run"
     import shutil
 
     shutil.rmtree(run_dir, ignore_errors=True)
-    res = training.train(training.TrainConfig(recipe=training.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
+    res = training.train(recipes.TrainConfig(recipe=recipes.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
                                               seed=SEED, snapshot=False), run_dir, quiet=True)
     rig_model = res["rig"].eval()
-    print(f"trained {res['step']} steps here ({training.DEFAULT_RECIPE!r} recipe, {TRAIN_MINUTES} min)")
+    print(f"trained {res['step']} steps here ({recipes.DEFAULT_RECIPE!r} recipe, {TRAIN_MINUTES} min)")
 sample = characters.generate(HELD_OUT, characters.CharacterConfig(size=S), seed=31_337, return_state=True)
 state = sample.pop("state")
 learned = metrics.learned_weights(rig_model, sample["bind"])  # (N, m, S, S)
@@ -202,13 +202,11 @@ print(f"{S}²: Network A {1e3 * t_net:.2f} ms, bone heat {1e3 * t_bh:.2f} ms per
 scale_before = rig_model.net_a.config.segments
 SCALE = scale_before or 5.0  # the rig's own superpixel scale (the recipe's 5 for a rig trained without)
 pooled = {}
-rig_model.net_a.band_in_use = False  # Network A's own weights (the band's re-cut, section 5, is off here)
-for scale in (0.0, SCALE):
+for scale in (0.0, SCALE):  # Network A's own weights (band=False: the band's re-cut, section 5, is off here)
     rig_model.net_a.config.segments = scale
-    w = metrics.learned_weights(rig_model, sample["bind"])
+    w = metrics.learned_weights(rig_model, sample["bind"], band=False)
     pooled[scale] = (w, metrics.evaluate_weights(w, sample, poses=0))
 rig_model.net_a.config.segments = scale_before
-rig_model.net_a.band_in_use = True
 for scale, (_, ev) in pooled.items():
     print(f"superpixel scale {scale:4.0f}: part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, "
           f"split {ev['split_parts']:.2f}")
@@ -237,28 +235,26 @@ plt.show()
 # pixels along a boundary into one side or the other. On good streaming rigs 6-7 % of the character's
 # pixels were wrong, and 86-91 % of those touched a part boundary (round 21). An antialiased pixel is a
 # blend of its two parts' colours, nearer in colour to the part that covers more of it — the part it is
-# labelled with. `networks.band_recut` gives each *band* pixel (one whose 3x3 neighbourhood holds another
+# labelled with. `refinement.band_recut` gives each *band* pixel (one whose 3x3 neighbourhood holds another
 # channel) to the neighbouring channel with the nearest-coloured pixel inside it (not in the band) within a
 # radius; the pixel's weights of the two channels trade places, so the partition of unity and the soft values
-# stay. Network A does this in eval mode (`NetworkAConfig.band`, `TrainConfig.a_band`: the `parts` recipe's
-# rig re-cuts within 4 pixels, in `networks.BAND_PASSES` passes; training and its events see Network A's own
-# weights). Step by step, checked against the library, and measured on the same held-out characters:
+# stay. The kept rig's weights are re-cut so (`RigModel.attachment_weights`, `TrainConfig.a_band`: the `parts`
+# recipe's rig re-cuts within 4 pixels, in `refinement.BAND_PASSES` passes; training and its events see Network A's
+# own weights). Step by step, checked against the library, and measured on the same held-out characters:
 
 # %%
-RADIUS = rig_model.net_a.config.band or 4  # the rig's own radius (the recipe's 4 for a rig trained without)
-rig_model.net_a.band_in_use = False
-own = metrics.learned_weights(rig_model, sample["bind"])  # (N, m, S, S) Network A's own weights
-rig_model.net_a.band_in_use = True
+RADIUS = rig_model.band or 4  # the rig's own radius (the recipe's 4 for a rig trained without)
+own = metrics.learned_weights(rig_model, sample["bind"], band=False)  # (N, m, S, S) Network A's own weights
 alpha = sample["bind"][:, 3]
 lab = own.argmax(1)  # (N, S, S)
 onehot = torch.nn.functional.one_hot(lab, own.shape[1]).permute(0, 3, 1, 2).float() * (alpha > 0.5)[:, None]
 band = (alpha > 0.5) & ((torch.nn.functional.max_pool2d(onehot, 3, 1, 1) > 0).sum(1) > 1)  # (N, S, S) the band
 print(f"the band holds {float(band.sum() / (alpha > 0.5).sum()):.1%} of the characters' pixels")
-recut = networks.band_recut(sample["bind"], own, RADIUS, networks.BAND_PASSES)
-if rig_model.net_a.config.band == RADIUS:  # the rig's eval mode is this re-cut
+recut = refinement.band_recut(sample["bind"], own, RADIUS, refinement.BAND_PASSES)
+if rig_model.band == RADIUS:  # the rig's weights are this re-cut
     torch.testing.assert_close(learned, recut)
 moved = recut.argmax(1) != lab
-one_pass = networks.band_recut(sample["bind"], own, RADIUS, 1)
+one_pass = refinement.band_recut(sample["bind"], own, RADIUS, 1)
 assert not ((one_pass.argmax(1) != lab) & ~band).any()  # a pass moves band pixels only (the next pass, the band it left)
 torch.testing.assert_close(recut.sum(1), own.sum(1))  # the partition of unity stays
 for name, w in (("Network A's own weights", own), (f"band re-cut within {RADIUS} px", recut)):

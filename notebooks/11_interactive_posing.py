@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from IPython.display import display
 
-from deeprig_lite import baselines, characters, metrics, rigging, training, viz, widgets
+from deeprig_lite import baselines, characters, metrics, recipes, rigging, runs, training, viz, widgets
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -88,13 +88,13 @@ w.reset()
 # sliders are then the generated rig's own joints, named by channel.
 
 # %%
-if (RUN / "checkpoints" / "last.pt").exists() and training.load_run(RUN)[1].size == S:
-    model, _ = training.load_run(RUN)
+if (RUN / "checkpoints" / "last.pt").exists() and runs.load_run(RUN)[1].size == S:
+    model, _ = runs.load_run(RUN)
     print("using", RUN)
 else:
-    res = training.train(training.TrainConfig(recipe=training.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
+    res = training.train(recipes.TrainConfig(recipe=recipes.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
                                               snapshot=False), viz.fig_dir() / "11_run", quiet=True, resume=False) \
-        if not (viz.fig_dir() / "11_run" / "checkpoints" / "last.pt").exists() else {"rig": training.load_run(viz.fig_dir() / "11_run")[0]}
+        if not (viz.fig_dir() / "11_run" / "checkpoints" / "last.pt").exists() else {"rig": runs.load_run(viz.fig_dir() / "11_run")[0]}
     model = res["rig"].eval()
 gen_w = metrics.learned_weights(model, d["bind"])[0]
 gen = rigging.Rig.from_weights(d["bind"][0], gen_w)

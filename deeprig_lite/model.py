@@ -1,0 +1,50 @@
+"""The two networks as one model (`RigModel`): Network A and Network B, how their moved layers combine, and the
+boundary band's re-cut of the weights a finished rig gives. One module, so that DistributedDataParallel sees one
+forward: a training iteration's loss (Fig. 3-13).
+
+Not to be confused with `rigging.Rig`, a posable character made from the weights.
+"""
+
+import warnings
+
+import torch
+import torch.nn as nn
+
+from . import networks, procedure, refinement
+
+
+class RigModel(nn.Module):
+    """Network A + Network B of a `recipes.TrainConfig` (resolved); `forward(stack)` is one training iteration's loss."""
+
+    def __init__(self, cfg, in_channels: int = 4):
+        super().__init__()
+        self.net_a = networks.NetworkA(m=cfg.m, in_channels=in_channels, fraction=cfg.fraction, activation=cfg.activation,
+                                       mask=cfg.mask, segments=cfg.a_segments)
+        self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
+                                             init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
+        self.band = cfg.a_band  # the radius of the band's re-cut of the weights (`attachment_weights(band=True)`)
+        self.composite = cfg.composite
+        if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
+            warnings.warn("opaque (3-channel) images carry no coverage to normalise by: using Eq. 3.2's sum", stacklevel=2)
+            self.composite = "sum"
+
+    def attachment_weights(self, bind: torch.Tensor, band: bool = True):
+        """Network A's weights of `bind (B, C, S, S)` -> `(B, m, S, S)` (with a mask head, `(weights, mask)`); with `band`,
+        in eval mode, the boundary band re-cut by colour (`refinement.band_recut`, where this rig has a radius). Training
+        and the events after training read Network A's own weights (`band=False`)."""
+        a = self.net_a(bind)
+        if not (band and self.band and not self.training):
+            return a
+        if isinstance(a, tuple):
+            return refinement.band_recut(bind, a[0], self.band), a[1]
+        return refinement.band_recut(bind, a, self.band)
+
+    def procedure(self, stack: torch.Tensor, hints=None, band: bool = False) -> procedure.ProcedureOutput:
+        """Procedure A (Fig. 3-12) with this rig's networks and compositing (`band`: with the band's re-cut)."""
+        net_a = (lambda bind, *h: self.attachment_weights(bind)) if band else self.net_a
+        return procedure.procedure_a(net_a, self.net_b, stack, hints, composite=self.composite)
+
+    def forward(self, stack: torch.Tensor, **options):
+        """`procedure.training_loss` of this rig's networks, with its compositing; `options` are that function's keyword
+        arguments (`regularizer`, `generator`)."""
+        return procedure.training_loss(self.net_a, self.net_b, stack, composite=self.composite, **options)

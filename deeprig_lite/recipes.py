@@ -1,0 +1,197 @@
+"""The training configuration (`TrainConfig`) and the named recipes: `thesis` (§3.4 as written) and `parts` (ours, the
+default). A recipe fills every field left at None; a value given explicitly (0 included) is kept.
+
+`TrainConfig` holds what a student reads first (data, sizes, the networks' variants, the optimiser, budgets) at its top
+level; the `parts` recipe's own moves are two small groups: `Reseeding` (dead channels restarted as splits during
+training, `reseeding`) and `Events` (splits and re-cuts on the finished rig, `refinement`). What each step of `parts`
+buys, and where it was measured, is the summary page of results/rig_quality.md.
+"""
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from . import procedure, skinning
+
+
+@dataclass
+class Reseeding:
+    """Re-seeding dead channels during training (`reseeding`): a channel that wins no pixels gets no gradient and
+    stays dead, so every `every` steps it is restarted as a split of a live channel. None: the recipe's."""
+
+    every: int | None = None  # steps between re-seeding events (0 = off)
+    share: float = 0.01  # a channel winning (argmax) less than this share of the characters' pixels is dead
+    until: float | None = None  # re-seeding stops at this fraction of the run
+    source: str | None = None  # the channel split: "blame" (the largest blamed error, `reseeding.channel_fit`) or "gain"
+    # (the largest split gain, `reseeding.split_gains`: how much the loss falls when its far half moves on its own)
+    teach: int | None = None  # steps on the copy's row of Network A's output layer that start it on its half (0 = off)
+    trial: float | None = None  # an event's splits are judged this fraction of `every` later: a split whose copy or source
+    # then wins less than `share` is undone (`reseeding.restore_channels`; 0 = always kept) ...
+    trial_from: float | None = None  # ... from this fraction of the run on
+
+
+@dataclass
+class Events:
+    """The events after training (`refinement`) on the rig a run keeps, on fresh training characters. None: the recipe's."""
+
+    splits: int | None = None  # up to this many split events per round (`refinement.final_splits`; 0 = off)
+    recuts: int | None = None  # up to this many boundary re-cuts per round (`refinement.final_recuts`; 0 = off)
+    weak_share: float | None = None  # a channel winning less than this share is re-seeded too, where the labels get more
+    # of one colour each (0 = only dead channels)
+    merge_ratio: float | None = None  # with no channel dead or weak, one of two channels sharing a part is freed for a
+    # channel whose best cut is this many times as two-coloured (0 = off)
+
+
+RECIPES = {
+    # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2 (Eq. 3.3), random initial transforms, Network B
+    # regressing the transforms from the whole stack, Eq. 3.2's sum
+    "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", b_design="regress", b_read_size=0,
+                   composite="sum", a_segments=0.0, a_band=0, small_size=0, small_until=0.0, ema=0.0,
+                   reseed=dict(every=0, until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
+                   events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0)),
+    # ours (results/rig_quality.md's summary page has each step's measured gain): Network B finds a keypoint and an
+    # orientation per joint (networks.KeypointNetworkB) reading the images pooled to 32², Adam at 1e-3, overlapping moved
+    # layers average (the normalized composite), Network A's logits averaged over the bind image's superpixels, a 32²
+    # size curriculum for the first half of a streamed run, dead channels re-seeded every 50 steps as taught splits
+    # ranked by gain and judged from half the run on, the rig kept is the moving average of the weights once
+    # re-seeding ends, then the events after training, and the kept rig re-cuts its boundary band by colour
+    "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", b_design="keypoints", b_read_size=32,
+                  composite="normalized", a_segments=5.0, a_band=4, small_size=32, small_until=0.5, ema=0.98,
+                  reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5, trial_from=0.5),
+                  events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5)),
+}
+# what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh characters:
+# no size curriculum, splits by blamed error (every event is at full size there), untaught, never undone, re-seeding
+# until half the run, no moving average and no events after training (results/rig_quality.md)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0,
+                           reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
+                           events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0))}
+DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; saved as `config.json`. Fields at None take the recipe's value (`resolved`)."""
+
+    recipe: str = DEFAULT_RECIPE  # a key of RECIPES
+    # data
+    data: str | None = None  # dataset .npz; None streams fresh Dataset A characters
+    size: int = 64  # image side S (streaming; a file sets its own)
+    n: int = 4  # target poses (streaming; a file sets its own)
+    alpha: float = 35.0  # streaming pose range (degrees)
+    coupling: float = 0.0  # streaming coupling
+    distal: float = 1.0  # streaming: the distal joints' pose range, a multiple of alpha's (characters.CharacterConfig.distal)
+    background: str = "none"  # streaming background (masking experiments)
+    test_fraction: float = 0.1  # fixed data: held-out share
+    test_samples: int = 32  # streaming: held-out characters
+    # the networks (§3.3)
+    m: int = 15  # weight channels
+    fraction: float = 0.75  # Network A's weights-texture size w₂ / S (§3.4.1)
+    activation: str = "softmax"  # Network A: softmax / sigmoid (the thesis's text)
+    mask: bool = False  # Network A's mask head (§3.3.2)
+    a_segments: float | None = None  # > 0: Network A's logits averaged over the bind image's superpixels of this scale
+    a_band: int | None = None  # > 0: the kept rig re-cuts its weights' boundary band by colour within this radius
+    # (refinement.band_recut; 0 = off)
+    b_design: str | None = None  # Network B: "regress" (the thesis) or "keypoints" (networks.KeypointNetworkB)
+    b_read_size: int | None = None  # the keypoint design reads larger images average-pooled to this side (0 = as they are)
+    transform: str = "rigid"  # Network B's output: rigid / affine (§3.4.1)
+    init: str | None = None  # Network B's initial transforms: random (the thesis) / identity
+    composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32)
+    # the loss and the optimiser (§3.3.5, §3.4)
+    regularizer: str | None = None  # procedure.REGULARIZERS
+    lr: float | None = None  # Adam's learning rate
+    batch_size: int | None = None  # samples per step
+    # schedule and budgets
+    epochs: int = 500  # epochs (fixed data) or epochs of steps_per_epoch steps (streaming)
+    steps_per_epoch: int = 50  # streaming: steps per "epoch"
+    max_steps: int | None = None  # stop after this many steps (a clean stop with a checkpoint)
+    max_minutes: float | None = None  # stop after this wall time (the events after training included)
+    seed: int = 0  # everything random derives from it
+    lock_b_epochs: int = 0  # staggered training (§3.4.2): Network B frozen for the first h epochs
+    lock_mask_epochs: int = 0  # staggered training: the mask head frozen for the first k epochs
+    small_size: int | None = None  # size curriculum: images larger than this side train at it first ... (0 = off)
+    small_until: float | None = None  # ... until this fraction of the run; the test set stays full size
+    ema: float | None = None  # the rig kept is the moving average of the parameters, this decay per step, from the end of
+    # re-seeding on (0 = off)
+    reseed: Reseeding = field(default_factory=Reseeding)  # dead channels during training
+    events: Events = field(default_factory=Events)  # the events after training
+    # the machine
+    prefetch: bool = True  # make the next batch on a thread while a step trains (the same batches)
+    checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
+    snapshot: bool = True  # per-epoch snapshot images
+    device: str | None = None  # None: CUDA when present
+    threads: int | None = None  # None: the config module's policy
+    extra: dict = field(default_factory=dict)  # free-form notes (e.g. the command line)
+
+    def __post_init__(self):
+        if isinstance(self.reseed, dict):  # from config.json
+            self.reseed = Reseeding(**self.reseed)
+        if isinstance(self.events, dict):
+            self.events = Events(**self.events)
+
+    def resolved(self) -> "TrainConfig":
+        """A copy with the recipe's values filled in where this one has None; with a dataset file, the recipe's values
+        for files (`FOR_FILES`) take precedence over its stream values."""
+        if self.recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {self.recipe!r}; choose from {sorted(RECIPES)}")
+        values = RECIPES[self.recipe]
+        if self.data:
+            files = FOR_FILES.get(self.recipe, {})
+            values = {**values, **files, **{g: {**values[g], **files[g]} for g in ("reseed", "events") if g in files}}
+        top = {k: values[k] for k in values if k not in ("reseed", "events") and getattr(self, k) is None}
+        groups = {g: replace(getattr(self, g), **{k: v for k, v in values[g].items() if getattr(getattr(self, g), k) is None})
+                  for g in ("reseed", "events")}
+        return replace(self, **top, **groups).validate()
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, saved: dict) -> "TrainConfig":
+        """A config from `config.json` (its own fields only: a run's file also notes `world_size`)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in saved.items() if k in names})
+
+    def validate(self) -> "TrainConfig":
+        r, e = self.reseed, self.events
+        unset = [k for k in RECIPES[self.recipe] if k not in ("reseed", "events") and getattr(self, k) is None]
+        unset += [f"{g}.{k}" for g in ("reseed", "events") for k, v in asdict(getattr(self, g)).items() if v is None]
+        if unset:
+            raise ValueError(f"{unset} are unset: call resolved() to fill them from the recipe")
+        if self.m < 1:
+            raise ValueError(f"m must be >= 1, got {self.m}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.epochs < 1 or self.steps_per_epoch < 1:
+            raise ValueError("epochs and steps_per_epoch must be >= 1")
+        if self.lr <= 0 or not math.isfinite(self.lr):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+        if self.regularizer not in procedure.REGULARIZERS:
+            raise ValueError(f"regularizer must be one of {procedure.REGULARIZERS}, got {self.regularizer!r}")
+        if self.composite not in skinning.COMPOSITES:
+            raise ValueError(f"composite must be one of {skinning.COMPOSITES}, got {self.composite!r}")
+        if self.small_size and (self.small_size < 16 or not 0 < self.small_until <= 1):
+            raise ValueError(f"small_size must be >= 16 and small_until in (0, 1], got {self.small_size}, {self.small_until}")
+        if self.b_read_size and self.b_read_size < 16:
+            raise ValueError(f"b_read_size must be 0 or >= 16, got {self.b_read_size}")
+        if self.a_band < 0:
+            raise ValueError(f"a_band (the radius of the weights' boundary band re-cut) must be >= 0, got {self.a_band}")
+        if self.a_segments < 0:
+            raise ValueError(f"a_segments (a superpixel scale) must be >= 0, got {self.a_segments}")
+        if not 0 <= self.ema < 1:
+            raise ValueError(f"ema (a decay per step) must be in [0, 1), got {self.ema}")
+        if r.every < 0 or not 0 <= r.share < 1 or r.teach < 0:
+            raise ValueError(f"reseed.every and reseed.teach must be >= 0 and reseed.share in [0, 1), got {r.every}, {r.teach}, "
+                             f"{r.share}")
+        if not 0 < r.until <= 1:
+            raise ValueError(f"reseed.until must be in (0, 1], got {r.until}")
+        if r.source not in ("blame", "gain"):
+            raise ValueError(f"reseed.source must be 'blame' or 'gain', got {r.source!r}")
+        if not 0 <= r.trial < 1 or not 0 <= r.trial_from <= 1:
+            raise ValueError(f"reseed.trial must be in [0, 1) and reseed.trial_from in [0, 1], got {r.trial}, {r.trial_from}")
+        if e.splits < 0 or e.recuts < 0:
+            raise ValueError(f"events.splits and events.recuts must be >= 0, got {e.splits}, {e.recuts}")
+        if not 0 <= e.weak_share < 0.5:
+            raise ValueError(f"events.weak_share (a share of the pixels) must be in [0, 0.5), got {e.weak_share}")
+        if e.merge_ratio < 0:
+            raise ValueError(f"events.merge_ratio (a ratio of two colour contrasts) must be >= 0 (0 = off), got {e.merge_ratio}")
+        return self

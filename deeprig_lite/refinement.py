@@ -1,0 +1,339 @@
+"""The events after training (our addition): moves on the finished rig that Network A's weights alone judge, on fresh
+training characters, and the boundary band's re-cut of the kept rig's weights.
+
+After training, in up to `ROUNDS` rounds (`after_training`), each on `BATCHES` fresh batches:
+- `final_splits`: a dead (or weak) channel becomes the far side of the channel whose best straight cut is the most unlike
+  in colour (`colour_cuts`, Otsu's between-class variance), only Network A's output row of the copy taught;
+- `final_recuts`: two neighbouring channels whose boundary fell inside a part are re-cut at their colour boundary
+  (`recut_candidates`); then the splits again, for a channel the re-cuts left dead.
+Network B is not changed. And in eval mode the kept rig gives each pixel of a boundary between two channels to the
+neighbouring channel nearest it in colour (`band_recut`, `model.RigModel.attachment_weights`).
+These read the bind image's colours: they need parts that differ in colour.
+"""
+
+import copy
+import math
+import time
+
+import torch
+import torch.nn.functional as F
+
+from . import procedure, reseeding
+
+BATCHES = 8  # the events judge and teach on this many batches of fresh training characters (64 in the stream)
+TEACH_STEPS = 100  # teaching steps of a split's copy
+ROUNDS = 5  # rounds of the events, each on fresh batches, while one changes the rig and the time budget has room for another
+SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with the splits on ...
+RECUT_SECONDS = 20.0  # ... and this much earlier with the re-cuts on ...
+ROUND_SECONDS = 15.0  # ... and this much more for each further round (the events took 15-28 s on 64 characters at 64²)
+BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gains most; a third adds nothing)
+
+
+def seconds_needed(cfg) -> float:
+    """Seconds a time budget keeps for the events after training of a resolved `recipes.TrainConfig` (0 where they are off)."""
+    e = cfg.events
+    if not (e.splits or e.recuts):
+        return 0.0
+    return SPLIT_SECONDS * bool(e.splits) + RECUT_SECONDS * bool(e.recuts) + ROUND_SECONDS * (ROUNDS - 1)
+
+
+def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) -> dict:
+    """The events after training on `rig` (the rig a run keeps, changed in place) with `cfg.events` of a resolved
+    `recipes.TrainConfig`. `batch_stack(k)` gives training batch k as an input stack `(B, n+1, C, S, S)`; the rounds read
+    batches `first`, `first + 1`, ... (ones the run has not drawn). `time_left()`: seconds left of the budget (None: no
+    budget); a round that changed nothing ends them, as does a budget too short for another round like the last.
+    `say(text)` reports progress. Returns `{"final_splits": pairs, "final_recuts": pairs, "final_rounds": rounds}`."""
+    e, share = cfg.events, cfg.reseed.share
+    made, recut, rounds = [], [], 0
+
+    def splits(stacks, seed):
+        return final_splits(rig, stacks, e.splits, share, TEACH_STEPS, seed=seed, merge_ratio=e.merge_ratio,
+                            dead_share=e.weak_share) if e.splits else []
+
+    for rnd in range(ROUNDS):
+        t_round = time.perf_counter()
+        stacks = torch.cat([batch_stack(first + BATCHES * rnd + k) for k in range(BATCHES)])
+        if say is not None:
+            say(f"events after training, round {rnd + 1}, on {len(stacks)} fresh characters (splits {e.splits}, "
+                f"re-cuts {e.recuts}) ...")
+        seed = cfg.seed * 7919 + first + 2 * rnd
+        made_r = splits(stacks, seed)
+        recut_r = final_recuts(rig, stacks, e.recuts, share) if e.recuts else []
+        if recut_r:  # a channel the re-cuts left dead splits too
+            made_r += splits(stacks, seed + 1)
+        made, recut, rounds = made + made_r, recut + recut_r, rounds + 1
+        if not (made_r or recut_r) or (time_left is not None and time_left() < 1.25 * (time.perf_counter() - t_round)):
+            break
+    return {"final_splits": made, "final_recuts": recut, "final_rounds": rounds}
+
+
+def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tuple(i / 20 for i in range(2, 19)),
+                channels=None) -> tuple:
+    """Per channel, how unlike in colour the two sides of its best straight cut are, and where that cut is:
+    the channel's argmax region (inside the character) is cut across its principal axis as `split_targets`
+    cuts it, at each far fraction of `fractions`, and the cut kept is the one with the largest between-side
+    variance of the bind image's colours, n₁n₂/n² · |μ₁ − μ₂|² (Otsu 1979). A channel that holds two parts
+    of different colours (a shin and its foot) scores high, with its cut at their boundary; one part, or
+    one of two channels sharing a part, scores low. A bottom-up grouping cue, like the superpixels: it
+    needs parts to differ in colour (true of Dataset A's parts and of most cartoon characters).
+    bind `(B, 4, S, S)` premultiplied, weights `(B, m, S, S)` -> the mean contrast over the batch `(m,)`
+    and each sample's best far fraction `(B, m)` (for `split_targets`' `cuts`); only the `channels` given are scored (None: all,
+    the others 0)."""
+    B, m, H, W = weights.shape
+    fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
+    colour = procedure.straight_colours(bind).flatten(2).transpose(1, 2)  # (B, S·S, 3)
+    f = torch.tensor(fractions, dtype=weights.dtype, device=weights.device)  # (F,)
+    contrast = torch.zeros(B, m, dtype=weights.dtype, device=weights.device)
+    best = torch.full((B, m), 0.5, dtype=weights.dtype, device=weights.device)
+    lab = procedure.labels(weights)  # (B, S, S)
+    for j in range(m) if channels is None else channels:  # a short loop over the channels; each sorts its pixels along its axis at once
+        sel, along = reseeding.principal_axis(weights, fg, j, lab)  # (B, S, S) the region, (B, S, S) distance past its centroid
+        k = sel.flatten(1).sum(1)  # (B,) the region's pixels
+        order = along.masked_fill(~sel, -math.inf).flatten(1).argsort(1, descending=True)  # (B, S·S) the far end first
+        cs = torch.gather(colour * sel.flatten(1)[..., None], 1, order[..., None].expand(-1, -1, 3)).cumsum(1)  # (B, S·S, 3)
+        n1 = (f[None] * k[:, None]).round().clamp(min=1).minimum((k - 1).clamp_min(1)[:, None].to(f.dtype)).long()  # (B, F)
+        far = torch.gather(cs, 1, (n1 - 1)[..., None].expand(-1, -1, 3))  # (B, F, 3) the colour sums of the far sides
+        total = cs[:, -1:]  # (B, 1, 3)
+        n1f, kf = n1.to(f.dtype), k.to(f.dtype)[:, None]
+        gap = far / n1f[..., None] - (total - far) / (kf - n1f).clamp_min(1)[..., None]  # (B, F, 3) μ₁ − μ₂
+        score = n1f * (kf - n1f) / kf.square().clamp_min(1) * gap.square().sum(-1)  # (B, F)
+        score = torch.where((k >= 8)[:, None], score, torch.zeros_like(score))  # a region of a few pixels has no cut
+        contrast[:, j], at = score.max(1)
+        best[:, j] = torch.where(contrast[:, j] > 0, f[at], best[:, j])  # (no contrast: the centroid's half)
+    return contrast.mean(0), best
+
+
+
+
+def _merged_pairs(weights: torch.Tensor, fg: torch.Tensor, live: torch.Tensor, skip: set):
+    """Yield `(i, j, merged)` for each pair i < j of live neighbouring channels not in `skip`, `merged` `(B, m, S, S)` the weights
+    with channel j's given to i. Neighbours: their argmax regions (inside the character, fg `(B, 1, S, S)`) touch on at least
+    3 pixels per character at 64² (1.5 at 32²)."""
+    B, m, S = weights.shape[0], weights.shape[1], weights.shape[-1]
+    won = procedure.hard_weights(weights) * fg  # (B, m, S, S)
+    touch = torch.einsum("bihw,bjhw->ij", won, F.max_pool2d(won, 3, 1, 1)) >= 3 * B * S / 64  # (m, m) pixels of i next to j
+    for i in range(m):  # a short loop over the pairs that touch (a few dozen)
+        for j in range(i + 1, m):
+            if live[i] and live[j] and touch[i, j] and (i, j) not in skip:
+                merged = weights.clone()
+                merged[:, i] += merged[:, j]
+                merged[:, j] = 0
+                yield i, j, merged
+
+
+def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tensor, skip: set) -> tuple | None:
+    """The two neighbouring live channels whose union is the most of one colour: `(i, j, contrast)`, `colour_cuts`' contrast of
+    the union (channel j's pixels given to i), or None. Neighbours: `_merged_pairs`."""
+    best = None
+    for i, j, merged in _merged_pairs(weights, procedure.bind_foreground(bind[:, None]), live, skip):
+        c = float(colour_cuts(bind, merged, channels=[i])[0][i])
+        if best is None or c < best[2]:
+            best = (i, j, c)
+    return best
+
+
+def _won_shares(rig, stacks: torch.Tensor) -> tuple:
+    """Network A's weights of the bind images of `stacks` `(N, m, S, S)` (no gradients) and each channel's share of the pixels it
+    wins `(m,)` (`reseeding.channel_shares`). The events after training judge by these alone: Network B and the renderer are
+    not run (they were 30 % of the events' time)."""
+    with torch.no_grad():
+        a = rig.net_a(stacks[:, 0])
+    weights = a[0] if isinstance(a, tuple) else a
+    return weights, reseeding.channel_shares(weights, procedure.bind_foreground(stacks)).cpu()
+
+
+def final_splits(rig, stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 10, seed: int = 0,
+                 merge_ratio: float = 0.0, dead_share: float | None = None) -> list:
+    """Split events on a trained rig: up to `events` times, a dead channel (winning less than `min_share` of the pixels of
+    `stacks`, fresh training stacks `(N, 1+n, C, S, S)`) is re-seeded as a copy of the live channel whose best cut is the
+    most unlike in colour (`colour_cuts`), and taught the far side of that cut on each character (`reseeding.teach_split`:
+    only the copy's row of Network A's output layer learns, on every pixel of the character; the pixels outside the
+    source's region are taught to keep their labels — a weak or freed channel's own old pixels to go to the channel next
+    in line there —, so that the copy does not rise above other channels). Network B's rows of the copy are the source's,
+    exactly, so the copy moves with it. No other training follows: the weights separate the parts, the reconstruction
+    stays about what it was. An event after which the copy or its source wins less than `min_share` is undone, and that
+    source is not split again.
+    With `merge_ratio` > 0, an event with no dead (or weak) channel frees one first: of the two neighbouring channels
+    whose union is the most of one colour (two channels sharing one part), the smaller, where the best cut's contrast is
+    at least `merge_ratio` times that union's; the freed channel is a live one, so the event is judged as a weak
+    channel's is, below. With `dead_share` above `min_share` (below it, or None, means `min_share`) a *weak* channel,
+    winning less than `dead_share`, is re-seeded too (one of two channels sharing a thigh, or scattered bits of several
+    parts), but such an event is kept only if the within-class colour spread of the labels inside the character falls
+    (`_colour_spread` over all channels): re-seeding a small part's own channel would fuse the part into its neighbour. A
+    channel made or split by a kept event is not weak again. Stops when no channel is dead or weak (and none is freed).
+    Returns the `(dead, source)` pairs kept."""
+    fg = procedure.bind_foreground(stacks)
+    made, failed, merges_failed, was = [], [], set(), rig.training
+    dead_share = max(min_share, dead_share or 0.0)
+    rig.eval()
+    weights, share = _won_shares(rig, stacks)
+    inside = fg[:, 0] > 0.5  # (N, S, S)
+    colour = procedure.straight_colours(stacks[:, 0])  # (N, 3, S, S)
+    m = share.shape[0]
+    for event in range(events):
+        share_d = share.clone()  # a channel a kept event made or split is not weak
+        share_d[[c for pair in made for c in pair]] = dead_share
+        dead = bool((share_d < dead_share).any())
+        if not dead and merge_ratio <= 0:
+            break
+        contrast, at = colour_cuts(stacks[:, 0], weights)  # (m,), (N, m)
+        contrast[failed] = -1.0  # a source whose split failed is not split again
+        freed, merge = [], None
+        if not dead:
+            live = share >= min_share
+            merge = _one_colour_pair(weights, stacks[:, 0], live, merges_failed)
+            if merge is None or float(contrast.masked_fill(~live, -1.0).max()) < merge_ratio * merge[2]:
+                break
+            freed = [merge[1] if share[merge[1]] <= share[merge[0]] else merge[0]]  # the smaller of the two is freed
+        before = copy.deepcopy(rig.state_dict())
+        pairs = reseeding.reseed_dead_channels(rig, None, share_d, contrast.cpu(), dead_share, max_new=1, noise=0.0, seed=seed + event,
+                                               freed=freed)
+        if not pairs or contrast[pairs[0][1]] < 0:
+            rig.load_state_dict(before)
+            break
+        copies = [d for d, _ in pairs]
+        with torch.no_grad():
+            target, where = reseeding.split_targets(weights, fg, pairs, cuts={d: at[:, k] for d, k in pairs})
+            # a copy's own old pixels (a weak or freed channel's) go to the channel next in line there: its row is its source's now
+            gone = torch.tensor(copies, device=weights.device)
+            next_best = procedure.labels(weights.index_fill(1, gone, 0.0))  # (N, S, S)
+            target = torch.where(~where & torch.isin(target, gone), next_best, target)
+        with torch.enable_grad():
+            reseeding.teach_split(rig.net_a, stacks[:, 0], target, inside, copies, teach_steps)
+        after, share_after = _won_shares(rig, stacks)
+        (d, k), = pairs
+        kept_partner = merge is None or min(share_after[merge[0]], share_after[merge[1]]) >= min_share
+        if share[d] >= min_share:  # a weak channel, not a dead one: kept only if the labels get more of one colour each
+            spread = [float(_colour_spread(colour, procedure.labels(w), range(m), inside)) for w in (weights, after)]
+            kept_partner = kept_partner and spread[1] < spread[0]
+        if share_after[d] < min_share or share_after[k] < min_share or not kept_partner:  # the copy took its source's whole region,
+            rig.load_state_dict(before)  # or won nothing, or the merged pair's other channel lost its pixels
+            if merge is not None:
+                merges_failed.add(merge[:2])
+            else:
+                failed.append(k)
+            continue
+        made.append((d, k))
+        weights, share = after, share_after
+    rig.train(was)
+    return made
+
+
+def _colour_spread(colour: torch.Tensor, lab: torch.Tensor, channels: tuple, region: torch.Tensor) -> torch.Tensor:
+    """The within-class sum of squares of the colours `(B, 3, S, S)` of the labels `channels` of `lab` `(B, S, S)` inside `region`
+    `(B, S, S)`, summed over the batch: how far the classes are from being one colour each."""
+    total = colour.new_zeros(())
+    for c in channels:  # two channels
+        sel = ((lab == c) & region)[:, None].to(colour.dtype)  # (B, 1, S, S)
+        mean = (colour * sel).sum((2, 3)) / sel.sum((2, 3)).clamp_min(1)  # (B, 3)
+        total = total + ((colour - mean[..., None, None]).square() * sel).sum()
+    return total
+
+
+def recut_candidates(bind: torch.Tensor, weights: torch.Tensor, live: torch.Tensor, skip: set = frozenset()) -> list:
+    """Re-cuts of two neighbouring live channels: their union (channel j's pixels given to i)
+    cut across its principal axis at its best colour cut (`colour_cuts`), each side going to the channel that holds more of it
+    on that character. Two channels whose boundary fell inside a part (the foot's channel also holds the lower shin) are re-cut at
+    the parts' colour boundary. Returns `(ratio, i, j, target, region)` sorted by `ratio`, the two
+    channels' colour spread (`_colour_spread`) after the re-cut over before it; `target` `(B, S, S)` the labels with the re-cut
+    (the current ones elsewhere), `region` `(B, S, S)` the union's pixels. Neighbours: `_merged_pairs`; pairs in `skip` are left out.
+    bind `(B, 4, S, S)` premultiplied, weights `(B, m, S, S)`, live `(m,)` bool."""
+    fg = procedure.bind_foreground(bind[:, None])  # (B, 1, S, S)
+    inside = fg[:, 0] > 0.5
+    lab = procedure.labels(weights)  # (B, S, S)
+    colour = procedure.straight_colours(bind)  # (B, 3, S, S)
+    out = []
+    for i, j, merged in _merged_pairs(weights, fg, live, skip):
+        _, at = colour_cuts(bind, merged, channels=[i])  # (B, m) the union's best cut
+        cut, mask = reseeding.split_targets(merged, fg, [(j, i)], cuts={j: at[:, i]})  # (B, S, S): its far side j, the near side i
+        region = mask & inside
+        far = (cut == j) & region
+        near = region & ~far
+        kept = (far & (lab == j)).sum((1, 2)) + (near & (lab == i)).sum((1, 2))  # (B,) pixels that keep their channel ...
+        swapped = (far & (lab == i)).sum((1, 2)) + (near & (lab == j)).sum((1, 2))  # ... or would with the sides swapped
+        far = far ^ ((swapped > kept)[:, None, None] & region)
+        target = torch.where(region, torch.where(far, j, i), lab)
+        ratio = _colour_spread(colour, target, (i, j), region) / _colour_spread(colour, lab, (i, j), region).clamp_min(1e-9)
+        out.append((float(ratio), i, j, target, region))
+    out.sort(key=lambda c: c[0])
+    return out
+
+
+def final_recuts(rig, stacks: torch.Tensor, events: int, min_share: float = 0.01, teach_steps: int = 30, ratio: float = 0.9,
+                 min_change: float = 0.02, min_gain: float = 0.02) -> list:
+    """Boundary events on a trained rig, after `final_splits`: up to `events` times, the pair of
+    neighbouring channels whose re-cut at their colour boundary (`recut_candidates`) leaves them the most of one colour each —
+    their colour spread falls below `ratio` of what it was, and at least `min_change` of the pair's pixels change channel — is
+    re-cut: both channels' rows of Network A's output layer learn the re-cut labels (`reseeding.teach_split`, on every pixel of the
+    character, so that the two do not take other channels' pixels). Network B is not changed. The event is undone (and the pair not
+    tried again) if either channel then wins less than `min_share` of the pixels of `stacks` (fresh training stacks
+    `(N, 1+n, C, S, S)`), or if Network A's argmax agrees with the re-cut labels on less than `min_gain` more of the pair's pixels
+    than before (the output layer cannot draw that boundary). Returns the `(i, j)` pairs re-cut."""
+    inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (N, S, S)
+    made, tried, was = [], set(), rig.training
+    rig.eval()
+    weights, share = _won_shares(rig, stacks)  # (N, m, S, S), (m,)
+    for _ in range(events):
+        lab = procedure.labels(weights)  # (N, S, S)
+        cands = [c for c in recut_candidates(stacks[:, 0], weights, share >= min_share, tried) if c[0] < ratio
+                 and float(((c[3] != lab) & c[4]).sum()) >= min_change * float(c[4].sum())]
+        if not cands:
+            break
+        _, i, j, target, region = cands[0]
+        tried.add((i, j))
+        before = copy.deepcopy(rig.state_dict())
+        with torch.enable_grad():
+            reseeding.teach_split(rig.net_a, stacks[:, 0], target, inside, [i, j], teach_steps)
+        after, share_after = _won_shares(rig, stacks)
+        agree = [float((labels == target)[region].float().mean()) for labels in (lab, procedure.labels(after))]
+        if share_after[i] < min_share or share_after[j] < min_share or agree[1] - agree[0] < min_gain:
+            rig.load_state_dict(before)
+            continue
+        made.append((i, j))
+        weights, share = after, share_after
+    rig.train(was)
+    return made
+
+
+def band_recut(bind: torch.Tensor, weights: torch.Tensor, radius: int = 4, passes: int = BAND_PASSES) -> torch.Tensor:
+    """The weights' boundary band re-cut by colour (our addition), the last step of the kept rig's weights.
+
+    `bind (B, C, S, S)` (RGBA premultiplied, or opaque RGB), `weights (B, m, S, S)` -> weights of the same shape. A *band*
+    pixel is one of the character whose 3x3 neighbourhood holds another channel's pixels (argmax labels). It goes to the
+    channel, of those in that neighbourhood, that has the pixel nearest to it in colour among its *inside* (not band) pixels
+    within `radius`; where that is another channel than its own, the pixel's weights of the two channels trade places (the
+    partition of unity and the soft values stay). `passes` times, each on the labels the last one left. Why: the superpixels
+    that Network A pools over merge the antialiased pixels along a boundary into one side or the other, and 86-91 % of a
+    good rig's wrong pixels touch a boundary; an antialiased pixel is a blend of the two parts' colours, nearer
+    to the part that covers more of it, which is the part it is labelled with."""
+    B, m, S, W = weights.shape
+    if bind.shape[0] != B or bind.shape[-2:] != weights.shape[-2:]:
+        raise ValueError(f"bind {tuple(bind.shape)} and weights {tuple(weights.shape)} must agree in batch and size")
+    if radius < 1 or passes < 0:
+        raise ValueError(f"radius must be >= 1 and passes >= 0, got {radius}, {passes}")
+    rgba = bind.shape[1] == 4
+    colour = procedure.straight_colours(bind) if rgba else bind[:, :3]  # (B, 3, S, W)
+    inside_char = bind[:, 3] > 0.5 if rgba else torch.ones_like(bind[:, 0], dtype=torch.bool)  # (B, S, W)
+    r, inf = radius, torch.tensor(float("inf"), dtype=colour.dtype, device=colour.device)
+    colour_p = F.pad(colour, (r, r, r, r))  # (B, 3, S+2r, W+2r)
+    for _ in range(passes):
+        lab = procedure.labels(weights)  # (B, S, W)
+        onehot = F.one_hot(lab, m).permute(0, 3, 1, 2).to(colour.dtype) * inside_char[:, None]  # (B, m, S, W)
+        near = F.max_pool2d(onehot, 3, 1, 1) > 0  # (B, m, S, W) the channels in each 3x3 neighbourhood
+        band = inside_char & (near.sum(1) > 1)  # (B, S, W)
+        inner = torch.where(inside_char & ~band, lab, m)  # (B, S, W) label of each inside pixel; m: none
+        inner_p = F.pad(inner[:, None].float(), (r, r, r, r), value=m)[:, 0].long()  # (B, S+2r, W+2r)
+        dist = torch.full((B, m + 1, S, W), float("inf"), dtype=colour.dtype, device=colour.device)
+        for dy in range(2 * r + 1):  # a short loop over the window's offsets: (2r+1)² batched steps
+            for dx in range(2 * r + 1):
+                d = (colour_p[:, :, dy:dy + S, dx:dx + W] - colour).square().sum(1)  # (B, S, W)
+                dist.scatter_reduce_(1, inner_p[:, None, dy:dy + S, dx:dx + W], d[:, None], "amin")
+        dist = torch.where(near, dist[:, :m], inf)  # (B, m, S, W) only channels next to the pixel
+        best = dist.min(1).indices  # (B, S, W)
+        move = band & torch.isfinite(dist).any(1) & (best != lab)  # (B, S, W)
+        if not move.any():
+            break
+        w_own, w_best = weights.gather(1, lab[:, None]), weights.gather(1, best[:, None])  # (B, 1, S, W)
+        swapped = weights.scatter(1, lab[:, None], w_best).scatter(1, best[:, None], w_own)
+        weights = torch.where(move[:, None], swapped, weights)
+    return weights

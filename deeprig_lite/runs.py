@@ -1,0 +1,116 @@
+"""Run directories: atomic checkpoints, reading them back to resume, and loading the rig a run keeps.
+
+A run directory holds `config.json` (the full `recipes.TrainConfig`), `history.jsonl` (one JSON object per epoch:
+`epoch`, `step`, `train_loss`, `test_loss`, `collapse`, `channels_2pct`, `seconds`, and part metrics when the data has
+ground truth; a last record for the kept rig where it differs from the last epoch's), `steps.jsonl` (the loss of every
+step, and its re-seeding events), `loss.png`, `snapshots/` and `checkpoints/last.pt`.
+
+A checkpoint holds the training state (`model`, `optimizer`, RNG states, `step`, `history`, the re-seeding state, the
+moving average `average`) and, under `kept`, the one model the run's weights come from: the rig after the events after
+training where they ran, else the moving average where the run keeps one, else the last step's rig — with its name.
+"""
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from .model import RigModel
+from .recipes import TrainConfig
+
+KEPT_FROM = ("events after training", "moving average", "last step")  # what `kept` can be, best first
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot go on (non-finite loss, bad checkpoint): the message says why and where."""
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save to `path` through a temporary file and a rename: a run killed while saving keeps its last checkpoint."""
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
+    """Read a checkpoint to resume `cfg`'s run; a corrupt file, one made by an older deeprig-lite or one made with
+    another configuration is a clear error."""
+    path = Path(path)
+    if not path.exists():
+        raise TrainingError(f"no checkpoint at {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise TrainingError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e}); delete it to start again") from e
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise TrainingError(f"checkpoint {path} is not a deeprig-lite checkpoint")
+    if "kept" not in ck:
+        raise TrainingError(f"checkpoint {path} was made by an older deeprig-lite: its rig loads (load_run), but the run cannot "
+                            f"be resumed; start a fresh run")
+    if cfg is not None:
+        keys = ("m", "n", "size", "mask", "transform", "b_design", "fraction", "activation", "data", "recipe", "seed")
+        diff = {k: (ck["config"].get(k), getattr(cfg, k)) for k in keys if ck["config"].get(k) != getattr(cfg, k)}
+        if diff:
+            raise TrainingError(f"checkpoint {path} was made with another configuration: "
+                                + ", ".join(f"{k}={a!r} there, {b!r} now" for k, (a, b) in diff.items()))
+    return ck
+
+
+def kept(ck: dict) -> tuple:
+    """`(state_dict, what it is)` of the rig a checkpoint keeps (one of `KEPT_FROM`)."""
+    if "kept" in ck:
+        return ck["kept"]["state"], ck["kept"]["from"]
+    # checkpoints of older deeprig-lite: the same order, under their old names, and a buffer Network A no longer has
+    state, source = next((ck[k], name) for k, name in zip(("final_model", "ema_model", "model"), KEPT_FROM) if ck.get(k))
+    return {k: v for k, v in state.items() if k != "net_a.active"}, source
+
+
+# the neutral values of the options older runs' config.json may name that change the networks' shapes (retired: see
+# results/rig_quality.md, "Tried and retired"); a run that used one cannot be loaded here
+_RETIRED_SHAPES = {"a_width": 16, "a_norm": False}
+# older config.json files: flat names of what is now in the groups
+_FLAT = {"reseed_every": ("reseed", "every"), "reseed_share": ("reseed", "share"), "reseed_until": ("reseed", "until"),
+         "reseed_source": ("reseed", "source"), "reseed_teach": ("reseed", "teach"), "split_trial": ("reseed", "trial"),
+         "split_trial_from": ("reseed", "trial_from"), "final_splits": ("events", "splits"),
+         "final_recuts": ("events", "recuts"), "final_weak_share": ("events", "weak_share"),
+         "final_merge_ratio": ("events", "merge_ratio")}
+# what runs saved before a recipe field existed did instead (their config.json lacks it)
+_BEFORE = dict(composite="sum", b_read_size=0, small_size=0, small_until=0.0, a_segments=0.0, ema=0.0, a_band=0,
+               reseed=dict(until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
+               events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0))
+
+
+def read_config(run_dir) -> TrainConfig:
+    """The `TrainConfig` of a run directory (older runs' flat `config.json` too)."""
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    saved = json.loads(path.read_text())
+    used = {k: saved[k] for k, neutral in _RETIRED_SHAPES.items() if k in saved and saved[k] != neutral}
+    if used:
+        raise TrainingError(f"{run_dir} was trained with {used}, options since retired; `git show ba7c9b3:deeprig_lite/training.py` "
+                            f"has the code that loads it")
+    groups = {g: {**_BEFORE[g], **(saved.get(g) or {})} for g in ("reseed", "events")}
+    for flat, (group, name) in _FLAT.items():
+        if flat in saved and saved[flat] is not None:
+            groups[group][name] = saved[flat]
+    if groups["reseed"].get("source") not in (None, "blame", "gain"):
+        groups["reseed"]["source"] = "blame"  # retired in-training sources: the rig loads all the same
+    return TrainConfig.from_dict({**_BEFORE, **saved, **groups})
+
+
+def load_run(run_dir, device="cpu") -> tuple:
+    """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel`."""
+    run_dir = Path(run_dir)
+    cfg = read_config(run_dir)
+    path = run_dir / "checkpoints" / "last.pt"
+    if not path.exists():
+        raise TrainingError(f"no checkpoint at {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise TrainingError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e})") from e
+    rig = RigModel(cfg, in_channels=ck.get("in_channels", 4))
+    rig.load_state_dict(kept(ck)[0])
+    return rig.to(device).eval(), cfg

@@ -1,0 +1,15 @@
+"""What several test modules share: a tiny training configuration and a run's per-step log."""
+
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+# the events after training and the band's re-cut off unless a test turns them on: they change the rig after the run,
+# which the tests of training would count
+SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3,
+             events=dict(splits=0, recuts=0), a_band=0)
+
+
+def losses(run) -> list:
+    """The records of a run's `steps.jsonl`."""
+    return [json.loads(line) for line in (Path(run) / "steps.jsonl").read_text().splitlines()]

@@ -1,0 +1,461 @@
+import copy
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from deeprig_lite import characters, metrics, networks, procedure, recipes, refinement, reseeding, runs, training
+from deeprig_lite.model import RigModel
+
+from helpers import ROOT, SMALL, losses
+
+
+class _PartsNetworkA(torch.nn.Module):
+    """A test double of Network A for one fixed set of characters: its features are the one-hot true part labels (and
+    the `extra` feature maps `(N, k, S, S)`, if any), and its output layer (`weights_out`, what `teach_split` trains) starts
+    with channel `owner[p]` holding part p; it can give any channel any set of parts."""
+
+    def __init__(self, parts, owner, extra=None):
+        super().__init__()
+        feats = torch.nn.functional.one_hot(parts + 1, 16).permute(0, 3, 1, 2).float()  # (N, 16, S, S): background, 15 parts
+        self.feats = 10.0 * (feats if extra is None else torch.cat([feats, extra], 1))
+        m = len(owner)
+        self.weights_out = torch.nn.Conv2d(self.feats.shape[1], m, 1)
+        with torch.no_grad():
+            self.weights_out.weight.zero_()
+            self.weights_out.weight[owner, 1 + torch.arange(15), 0, 0] = 1.0
+            self.weights_out.bias.zero_()
+        self.config = type("Config", (), {"m": m, "segments": 0})()
+
+    def features(self, bind):
+        return self.feats
+
+    def output_logits(self, feats, size):
+        return self.weights_out(feats)
+
+    def row_inputs(self, feats, bind):
+        return feats
+
+    def weight_logits(self, logits, bind):
+        return logits
+
+    def forward(self, bind):
+        return torch.softmax(self.weight_logits(self.output_logits(self.features(bind), bind.shape[-2:]), bind), 1)
+
+
+def test_the_events_judge_by_network_as_weights_alone():
+    d = characters.generate(4, characters.CharacterConfig(size=32, n=2), seed=6)
+    stacks = training.stack_of(d)
+    torch.manual_seed(0)
+    rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 6}).resolved()).eval()
+    weights, share = refinement._won_shares(rig, stacks)
+    with torch.no_grad():
+        out = rig.procedure(stacks)
+    torch.testing.assert_close(weights, out.weights)
+    torch.testing.assert_close(share, reseeding.channel_fit(out, stacks)[0])
+    torch.testing.assert_close(share.sum(), torch.tensor(1.0))
+
+
+def test_colour_cuts_find_the_channel_that_holds_two_parts_and_cut_it_at_their_boundary():
+    from deeprig_lite import characters
+
+    d = characters.generate(6, characters.CharacterConfig(size=64), seed=5)
+    names = d["part_names"]
+    w = characters.idealised_weights(d["parts"])  # (6, 15, S, S) the true parts ...
+    shin, foot, hand, arm, chest = (names.index(k) for k in ("r_shin", "r_foot", "l_hand", "l_forearm", "chest"))
+    w[:, shin] += w[:, foot]  # ... with the foot in the shin's channel
+    w[:, foot] = 0
+    w[:, arm] += w[:, hand]  # ... and the hand in the forearm's
+    w[:, hand] = 0
+    contrast, at = refinement.colour_cuts(d["bind"], w)
+    assert contrast.shape == (15,) and at.shape == (6, 15)
+    assert set(torch.argsort(contrast, descending=True)[:2].tolist()) == {shin, arm}, contrast  # the two fused channels first
+    assert contrast[foot] == 0 and contrast[hand] == 0  # channels with no region have no cut
+    # the cut each sample asks for gives the copy (almost) the foot: split_targets with the per-sample fractions
+    target, mask = reseeding.split_targets(w, d["bind"][:, 3:4], [(foot, shin)], cuts={foot: at[:, shin]})
+    copy, true_foot = target == foot, d["parts"] == foot
+    iou = (copy & true_foot).sum((1, 2)) / (copy | true_foot).sum((1, 2))
+    assert (iou > 0.6).all(), iou
+    half, _ = reseeding.split_targets(w, d["bind"][:, 3:4], [(foot, shin)])  # the centroid's cut gives it much of the shin too
+    iou_half = ((half == foot) & true_foot).sum((1, 2)) / ((half == foot) | true_foot).sum((1, 2))
+    assert iou.mean() > iou_half.mean() + 0.2, (iou, iou_half)
+    # a one-colour region scores nothing whatever the cut: two channels that share a one-colour character
+    flat = torch.zeros(1, 4, 16, 16)
+    flat[0, :, 2:14, 6:10] = torch.tensor([0.8, 0.2, 0.2, 1.0])[:, None, None]
+    two = torch.zeros(1, 2, 16, 16)
+    two[0, 0, 2:14] = 1.0
+    assert float(refinement.colour_cuts(flat, two)[0][0]) < 1e-10
+    flat[0, :3, 10:14, 6:10] = torch.tensor([0.1, 0.1, 0.9])[:, None, None]  # its far end another colour: a high score, cut there
+    c, f = refinement.colour_cuts(flat, two)
+    assert float(c[0]) > 0.1 and abs(float(f[0, 0]) - 16 / 48) < 0.06, (c, f)
+
+
+def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_channel():
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot = names.index("l_shin"), names.index("l_foot")
+    rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    owner = torch.arange(15)  # channel j holds part j, the shin's channel the foot too, and the foot's channel nothing
+    owner[foot] = shin
+    rig.net_a = _PartsNetworkA(d["parts"], owner)
+    a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
+    b_last, rows = reseeding._joint_rows(rig.net_b, [foot])
+    made = refinement.final_splits(rig, stacks, events=3, min_share=0.01, teach_steps=10, seed=1)
+    assert made == [(foot, shin)], made  # the dead channel split the two-coloured shin + foot ...
+    with torch.no_grad():
+        lab = rig.procedure(stacks).weights.argmax(1)
+    copy, true_foot = lab == foot, d["parts"] == foot
+    iou = (copy & true_foot).sum((1, 2)) / (copy | true_foot).sum((1, 2))
+    assert iou.mean() > 0.7, iou  # ... at the colour boundary: the copy is (nearly) the foot
+    assert refinement.final_splits(rig, stacks, events=3) == []  # nothing dead now: nothing made
+    keep = torch.ones(15, dtype=torch.bool)
+    keep[foot] = False
+    assert torch.equal(rig.net_a.weights_out.weight[keep], a_before["weights_out.weight"][keep])  # only the copy's row learned
+    _, rows_src = reseeding._joint_rows(rig.net_b, [shin])
+    torch.testing.assert_close(b_last.bias[rows], b_last.bias[rows_src])  # Network B moves the copy as its source
+
+
+def test_final_splits_teach_the_copy_on_the_whole_character_or_on_its_sources_pixels(monkeypatch):
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot = names.index("l_shin"), names.index("l_foot")
+    inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (8, S, S)
+    seen, teach = [], reseeding.teach_split
+    monkeypatch.setattr(training, "teach_split", lambda net_a, bind, target, mask, *a: (seen.append((mask, target)), teach(net_a, bind, target,
+                                                                                                                             mask, *a))[1])
+    results = {}
+    for teach_on in ("character", "source"):
+        rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+        owner = torch.arange(15)
+        owner[foot] = shin
+        rig.net_a = _PartsNetworkA(d["parts"], owner)
+        with torch.no_grad():
+            lab = rig.net_a(stacks[:, 0]).argmax(1)  # (8, S, S) the labels before
+        source = inside & (lab == shin)  # the shin channel's pixels: shin and foot
+        assert source.sum() > (inside & (d["parts"] == shin)).sum()
+        seen.clear()
+        results[teach_on] = refinement.final_splits(rig, stacks, events=1, teach_steps=10, seed=1, teach_on=teach_on)
+        (mask, target), = seen
+        assert torch.equal(mask, inside if teach_on == "character" else source), teach_on
+        assert torch.equal(target[inside & ~source], lab[inside & ~source])  # outside the source: the labels as they were
+        assert set(target[source].unique().tolist()) == {shin, foot}  # the source's pixels: its two sides
+    assert results["character"] == results["source"] == [(foot, shin)]
+    with pytest.raises(ValueError, match="teach_on"):
+        refinement.final_splits(rig, stacks, events=1, teach_on="everywhere")
+
+
+def _foot_channel_on_the_chest(rows: int):
+    """Eight 32² characters, their stacks, and a rig whose shin channel holds the foot too while the foot's channel shares the chest
+    with the chest's channel on the image's upper `rows` (`_PartsNetworkA`): `(d, stacks, shin, foot, chest, rig)`."""
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
+    names = d["part_names"]
+    shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
+    rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    upper = (torch.arange(32)[:, None] < rows).float().expand(8, 1, 32, 32)  # (8, 1, S, S) the upper rows of the image
+    owner = torch.arange(15)
+    owner[foot] = shin
+    rig.net_a = _PartsNetworkA(d["parts"], owner, extra=upper)  # a 17th feature: the upper rows ...
+    with torch.no_grad():
+        rig.net_a.weights_out.weight[foot, 1 + chest, 0, 0] = 1.0  # ... where the foot's channel wins the chest's upper part
+        rig.net_a.weights_out.weight[foot, 16, 0, 0] = 0.1
+    return d, training.stack_of(d), shin, foot, chest, rig
+
+
+def test_final_splits_free_one_of_two_channels_sharing_a_part_for_a_two_coloured_one_with_merge_ratio():
+    d, stacks, shin, foot, chest, rig = _foot_channel_on_the_chest(rows=11)
+    with torch.no_grad():
+        out = rig.procedure(stacks)
+    share, _ = reseeding.channel_fit(out, stacks)
+    assert (share >= 0.01).all() and share[foot] < share[chest]  # no channel dead: without merges nothing is made
+    assert refinement.final_splits(copy.deepcopy(rig), stacks, events=3) == []
+    made = refinement.final_splits(rig, stacks, events=3, merge_ratio=3.0)
+    assert made and made[0] == (foot, shin), made  # the smaller chest channel is freed and splits the shin + foot
+    with torch.no_grad():
+        lab = rig.procedure(stacks).weights.argmax(1)
+    true_foot, true_chest = d["parts"] == foot, d["parts"] == chest
+    assert ((lab == foot) & true_foot).sum() / true_foot.sum() > 0.6  # the freed channel is the foot now ...
+    assert ((lab == chest) & true_chest).sum() / true_chest.sum() > 0.9  # ... and the chest is one channel's again
+
+
+def test_final_splits_with_a_weak_share_re_seed_a_weak_channel_only_where_the_labels_get_more_of_one_colour():
+    d, stacks, shin, foot, chest, rig = _foot_channel_on_the_chest(rows=10)  # the foot's channel: a strip of the chest
+    with torch.no_grad():
+        share = reseeding.channel_fit(rig.procedure(stacks), stacks)[0]
+    assert 0.01 <= share[foot] < 0.05 and share.min() >= 0.01, share  # weak, not dead: the default leaves it
+    assert refinement.final_splits(copy.deepcopy(rig), stacks, events=3) == []
+    made = refinement.final_splits(rig, stacks, events=3, dead_share=0.05)
+    assert made == [(foot, shin)], made  # the weak channel splits the two-coloured shin + foot, once
+    with torch.no_grad():
+        lab = rig.procedure(stacks).weights.argmax(1)
+    true_foot, true_chest = d["parts"] == foot, d["parts"] == chest
+    assert ((lab == foot) & true_foot).sum() / ((lab == foot) | true_foot).sum() > 0.6  # the copy is the foot now ...
+    assert ((lab == chest) & true_chest).sum() / true_chest.sum() > 0.9  # ... and the chest is one channel's again
+    # a rig whose every part has a channel: re-seeding its small hands and feet would fuse them into their neighbours
+    whole = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    whole.net_a = _PartsNetworkA(d["parts"], torch.arange(15))
+    before = copy.deepcopy(whole.state_dict())
+    assert refinement.final_splits(whole, stacks, events=3, dead_share=0.05) == []
+    assert refinement.final_splits(whole, stacks, events=3, dead_share=0.05, merge_ratio=1.5) == []  # nor is a part freed (the recipe's)
+    assert all(torch.equal(v, whole.state_dict()[k]) for k, v in before.items())
+
+
+def test_final_recuts_move_a_boundary_that_fell_inside_a_part_to_the_parts_colour_boundary():
+    from deeprig_lite import characters
+
+    d = characters.generate(8, characters.CharacterConfig(size=64, n=2), seed=11)
+    stacks = training.stack_of(d)
+    names = d["part_names"]
+    shin, foot = names.index("l_shin"), names.index("l_foot")
+    true = torch.nn.functional.one_hot(d["parts"] + 1, 16).permute(0, 3, 1, 2)[:, 1:].float()  # (8, 15, S, S) the true parts
+    sel, along = reseeding.principal_axis(true, procedure.bind_foreground(stacks), shin)
+    lower = (sel & (along > 0)).float()[:, None]  # (8, 1, S, S) the shin's far half, a 17th feature ...
+    rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 64, "m": 15}).resolved())
+    rig.net_a = _PartsNetworkA(d["parts"], torch.arange(15), extra=lower)
+    with torch.no_grad():
+        rig.net_a.weights_out.weight[foot, 16, 0, 0] = 2.0  # ... where the foot's channel wins: the boundary is inside the shin
+    a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
+
+    def ious():
+        with torch.no_grad():
+            lab = rig.procedure(stacks).weights.argmax(1)
+        return [float(((lab == p) & (d["parts"] == p)).sum() / ((lab == p) | (d["parts"] == p)).sum()) for p in (shin, foot)]
+
+    assert max(ious()) < 0.75
+    made = refinement.final_recuts(rig, stacks, events=4, teach_steps=30)
+    assert (shin, foot) in made, made  # the pair was re-cut ...
+    assert min(ious()) > 0.9, ious()  # ... at the colour boundary between the shin and the foot
+    moved = sorted({c for pair in made for c in pair})
+    keep = torch.ones(15, dtype=torch.bool)
+    keep[moved] = False
+    assert torch.equal(rig.net_a.weights_out.weight[keep], a_before["weights_out.weight"][keep])  # only the pairs' rows learned
+    rig.net_a.load_state_dict(a_before)  # a re-cut the output layer cannot draw is undone: one step leaves it short of min_gain
+    before = {k: v.clone() for k, v in rig.state_dict().items()}
+    assert refinement.final_recuts(rig, stacks, events=1, teach_steps=1, min_gain=0.5) == []
+    assert all(torch.equal(v, before[k]) for k, v in rig.state_dict().items())
+
+
+def test_a_final_split_that_takes_its_source_s_whole_region_is_undone(tmp_path):
+    rig = training.train(recipes.TrainConfig(epochs=2, **{**SMALL, "size": 32, "m": 6}), tmp_path / "run", quiet=True)["rig"]
+    from deeprig_lite import characters
+
+    stacks = training.stack_of(characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11))
+    rig.eval()
+    with torch.no_grad():
+        share, _ = reseeding.channel_fit(rig.procedure(stacks), stacks)
+    assert (share < 0.01).any()  # (a short run leaves dead channels) ...
+    before = {k: v.clone() for k, v in rig.state_dict().items()}
+    made = refinement.final_splits(rig, stacks, events=3, teach_steps=10)
+    with torch.no_grad():
+        share_after, _ = reseeding.channel_fit(rig.procedure(stacks), stacks)
+    for d, k in made:  # ... what was kept left both halves alive; what was not is undone
+        assert share_after[d] >= 0.01 and share_after[k] >= 0.01
+    if not made:
+        assert all(torch.equal(v, before[k]) for k, v in rig.state_dict().items())
+
+
+def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_path, monkeypatch):
+    calls, seen, changes = [], [], True
+
+    def spy(rig, stacks, events, min_share, teach_steps, seed=0, merge_ratio=0.0, dead_share=None):  # the wiring only (tested above)
+        calls.append((stacks.shape, events, min_share, teach_steps, dead_share, merge_ratio))
+        seen.append(float(stacks.sum()))
+        with torch.no_grad():
+            rig.net_a.weights_out.bias[3] += 1.0  # a change the kept rig must carry
+        return [(3, 0)] if changes else []
+
+    def spy_recuts(rig, stacks, events, min_share):  # after the splits, on the same stacks
+        assert float(rig.net_a.weights_out.bias[3].detach()) == calls[-1][-1]  # (the split rig)
+        assert float(stacks.sum()) == seen[-1]
+        calls.append((stacks.shape, events, min_share))
+        return [(1, 2)] if changes else []
+
+    def spy_splits(*args, **kwargs):
+        made = spy(*args, **kwargs)
+        calls[-1] += (float(args[0].net_a.weights_out.bias[3].detach()),)
+        return made
+
+    monkeypatch.setattr(training, "final_splits", spy_splits)
+    monkeypatch.setattr(training, "final_recuts", spy_recuts)
+    cfg = recipes.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5, "final_weak_share": 0.04,
+                                                                   "final_merge_ratio": 2.5})
+    res = training.train(cfg, tmp_path / "run", quiet=True)
+    shape = torch.Size([refinement.BATCHES * SMALL["batch_size"], 3, 4, 16, 16])
+    # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead), the splits with the weak share and the
+    # merge ratio; a round that changed the rig is followed by another (FINAL_ROUNDS) on fresh batches
+    teach = refinement.TEACH_STEPS  # (not reseed_teach's 7)
+    one_round = [(shape, 2, cfg.reseed_share, teach, 0.04, 2.5), (shape, 5, cfg.reseed_share), (shape, 2, cfg.reseed_share, teach, 0.04, 2.5)]
+    rounds = refinement.ROUNDS
+    assert rounds >= 2 and [c[:6] for c in calls] == one_round * rounds
+    assert seen[0] == seen[1] != seen[2] == seen[3]  # the second round's characters are new
+    last, before = res["history"][-1], res["history"][-2]
+    assert [list(p) for p in last["final_splits"]] == [[3, 0]] * 2 * rounds and [list(p) for p in last["final_recuts"]] == [[1, 2]] * rounds
+    assert last["step"] == before["step"] and "test_loss" in last and "final_splits" not in before and last["final_rounds"] == rounds
+    assert json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])["final_splits"] == [[3, 0]] * 2 * rounds
+    kept = runs.load_run(tmp_path / "run")[0].state_dict()  # the split rig is what the run keeps ...
+    for k, v in res["rig"].state_dict().items():
+        assert torch.equal(kept[k], v), k
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    trained = (ck.get("ema_model") or ck["model"])["net_a.weights_out.bias"][3]  # ... and the rig training ended with is kept too
+    assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 2.0 * rounds) < 1e-5
+    calls.clear()  # a round that changes nothing is the last (and re-cuts that change nothing call no second splits)
+    changes = False
+    res = training.train(cfg, tmp_path / "still", quiet=True)
+    assert [c[:6] for c in calls] == one_round[:2] and "final_splits" not in res["history"][-1]
+    calls.clear()  # a budget with no room left for a round as long as the first: one round
+    changes = True
+    monkeypatch.setattr(training, "final_recuts", lambda *a, **k: (time.sleep(1.0), spy_recuts(*a, **k))[1])
+    res = training.train(dataclasses.replace(cfg, epochs=1_000_000, max_minutes=0.05), tmp_path / "budget", quiet=True)
+    assert res["history"][-1]["final_rounds"] == 1 and [c[:6] for c in calls] == one_round
+    calls.clear()  # off: no call, no record
+    parts, on_file = recipes.TrainConfig(recipe="parts").resolved(), recipes.TrainConfig(recipe="parts", data="x.npz").resolved()
+    assert (parts.final_splits, parts.final_recuts, parts.final_weak_share, parts.final_merge_ratio) == (3, 12, 0.03, 1.5)  # the
+    assert (on_file.final_splits, on_file.final_recuts, on_file.final_weak_share, on_file.final_merge_ratio) == (0, 0, 0.0, 0.0)
+    # recipe's, in the stream, not on a file
+    res = training.train(recipes.TrainConfig(epochs=1, **{**SMALL, "m": 6}), tmp_path / "off", quiet=True)
+    assert calls == [] and all("final_splits" not in h and "final_recuts" not in h for h in res["history"])
+
+
+def test_a_time_budget_keeps_room_for_the_events_after_training():
+    want = training.FINAL_EVAL_SECONDS + refinement.SPLIT_SECONDS + refinement.RECUT_SECONDS
+    want += refinement.ROUND_SECONDS * (refinement.ROUNDS - 1)
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 10 + 20 + 15 per further round
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0).resolved()) == min(want, 90.0) == 90.0  # at most 15 %
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=1.0).resolved()) == 9.0
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0, final_recuts=0).resolved()) == want - refinement.RECUT_SECONDS
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 10.0  # no events: the closing
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, data="x.npz").resolved()) == 10.0  # evaluation's 10 s
+    assert training.event_reserve(recipes.TrainConfig().resolved()) == 0.0  # no budget
+
+
+@pytest.mark.parametrize("field, value, msg", [
+    ("composite", "over", "composite must be one of"),
+    ("gain_cuts", (0.3, 1.0), "gain_cuts must be fractions"),
+    ("gain_steps", 0, "gain_steps and gain_samples must be >= 1"),
+    ("gain_size", -1, "gain_size >= 0"),
+    ("hard_from", 0.0, "hard_from and reseed_until"),
+    ("reseed_until", 1.5, "hard_from and reseed_until"),
+    ("edge_sigma", 0.0, "edge_sigma > 0"),
+    ("reseed_teach", -1, "reseed_teach must be >= 0"),
+    ("reseed_trial", -1, "reseed_trial must be >= 0"),
+    ("reseed_source", "area", "reseed_source must be"),
+    ("final_splits", -1, "final_splits .* must be >= 0"),
+    ("final_recuts", -1, "final_recuts .* must be >= 0"),
+    ("final_weak_share", 0.6, r"final_weak_share \(a share of the pixels\) must be in"),
+    ("final_merge_ratio", -1.0, r"final_merge_ratio \(a ratio of two colour contrasts\) must be >= 0"),
+    ("a_lr", 0.0, "a_lr must be a positive number"),
+    ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
+    ("b_pivot", -0.1, "b_pivot must be >= 0"),
+    ("refine_b", "both", "refine_b must be"),
+    ("refine_lr", 0.0, "refine_lr > 0"),
+    ("grow_from", 20, "grow_from must be in"),
+])
+
+
+def test_the_band_re_cut_is_the_kept_rig_s_only_and_leaves_training_and_its_events_as_they_were(tmp_path, monkeypatch):
+    seen = []
+    real_splits = refinement.final_splits
+
+    def spy(rig, *args, **kwargs):  # the events after training see Network A's own weights
+        seen.append(rig.net_a.band_in_use)
+        return real_splits(rig, *args, **kwargs)
+
+    monkeypatch.setattr(training, "final_splits", spy)
+    base = {**SMALL, "m": 6, "final_splits": 2, "ema": 0.9, "reseed_until": 0.5}
+    runs = {band: training.train(recipes.TrainConfig(epochs=2, seed=1, **{**base, "a_band": band}), tmp_path / f"band_{band}", quiet=True)
+            for band in (0, 3)}
+    assert seen and not any(seen)
+    off, on = runs[0]["rig"], runs[3]["rig"]
+    for k, v in off.state_dict().items():  # the same training, the same events: the same parameters
+        torch.testing.assert_close(on.state_dict()[k], v, rtol=0, atol=0, msg=k)
+    assert on.net_a.band_in_use and on.net_a.config.band == 3 and off.net_a.config.band == 0
+    held = characters.generate(3, characters.CharacterConfig(size=16, n=2), seed=99)
+    own = metrics.learned_weights(off, held["bind"])
+    recut = metrics.learned_weights(on, held["bind"])
+    torch.testing.assert_close(recut, refinement.band_recut(held["bind"], own, 3, refinement.BAND_PASSES))
+    assert not torch.equal(recut.argmax(1), own.argmax(1))  # (it moved pixels here: 3 of 146)
+    loaded = runs.load_run(tmp_path / "band_3")[0]  # a saved run comes back with its band
+    torch.testing.assert_close(metrics.learned_weights(loaded, held["bind"]), recut)
+    last = runs[3]["history"][-1]  # the last record is the kept rig's, with the band
+    assert last["band"] == 3 and last["step"] == runs[3]["history"][-2]["step"] and "band" not in runs[0]["history"][-1]
+    with pytest.raises(ValueError, match="a_band .* must be >= 0"):
+        recipes.TrainConfig(a_band=-1).resolved()
+    resolved = [recipes.TrainConfig(recipe=r, data=d).resolved().a_band for r, d in (("parts", None), ("parts", "x.npz"), ("thesis", None))]
+    assert resolved == [4, 4, 0]  # the recipe's, in the stream and on a file (round 22: 0.907 -> 0.971 there)
+
+
+def _two_colour_bind(S=16, boundary=8, blend=None):
+    """An opaque-alpha RGBA bind image: red left of column `boundary`, blue from it on; `blend` (a red share) on that column."""
+    bind = torch.zeros(1, 4, S, S)
+    bind[0, 0, :, :boundary] = 1.0
+    bind[0, 2, :, boundary:] = 1.0
+    if blend is not None:
+        bind[0, :3, :, boundary] = torch.tensor([blend, 0.0, 1 - blend])[:, None]
+    bind[0, 3] = 1.0
+    return bind
+
+
+def _soft_split(S, column, m=3):
+    """Weights `(1, m, S, S)`: channel 0 left of `column`, channel 1 from it on (0.8 / 0.15 / 0.05), channel 2 nowhere."""
+    w = torch.full((1, m, S, S), 0.05)
+    w[0, 0], w[0, 1] = 0.15, 0.15
+    w[0, 0, :, :column], w[0, 1, :, column:] = 0.8, 0.8
+    return w / w.sum(1, keepdim=True)
+
+
+def test_band_recut_moves_a_boundary_one_pixel_off_onto_the_colour_boundary_and_keeps_the_partition():
+    S = 16
+    bind = _two_colour_bind(S, boundary=8)
+    for column in (7, 9):  # the weights' boundary a pixel left of the colour boundary, and a pixel right of it
+        w = _soft_split(S, column)
+        out = refinement.band_recut(bind, w, radius=3, passes=1)
+        assert (out.argmax(1)[0, :, :8] == 0).all() and (out.argmax(1)[0, :, 8:] == 1).all()
+        torch.testing.assert_close(out.sum(1), w.sum(1))  # the partition of unity stays
+        moved = (out != w).any(1)[0]
+        assert moved[:, min(column, 8):max(column, 8)].all() and moved.sum() == S  # only the wrong column: its two channels trade
+        torch.testing.assert_close(out[0, :, 0, 7 if column == 9 else 8].sort().values, w[0, :, 0, 0].sort().values)
+    aligned = _soft_split(S, 8)
+    assert torch.equal(refinement.band_recut(bind, aligned), aligned)  # weights already on the colour boundary: untouched
+    # an antialiased column goes to the colour it is nearer, from the other side: 70 % red -> the red channel, 30 % -> the blue one
+    for blend, want, column in ((0.7, 0, 8), (0.3, 1, 9)):
+        w = _soft_split(S, column)
+        assert (w.argmax(1)[0, :, 8] != want).all()
+        assert (refinement.band_recut(_two_colour_bind(S, 8, blend), w, 3, 1).argmax(1)[0, :, 8] == want).all()
+    # outside the character (alpha 0) nothing moves, and an opaque RGB image works as one whose alpha is 1
+    clear = bind.clone()
+    clear[:, 3] = 0
+    assert torch.equal(refinement.band_recut(clear, _soft_split(S, 7)), _soft_split(S, 7))
+    torch.testing.assert_close(refinement.band_recut(bind[:, :3], _soft_split(S, 7)), refinement.band_recut(bind, _soft_split(S, 7)))
+    with pytest.raises(ValueError, match="radius must be >= 1"):
+        refinement.band_recut(bind, w, radius=0)
+    with pytest.raises(ValueError, match="must agree in batch and size"):
+        refinement.band_recut(bind, w[..., :8])
+
+
+def test_network_a_re_cuts_its_band_in_eval_mode_only_while_band_in_use():
+    d = characters.generate(2, characters.CharacterConfig(size=32, n=1), seed=1)
+    torch.manual_seed(0)
+    net = networks.NetworkA(m=5, segments=5.0, band=3)
+    plain = networks.NetworkA(m=5, segments=5.0)
+    plain.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(net.train()(d["bind"]), plain.train()(d["bind"]))  # training mode: Network A's own weights
+        own = plain.eval()(d["bind"])
+        torch.testing.assert_close(net.eval()(d["bind"]), refinement.band_recut(d["bind"], own, 3, refinement.BAND_PASSES))
+        net.band_in_use = False
+        torch.testing.assert_close(net(d["bind"]), own)
+    assert networks.config_dict(net)["band"] == 3
+    with pytest.raises(ValueError, match="band .* must be >= 0"):
+        networks.NetworkA(m=5, band=-1)
