@@ -172,3 +172,20 @@ def test_idealised_weights_are_one_hot_of_the_labels(batch):
 def test_bad_configuration(kw, msg):
     with pytest.raises(ValueError, match=msg):
         ch.generate(1, ch.CharacterConfig(**kw))
+
+
+def test_streaming_is_deterministic_and_fresh_across_workers():
+    cfg = ch.CharacterConfig(size=32, n=2)
+    s = ch.StreamingDatasetA(batch_size=3, config=cfg, seed=5)
+    b0, b1 = s.batch(0), s.batch(1)
+    assert not torch.equal(b0["bind"], b1["bind"])  # fresh characters every batch
+    assert torch.equal(ch.StreamingDatasetA(3, cfg, seed=5).batch(1)["targets"], b1["targets"])
+    assert not torch.equal(ch.StreamingDatasetA(3, cfg, seed=6).batch(0)["bind"], b0["bind"])
+    loader = torch.utils.data.DataLoader(s, batch_size=None, num_workers=2)
+    got = []
+    for k, b in enumerate(loader):
+        got.append(b["bind"])
+        if k == 3:
+            break
+    for k in range(4):  # two workers, interleaved back into stream order
+        assert torch.equal(got[k], s.batch(k)["bind"])

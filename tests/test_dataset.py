@@ -84,20 +84,3 @@ def test_split_indices():
     assert np.array_equal(te, ds.split_indices(100, 0.1, seed=0)[1])
     with pytest.raises(ValueError):
         ds.split_indices(1)
-
-
-def test_streaming_is_deterministic_and_fresh_across_workers():
-    cfg = ch.CharacterConfig(size=32, n=2)
-    s = ds.StreamingDatasetA(batch_size=3, config=cfg, seed=5)
-    b0, b1 = s.batch(0), s.batch(1)
-    assert not torch.equal(b0["bind"], b1["bind"])  # fresh characters every batch
-    assert torch.equal(ds.StreamingDatasetA(3, cfg, seed=5).batch(1)["targets"], b1["targets"])
-    assert not torch.equal(ds.StreamingDatasetA(3, cfg, seed=6).batch(0)["bind"], b0["bind"])
-    loader = torch.utils.data.DataLoader(s, batch_size=None, num_workers=2)
-    got = []
-    for k, b in enumerate(loader):
-        got.append(b["bind"])
-        if k == 3:
-            break
-    for k in range(4):  # two workers, interleaved back into stream order
-        assert torch.equal(got[k], s.batch(k)["bind"])

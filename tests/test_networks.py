@@ -103,6 +103,19 @@ def test_gradients_reach_every_parameter_of_both_networks():
             assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
+@pytest.mark.parametrize("make,msg", [
+    (lambda: nw.NetworkA(m=0), "m \\(weight channels\\) must be >= 1"),
+    (lambda: nw.NetworkA(fraction=0.0), "fraction"),
+    (lambda: nw.NetworkA(fraction=1.5), "fraction"),
+    (lambda: nw.NetworkA(activation="relu"), "activation"),
+    (lambda: nw.NetworkA(m=3)(torch.rand(1, 4, 8, 8)), "smaller than Network A's receptive field"),
+    (lambda: nw.NetworkB(m=3, n=2)(torch.rand(1, 3, 4, 8, 8)), "smaller than Network B's receptive field"),
+    (lambda: nw.NetworkB(m=3, n=2)(torch.rand(1, 4, 4, 32, 32)), "n\\+1=3"),
+    (lambda: nw.NetworkB(m=0, n=2), "m and n must be >= 1"),
+    (lambda: nw.NetworkB(transform="skew"), "transform"),
+    (lambda: nw.NetworkB(init="zeros"), "init"),
+    (lambda: pr.training_loss(nw.NetworkA(m=2), nw.NetworkB(m=2, n=1), torch.rand(1, 2, 4, 32, 32), "bogus"), "regularizer"),
+])
 def test_bad_configuration_is_a_clear_error(make, msg):
     with pytest.raises(ValueError, match=msg):
         make()

@@ -1,24 +1,13 @@
-import copy
-import dataclasses
-import json
-import os
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import pytest
 import torch
 
-from deeprig_lite import characters, metrics, networks, procedure, recipes, refinement, reseeding, runs, training
-from deeprig_lite.model import RigModel
+from deeprig_lite import characters, networks, procedure
 
-from helpers import ROOT, SMALL, losses
 
 
 def test_refinement_through_the_renderer_recovers_perturbed_transforms():
-    from deeprig_lite import characters, procedure, skinning, transforms
+    from deeprig_lite import skinning, transforms
 
     S = 32
     d = characters.generate(2, characters.CharacterConfig(size=S, n=2), seed=5)
@@ -79,21 +68,6 @@ def test_regularizers_are_zero_exactly_when_the_text_says():
     g = lambda: torch.Generator().manual_seed(0)
     assert procedure.training_loss(Pinned(), b2, s, "equivariance", generator=g())[1]["reg"] > 1e-4
     assert procedure.training_loss(Uniform(), b2, s, "equivariance", generator=g())[1]["reg"] < 1e-3
-
-
-@pytest.mark.parametrize("make,msg", [
-    (lambda: networks.NetworkA(m=0), "m \\(weight channels\\) must be >= 1"),
-    (lambda: networks.NetworkA(fraction=0.0), "fraction"),
-    (lambda: networks.NetworkA(fraction=1.5), "fraction"),
-    (lambda: networks.NetworkA(activation="relu"), "activation"),
-    (lambda: networks.NetworkA(m=3)(torch.rand(1, 4, 8, 8)), "smaller than Network A's receptive field"),
-    (lambda: networks.NetworkB(m=3, n=2)(torch.rand(1, 3, 4, 8, 8)), "smaller than Network B's receptive field"),
-    (lambda: networks.NetworkB(m=3, n=2)(torch.rand(1, 4, 4, 32, 32)), "n\\+1=3"),
-    (lambda: networks.NetworkB(m=0, n=2), "m and n must be >= 1"),
-    (lambda: networks.NetworkB(transform="skew"), "transform"),
-    (lambda: networks.NetworkB(init="zeros"), "init"),
-    (lambda: procedure.training_loss(networks.NetworkA(m=2), networks.NetworkB(m=2, n=1), torch.rand(1, 2, 4, 32, 32), "bogus"), "regularizer"),
-])
 
 
 @pytest.mark.parametrize("mask", [False, True])

@@ -1,20 +1,15 @@
 import copy
 import dataclasses
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
 
-from deeprig_lite import characters, metrics, networks, procedure, recipes, refinement, reseeding, runs, training
+from deeprig_lite import characters, metrics, procedure, recipes, refinement, reseeding, runs, training
 from deeprig_lite.model import RigModel
 
-from helpers import ROOT, SMALL, losses
+from helpers import SMALL
 
 
 class _PartsNetworkA(torch.nn.Module):
@@ -64,8 +59,6 @@ def test_the_events_judge_by_network_as_weights_alone():
 
 
 def test_colour_cuts_find_the_channel_that_holds_two_parts_and_cut_it_at_their_boundary():
-    from deeprig_lite import characters
-
     d = characters.generate(6, characters.CharacterConfig(size=64), seed=5)
     names = d["part_names"]
     w = characters.idealised_weights(d["parts"])  # (6, 15, S, S) the true parts ...
@@ -98,8 +91,6 @@ def test_colour_cuts_find_the_channel_that_holds_two_parts_and_cut_it_at_their_b
 
 
 def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_channel():
-    from deeprig_lite import characters
-
     d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
     stacks = training.stack_of(d)
     names = d["part_names"]
@@ -125,41 +116,33 @@ def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_
     torch.testing.assert_close(b_last.bias[rows], b_last.bias[rows_src])  # Network B moves the copy as its source
 
 
-def test_final_splits_teach_the_copy_on_the_whole_character_or_on_its_sources_pixels(monkeypatch):
+def test_final_splits_teach_the_copy_on_the_whole_character(monkeypatch):
     d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
     stacks = training.stack_of(d)
     names = d["part_names"]
     shin, foot = names.index("l_shin"), names.index("l_foot")
     inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (8, S, S)
     seen, teach = [], reseeding.teach_split
-    monkeypatch.setattr(training, "teach_split", lambda net_a, bind, target, mask, *a: (seen.append((mask, target)), teach(net_a, bind, target,
-                                                                                                                             mask, *a))[1])
-    results = {}
-    for teach_on in ("character", "source"):
-        rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
-        owner = torch.arange(15)
-        owner[foot] = shin
-        rig.net_a = _PartsNetworkA(d["parts"], owner)
-        with torch.no_grad():
-            lab = rig.net_a(stacks[:, 0]).argmax(1)  # (8, S, S) the labels before
-        source = inside & (lab == shin)  # the shin channel's pixels: shin and foot
-        assert source.sum() > (inside & (d["parts"] == shin)).sum()
-        seen.clear()
-        results[teach_on] = refinement.final_splits(rig, stacks, events=1, teach_steps=10, seed=1, teach_on=teach_on)
-        (mask, target), = seen
-        assert torch.equal(mask, inside if teach_on == "character" else source), teach_on
-        assert torch.equal(target[inside & ~source], lab[inside & ~source])  # outside the source: the labels as they were
-        assert set(target[source].unique().tolist()) == {shin, foot}  # the source's pixels: its two sides
-    assert results["character"] == results["source"] == [(foot, shin)]
-    with pytest.raises(ValueError, match="teach_on"):
-        refinement.final_splits(rig, stacks, events=1, teach_on="everywhere")
+    monkeypatch.setattr(reseeding, "teach_split", lambda net_a, bind, target, mask, *a: (seen.append((mask, target)),
+                                                                                         teach(net_a, bind, target, mask, *a))[1])
+    rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 15}).resolved())
+    owner = torch.arange(15)
+    owner[foot] = shin
+    rig.net_a = _PartsNetworkA(d["parts"], owner)
+    with torch.no_grad():
+        lab = rig.net_a(stacks[:, 0]).argmax(1)  # (8, S, S) the labels before
+    source = inside & (lab == shin)  # the shin channel's pixels: shin and foot
+    assert source.sum() > (inside & (d["parts"] == shin)).sum()
+    assert refinement.final_splits(rig, stacks, events=1, teach_steps=10, seed=1) == [(foot, shin)]
+    (mask, target), = seen
+    assert torch.equal(mask, inside)  # every pixel of the character is taught ...
+    assert torch.equal(target[inside & ~source], lab[inside & ~source])  # ... outside the source: the labels as they were
+    assert set(target[source].unique().tolist()) == {shin, foot}  # the source's pixels: its two sides
 
 
 def _foot_channel_on_the_chest(rows: int):
     """Eight 32² characters, their stacks, and a rig whose shin channel holds the foot too while the foot's channel shares the chest
     with the chest's channel on the image's upper `rows` (`_PartsNetworkA`): `(d, stacks, shin, foot, chest, rig)`."""
-    from deeprig_lite import characters
-
     d = characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11)
     names = d["part_names"]
     shin, foot, chest = names.index("l_shin"), names.index("l_foot"), names.index("chest")
@@ -213,8 +196,6 @@ def test_final_splits_with_a_weak_share_re_seed_a_weak_channel_only_where_the_la
 
 
 def test_final_recuts_move_a_boundary_that_fell_inside_a_part_to_the_parts_colour_boundary():
-    from deeprig_lite import characters
-
     d = characters.generate(8, characters.CharacterConfig(size=64, n=2), seed=11)
     stacks = training.stack_of(d)
     names = d["part_names"]
@@ -249,8 +230,6 @@ def test_final_recuts_move_a_boundary_that_fell_inside_a_part_to_the_parts_colou
 
 def test_a_final_split_that_takes_its_source_s_whole_region_is_undone(tmp_path):
     rig = training.train(recipes.TrainConfig(epochs=2, **{**SMALL, "size": 32, "m": 6}), tmp_path / "run", quiet=True)["rig"]
-    from deeprig_lite import characters
-
     stacks = training.stack_of(characters.generate(8, characters.CharacterConfig(size=32, n=2), seed=11))
     rig.eval()
     with torch.no_grad():
@@ -287,16 +266,17 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
         calls[-1] += (float(args[0].net_a.weights_out.bias[3].detach()),)
         return made
 
-    monkeypatch.setattr(training, "final_splits", spy_splits)
-    monkeypatch.setattr(training, "final_recuts", spy_recuts)
-    cfg = recipes.TrainConfig(epochs=2, reseed_teach=7, **{**SMALL, "m": 6, "final_splits": 2, "final_recuts": 5, "final_weak_share": 0.04,
-                                                                   "final_merge_ratio": 2.5})
+    monkeypatch.setattr(refinement, "final_splits", spy_splits)
+    monkeypatch.setattr(refinement, "final_recuts", spy_recuts)
+    cfg = recipes.TrainConfig(epochs=2, reseed=dict(teach=7), **{**SMALL, "m": 6, "events": dict(splits=2, recuts=5, weak_share=0.04,
+                                                                                                  merge_ratio=2.5)})
     res = training.train(cfg, tmp_path / "run", quiet=True)
     shape = torch.Size([refinement.BATCHES * SMALL["batch_size"], 3, 4, 16, 16])
     # the splits, the re-cuts, and the splits again (for a channel the re-cuts left dead), the splits with the weak share and the
     # merge ratio; a round that changed the rig is followed by another (FINAL_ROUNDS) on fresh batches
-    teach = refinement.TEACH_STEPS  # (not reseed_teach's 7)
-    one_round = [(shape, 2, cfg.reseed_share, teach, 0.04, 2.5), (shape, 5, cfg.reseed_share), (shape, 2, cfg.reseed_share, teach, 0.04, 2.5)]
+    teach = refinement.TEACH_STEPS  # (not reseed.teach's 7)
+    share = cfg.reseed.share
+    one_round = [(shape, 2, share, teach, 0.04, 2.5), (shape, 5, share), (shape, 2, share, teach, 0.04, 2.5)]
     rounds = refinement.ROUNDS
     assert rounds >= 2 and [c[:6] for c in calls] == one_round * rounds
     assert seen[0] == seen[1] != seen[2] == seen[3]  # the second round's characters are new
@@ -308,7 +288,8 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     for k, v in res["rig"].state_dict().items():
         assert torch.equal(kept[k], v), k
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
-    trained = (ck.get("ema_model") or ck["model"])["net_a.weights_out.bias"][3]  # ... and the rig training ended with is kept too
+    assert ck["kept"]["from"] == "events after training"
+    trained = ck["model"]["net_a.weights_out.bias"][3]  # ... and the rig training ended with is kept too (no moving average here)
     assert abs(float(kept["net_a.weights_out.bias"][3]) - float(trained) - 2.0 * rounds) < 1e-5
     calls.clear()  # a round that changes nothing is the last (and re-cuts that change nothing call no second splits)
     changes = False
@@ -316,14 +297,10 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     assert [c[:6] for c in calls] == one_round[:2] and "final_splits" not in res["history"][-1]
     calls.clear()  # a budget with no room left for a round as long as the first: one round
     changes = True
-    monkeypatch.setattr(training, "final_recuts", lambda *a, **k: (time.sleep(1.0), spy_recuts(*a, **k))[1])
+    monkeypatch.setattr(refinement, "final_recuts", lambda *a, **k: (time.sleep(1.0), spy_recuts(*a, **k))[1])
     res = training.train(dataclasses.replace(cfg, epochs=1_000_000, max_minutes=0.05), tmp_path / "budget", quiet=True)
     assert res["history"][-1]["final_rounds"] == 1 and [c[:6] for c in calls] == one_round
     calls.clear()  # off: no call, no record
-    parts, on_file = recipes.TrainConfig(recipe="parts").resolved(), recipes.TrainConfig(recipe="parts", data="x.npz").resolved()
-    assert (parts.final_splits, parts.final_recuts, parts.final_weak_share, parts.final_merge_ratio) == (3, 12, 0.03, 1.5)  # the
-    assert (on_file.final_splits, on_file.final_recuts, on_file.final_weak_share, on_file.final_merge_ratio) == (0, 0, 0.0, 0.0)
-    # recipe's, in the stream, not on a file
     res = training.train(recipes.TrainConfig(epochs=1, **{**SMALL, "m": 6}), tmp_path / "off", quiet=True)
     assert calls == [] and all("final_splits" not in h and "final_recuts" not in h for h in res["history"])
 
@@ -334,53 +311,30 @@ def test_a_time_budget_keeps_room_for_the_events_after_training():
     assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0).resolved()) == want  # 10 + 10 + 20 + 15 per further round
     assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0).resolved()) == min(want, 90.0) == 90.0  # at most 15 %
     assert training.event_reserve(recipes.TrainConfig(max_minutes=1.0).resolved()) == 9.0
-    assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0, final_recuts=0).resolved()) == want - refinement.RECUT_SECONDS
+    assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0, events=recipes.Events(recuts=0)).resolved()) == want - refinement.RECUT_SECONDS
     assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 10.0  # no events: the closing
     assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, data="x.npz").resolved()) == 10.0  # evaluation's 10 s
     assert training.event_reserve(recipes.TrainConfig().resolved()) == 0.0  # no budget
-
-
-@pytest.mark.parametrize("field, value, msg", [
-    ("composite", "over", "composite must be one of"),
-    ("gain_cuts", (0.3, 1.0), "gain_cuts must be fractions"),
-    ("gain_steps", 0, "gain_steps and gain_samples must be >= 1"),
-    ("gain_size", -1, "gain_size >= 0"),
-    ("hard_from", 0.0, "hard_from and reseed_until"),
-    ("reseed_until", 1.5, "hard_from and reseed_until"),
-    ("edge_sigma", 0.0, "edge_sigma > 0"),
-    ("reseed_teach", -1, "reseed_teach must be >= 0"),
-    ("reseed_trial", -1, "reseed_trial must be >= 0"),
-    ("reseed_source", "area", "reseed_source must be"),
-    ("final_splits", -1, "final_splits .* must be >= 0"),
-    ("final_recuts", -1, "final_recuts .* must be >= 0"),
-    ("final_weak_share", 0.6, r"final_weak_share \(a share of the pixels\) must be in"),
-    ("final_merge_ratio", -1.0, r"final_merge_ratio \(a ratio of two colour contrasts\) must be >= 0"),
-    ("a_lr", 0.0, "a_lr must be a positive number"),
-    ("b_read_size", 8, "b_read_size must be 0 or >= 16"),
-    ("b_pivot", -0.1, "b_pivot must be >= 0"),
-    ("refine_b", "both", "refine_b must be"),
-    ("refine_lr", 0.0, "refine_lr > 0"),
-    ("grow_from", 20, "grow_from must be in"),
-])
 
 
 def test_the_band_re_cut_is_the_kept_rig_s_only_and_leaves_training_and_its_events_as_they_were(tmp_path, monkeypatch):
     seen = []
     real_splits = refinement.final_splits
 
-    def spy(rig, *args, **kwargs):  # the events after training see Network A's own weights
-        seen.append(rig.net_a.band_in_use)
-        return real_splits(rig, *args, **kwargs)
+    def spy(rig, stacks, *args, **kwargs):  # the events after training see Network A's own weights
+        with torch.no_grad():
+            seen.append(torch.equal(rig.attachment_weights(stacks[:, 0]), rig.net_a(stacks[:, 0])))
+        return real_splits(rig, stacks, *args, **kwargs)
 
-    monkeypatch.setattr(training, "final_splits", spy)
-    base = {**SMALL, "m": 6, "final_splits": 2, "ema": 0.9, "reseed_until": 0.5}
-    runs = {band: training.train(recipes.TrainConfig(epochs=2, seed=1, **{**base, "a_band": band}), tmp_path / f"band_{band}", quiet=True)
-            for band in (0, 3)}
-    assert seen and not any(seen)
-    off, on = runs[0]["rig"], runs[3]["rig"]
+    monkeypatch.setattr(refinement, "final_splits", spy)
+    base = {**SMALL, "m": 6, "events": dict(splits=2, recuts=0), "ema": 0.9, "reseed": dict(until=0.5)}
+    trained = {band: training.train(recipes.TrainConfig(epochs=2, seed=1, **{**base, "a_band": band}), tmp_path / f"band_{band}", quiet=True)
+               for band in (0, 3)}
+    assert seen and all(seen)
+    off, on = trained[0]["rig"], trained[3]["rig"]
     for k, v in off.state_dict().items():  # the same training, the same events: the same parameters
         torch.testing.assert_close(on.state_dict()[k], v, rtol=0, atol=0, msg=k)
-    assert on.net_a.band_in_use and on.net_a.config.band == 3 and off.net_a.config.band == 0
+    assert on.band == 3 and off.band == 0
     held = characters.generate(3, characters.CharacterConfig(size=16, n=2), seed=99)
     own = metrics.learned_weights(off, held["bind"])
     recut = metrics.learned_weights(on, held["bind"])
@@ -388,12 +342,12 @@ def test_the_band_re_cut_is_the_kept_rig_s_only_and_leaves_training_and_its_even
     assert not torch.equal(recut.argmax(1), own.argmax(1))  # (it moved pixels here: 3 of 146)
     loaded = runs.load_run(tmp_path / "band_3")[0]  # a saved run comes back with its band
     torch.testing.assert_close(metrics.learned_weights(loaded, held["bind"]), recut)
-    last = runs[3]["history"][-1]  # the last record is the kept rig's, with the band
-    assert last["band"] == 3 and last["step"] == runs[3]["history"][-2]["step"] and "band" not in runs[0]["history"][-1]
+    last = trained[3]["history"][-1]  # the last record is the kept rig's, with the band
+    assert last["band"] == 3 and last["step"] == trained[3]["history"][-2]["step"] and "band" not in trained[0]["history"][-1]
     with pytest.raises(ValueError, match="a_band .* must be >= 0"):
         recipes.TrainConfig(a_band=-1).resolved()
     resolved = [recipes.TrainConfig(recipe=r, data=d).resolved().a_band for r, d in (("parts", None), ("parts", "x.npz"), ("thesis", None))]
-    assert resolved == [4, 4, 0]  # the recipe's, in the stream and on a file (round 22: 0.907 -> 0.971 there)
+    assert resolved == [4, 4, 0]  # the recipe's, in the stream and on a file
 
 
 def _two_colour_bind(S=16, boundary=8, blend=None):
@@ -444,18 +398,15 @@ def test_band_recut_moves_a_boundary_one_pixel_off_onto_the_colour_boundary_and_
         refinement.band_recut(bind, w[..., :8])
 
 
-def test_network_a_re_cuts_its_band_in_eval_mode_only_while_band_in_use():
-    d = characters.generate(2, characters.CharacterConfig(size=32, n=1), seed=1)
+def test_the_rig_re_cuts_its_band_in_eval_mode_only_and_where_asked():
+    d = characters.generate(2, characters.CharacterConfig(size=32, n=2), seed=1)
     torch.manual_seed(0)
-    net = networks.NetworkA(m=5, segments=5.0, band=3)
-    plain = networks.NetworkA(m=5, segments=5.0)
-    plain.load_state_dict(net.state_dict())
+    cfg = recipes.TrainConfig(**{**SMALL, "size": 32, "m": 5, "a_segments": 5.0, "a_band": 3}).resolved()
+    rig = RigModel(cfg)
     with torch.no_grad():
-        torch.testing.assert_close(net.train()(d["bind"]), plain.train()(d["bind"]))  # training mode: Network A's own weights
-        own = plain.eval()(d["bind"])
-        torch.testing.assert_close(net.eval()(d["bind"]), refinement.band_recut(d["bind"], own, 3, refinement.BAND_PASSES))
-        net.band_in_use = False
-        torch.testing.assert_close(net(d["bind"]), own)
-    assert networks.config_dict(net)["band"] == 3
-    with pytest.raises(ValueError, match="band .* must be >= 0"):
-        networks.NetworkA(m=5, band=-1)
+        torch.testing.assert_close(rig.train().attachment_weights(d["bind"]), rig.net_a(d["bind"]))  # training: Network A's own
+        own = rig.eval().net_a(d["bind"])
+        banded = rig.attachment_weights(d["bind"])
+        torch.testing.assert_close(banded, refinement.band_recut(d["bind"], own, 3, refinement.BAND_PASSES))
+        torch.testing.assert_close(rig.attachment_weights(d["bind"], band=False), own)
+        torch.testing.assert_close(rig.procedure(training.stack_of(d), band=True).weights, banded)

@@ -1,20 +1,12 @@
 import copy
-import dataclasses
-import json
-import os
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import pytest
 import torch
 
-from deeprig_lite import characters, metrics, networks, procedure, recipes, refinement, reseeding, runs, training
+from deeprig_lite import characters, networks, procedure, recipes, reseeding, runs, training
 from deeprig_lite.model import RigModel
 
-from helpers import ROOT, SMALL, losses
+from helpers import SMALL, losses
 
 
 def _rig(design):
@@ -24,8 +16,6 @@ def _rig(design):
 
 @pytest.mark.parametrize("design", ["keypoints", "regress"])
 def test_reseeding_restarts_a_dead_channel_as_a_noisy_copy_of_the_worst_fitting_one(design):
-    from deeprig_lite import characters
-
     torch.manual_seed(0)
     rig, cfg = _rig(design)
     with torch.no_grad():
@@ -36,9 +26,11 @@ def test_reseeding_restarts_a_dead_channel_as_a_noisy_copy_of_the_worst_fitting_
     loss, _, out = rig(stack)
     loss.backward()
     opt.step()
-    share, blame = reseeding.channel_fit(out, stack)
-    assert share.shape == blame.shape == (5,) and share.sum().item() == pytest.approx(1.0, abs=1e-5)
-    assert share[3] < 1e-6 and blame[3] < 1e-6 * blame.sum()  # a dead channel is blamed for nothing
+    won, blame = reseeding.channel_fit(out, stack)
+    assert won.shape == blame.shape == (5,) and won.sum().item() == pytest.approx(1.0, abs=1e-5)
+    assert won[3] == 0 and blame[3] < 1e-6 * blame.sum()  # a dead channel is blamed for nothing
+    fg = procedure.bind_foreground(stack)
+    share = (out.weights * fg).sum((0, 2, 3)) / (out.weights * fg).sum()  # (an untrained network's channels all hold some weight)
     src = int(torch.argmax(torch.where(share >= 0.01, blame, torch.zeros(5))))
     pairs = reseeding.reseed_dead_channels(rig, opt, share, blame, min_share=0.01, seed=0)
     assert pairs == [(3, src)]
@@ -59,25 +51,24 @@ def test_reseeding_restarts_a_dead_channel_as_a_noisy_copy_of_the_worst_fitting_
     assert (p[:, :, 3] - p[:, :, src]).abs().max() < 0.5 * p[:, :, src].abs().max() + 0.05
     # nothing dead: nothing changes
     assert reseeding.reseed_dead_channels(rig, opt, torch.full((5,), 0.2), blame) == []
-    # the source by share instead of blame, and sources to avoid
+    # the source with the largest score, sources to avoid, and live channels freed for a split (refinement's merges)
     share2, blame2 = torch.tensor([0.0, 0.4, 0.3, 0.2, 0.1]), torch.tensor([0.0, 0.1, 0.2, 0.3, 0.4])
     assert reseeding.reseed_dead_channels(rig, opt, share2, blame2) == [(0, 4)]
-    assert reseeding.reseed_dead_channels(rig, opt, share2, blame2, source="mass") == [(0, 1)]
-    assert reseeding.reseed_dead_channels(rig, opt, share2, blame2, source="mass", avoid=[1]) == [(0, 2)]
+    assert reseeding.reseed_dead_channels(rig, opt, share2, blame2, avoid=[4]) == [(0, 3)]
+    assert reseeding.reseed_dead_channels(rig, opt, share2, blame2, freed=[2]) == [(0, 4), (2, 3)]
+    assert reseeding.reseed_dead_channels(rig, opt, share2, lambda: blame2, max_new=1) == [(0, 4)]  # a score asked for when due
     # every live channel avoided: they are copied all the same (else nothing would ever be split again)
     assert reseeding.reseed_dead_channels(rig, opt, share2, blame2, avoid=[1, 2, 3, 4]) == [(0, 4)]
 
 
 def test_a_training_run_reseeds_dead_channels_and_logs_it(tmp_path):
-    cfg = recipes.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.1, **{**SMALL, "m": 8})
+    cfg = recipes.TrainConfig(epochs=6, reseed=dict(every=4, share=0.1), **{**SMALL, "m": 8})
     training.train(cfg, tmp_path / "run", quiet=True)
     events = [e for e in losses(tmp_path / "run") if "reseeded" in e]
     assert events and all(len(pair) == 2 for e in events for pair in e["reseeded"])
 
 
 def test_a_training_run_teaches_the_split_from_the_weights_the_channel_was_judged_dead_on(tmp_path, monkeypatch):
-    from deeprig_lite import procedure
-
     seen, split = [], reseeding.split_targets
 
     def spy(weights, fg, pairs, **kw):
@@ -87,8 +78,8 @@ def test_a_training_run_teaches_the_split_from_the_weights_the_channel_was_judge
         seen.append([(float((won[:, new] / won.sum(1)).mean()), int(won[:, src].sum())) for new, src in pairs])
         return split(weights, fg, pairs)
 
-    monkeypatch.setattr(training, "split_targets", spy)
-    cfg = recipes.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.02, reseed_won=True, reseed_teach=3, **{**SMALL, "m": 8})
+    monkeypatch.setattr(reseeding, "split_targets", spy)
+    cfg = recipes.TrainConfig(epochs=6, reseed=dict(every=4, share=0.02, teach=3), **{**SMALL, "m": 8})
     training.train(cfg, tmp_path / "run", quiet=True)
     assert seen and all(pairs for pairs in seen)
     # the weights from before the copy: the new channel still wins (almost) nothing, the source its whole region
@@ -113,19 +104,19 @@ def test_a_cut_gives_the_far_side_the_fraction_asked_for():
     assert reseeding.split_targets(whole, fg, [(2, 0)], cuts={1: 0.2})[0].equal(half)  # a cut for another channel changes nothing
 
 
-def test_channel_fit_counts_won_pixels_when_asked():
-    from deeprig_lite import procedure, transforms
+def test_channel_fit_counts_the_pixels_each_channel_wins():
+    from deeprig_lite import transforms
 
     stack = torch.rand(2, 3, 4, 16, 16)
     stack[:, :, 3] = 1.0
     logits = torch.zeros(2, 4, 16, 16)
     logits[:, 0] = 0.1  # channel 0 wins every pixel by a hair; all four hold about the same mass
     w = torch.softmax(logits, 1)
+    assert (w * stack[:, 0, 3:4]).sum((0, 2, 3)).div(2 * 256).min() > 0.2
     out = procedure.ProcedureOutput(stack[:, 1:], w, transforms.identity(2, 2, 4))
-    soft, _ = reseeding.channel_fit(out, stack)
     won, _ = reseeding.channel_fit(out, stack)
-    assert soft.min() > 0.2
     torch.testing.assert_close(won, torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    torch.testing.assert_close(reseeding.channel_shares(w, stack[:, 0, 3:4]), won)
 
 
 def _before_a_split(net, bind, labels, inside, steps=60):
@@ -141,8 +132,6 @@ def _before_a_split(net, bind, labels, inside, steps=60):
 
 
 def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
-    from deeprig_lite import networks
-
     S = 32
     fg = torch.zeros(1, 1, S, S)
     fg[0, 0, 8:24, 4:12] = 1  # the body: a block on the left
@@ -179,7 +168,6 @@ def test_teach_split_takes_the_same_steps_as_resizing_and_pooling_the_logits_eve
     torch.manual_seed(0)
     net = networks.NetworkA(m=6, segments=5.0).eval()
     with torch.no_grad():
-        net.active[5] = False  # a switched-off channel keeps -inf
         lab = net(bind).argmax(1)
     target = torch.where(torch.rand(lab.shape, generator=torch.Generator().manual_seed(1)) < 0.5, lab, 2)  # (4, S, S)
     mask = bind[:, 3] > 0.5
@@ -203,8 +191,6 @@ def test_teach_split_takes_the_same_steps_as_resizing_and_pooling_the_logits_eve
 
 
 def test_teaching_a_split_moves_whole_superpixels_when_network_a_pools():
-    from deeprig_lite import characters, networks
-
     d = characters.generate(1, characters.CharacterConfig(size=64, n=1), seed=5)
     bind, parts = d["bind"], d["parts"][0]
     arm = (parts >= 3) & (parts <= 5)  # the left arm: upper arm, forearm, hand
@@ -225,7 +211,7 @@ def test_teaching_a_split_moves_whole_superpixels_when_network_a_pools():
 
 
 def test_split_gains_pick_the_channel_that_holds_two_parts_moving_apart():
-    from deeprig_lite import characters, procedure, skinning, transforms
+    from deeprig_lite import skinning, transforms
 
     S = 32
     d = characters.generate(4, characters.CharacterConfig(size=S, n=3), seed=5)
@@ -240,15 +226,12 @@ def test_split_gains_pick_the_channel_that_holds_two_parts_moving_apart():
     tinv = truth.clone()
     tinv[:, :, foot] = truth[:, :, chest]
     stack = torch.cat([d["bind"][:, None], targets], 1)
-    out = procedure.ProcedureOutput(None, w, tinv, None, None)
-    gain = reseeding.split_gains(out, stack, steps=5, lr=0.01, samples=4, composite="normalized", size=0)
+    out = procedure.ProcedureOutput(None, w, tinv, None)
+    gain = reseeding.split_gains(out, stack, steps=5, lr=0.01, samples=4, composite="normalized")
     assert gain.shape == (15,) and int(gain.argmax()) == shin, gain
     assert gain[shin] > 0.1 and (gain[torch.arange(15) != shin] < 0.3 * gain[shin]).all(), gain  # a shared chest gains nothing
-    # cuts: the centroid's gains first; the shin + foot channel gains more when its far side is cut smaller (the foot alone)
-    cut = reseeding.split_gains(out, stack, steps=5, lr=0.01, samples=4, composite="normalized", size=0, cuts=(None, 0.2))
-    assert cut.shape == (2, 15) and torch.equal(cut[0], gain) and cut[1, shin] > 1.5 * gain[shin], cut[:, shin]
-    # pooled to a smaller side and on fewer samples: the same shapes, finite
-    assert torch.isfinite(reseeding.split_gains(out, stack, steps=2, samples=2, composite="normalized", size=16)).all()
+    # on fewer samples: the same shape, finite
+    assert torch.isfinite(reseeding.split_gains(out, stack, steps=2, samples=2, composite="normalized")).all()
     # only the free joints are refined
     free = torch.zeros(4, 15, dtype=torch.bool)
     free[:, shin] = True
@@ -271,15 +254,14 @@ def test_a_training_run_splits_by_gain(tmp_path, monkeypatch):
             return value
         return reseed(rig, opt, share, score, *args, **kwargs)
 
-    monkeypatch.setattr(training, "split_gains", spy_gains)
-    monkeypatch.setattr(training, "reseed_dead_channels", spy_reseed)
-    cfg = recipes.TrainConfig(epochs=6, reseed_every=4, reseed_share=0.1, reseed_source="gain", gain_steps=2, gain_samples=2,
-                               **{**SMALL, "m": 8})
+    monkeypatch.setattr(reseeding, "split_gains", spy_gains)
+    monkeypatch.setattr(reseeding, "reseed_dead_channels", spy_reseed)
+    cfg = recipes.TrainConfig(epochs=6, reseed=dict(every=4, share=0.1, source="gain"), **{**SMALL, "m": 8})
     training.train(cfg, tmp_path / "run", quiet=True)
     events = [e for e in losses(tmp_path / "run") if "reseeded" in e]
     assert gains and len(gains) == len(events)  # the gains are computed when a split is due, and only then ...
-    # ... and the sources are ranked by them (one row: the centroid's cut, the only one tried without gain_cuts)
-    assert all(g.shape == (1, 8) and torch.equal(blame, g[0]) for blame, g in calls if g is not None)
+    # ... and the sources are ranked by them
+    assert calls and all(g.shape == (8,) and torch.equal(blame, g) for blame, g in calls if g is not None)
 
 
 def test_a_split_on_trial_is_undone_when_its_copy_dies_and_its_source_is_then_avoided(tmp_path, monkeypatch):
@@ -294,14 +276,14 @@ def test_a_split_on_trial_is_undone_when_its_copy_dies_and_its_source_is_then_av
                 rig.net_a.weights_out.bias[d] = -1e4
         return pairs
 
-    base = dict(epochs=10, reseed_every=8, reseed_share=0.1, reseed_won=True, reseed_source="blame", ema=0.0, a_segments=0.0,
-                split_trial_from=0.0, **{**SMALL, "m": 8})
-    training.train(recipes.TrainConfig(max_steps=8, **{**base, "reseed_every": 0}), tmp_path / "stopped", quiet=True)
-    training.train(recipes.TrainConfig(max_steps=20, split_trial=0.375, **base), tmp_path / "judged", quiet=True)  # 3 of 8
-    monkeypatch.setattr(training, "reseed_dead_channels", killing)
-    training.train(recipes.TrainConfig(max_steps=11, split_trial=0.375, **base), tmp_path / "undone", quiet=True)
-    training.train(recipes.TrainConfig(max_steps=20, split_trial=0.375, **base), tmp_path / "avoided", quiet=True)
-    training.train(recipes.TrainConfig(max_steps=20, split_trial=0.375, **{**base, "split_trial_from": 0.5}), tmp_path / "late", quiet=True)
+    base = dict(epochs=10, ema=0.0, a_segments=0.0, **{**SMALL, "m": 8})
+    r = dict(every=8, share=0.1, source="blame", trial=0.375, trial_from=0.0)  # judged 3 of 8 steps later
+    training.train(recipes.TrainConfig(max_steps=8, reseed=dict(r, every=0), **base), tmp_path / "stopped", quiet=True)
+    training.train(recipes.TrainConfig(max_steps=20, reseed=r, **base), tmp_path / "judged", quiet=True)
+    monkeypatch.setattr(reseeding, "reseed_dead_channels", killing)
+    training.train(recipes.TrainConfig(max_steps=11, reseed=r, **base), tmp_path / "undone", quiet=True)
+    training.train(recipes.TrainConfig(max_steps=20, reseed=r, **base), tmp_path / "avoided", quiet=True)
+    training.train(recipes.TrainConfig(max_steps=20, reseed=dict(r, trial_from=0.5), **base), tmp_path / "late", quiet=True)
     late = [e for e in losses(tmp_path / "late") if "reseeded" in e or "split_trial" in e]
     assert [e["step"] for e in late if "reseeded" in e] == [8, 16]  # the event at progress 7/20 is not judged, the one at 15/20 is
     assert [e["step"] for e in late if "split_trial" in e] == [19]
@@ -315,12 +297,7 @@ def test_a_split_on_trial_is_undone_when_its_copy_dies_and_its_source_is_then_av
         torch.testing.assert_close(after[k], stopped[k], rtol=0, atol=0, msg=k)
     events = [e["reseeded"] for e in losses(tmp_path / "avoided") if "reseeded" in e]
     assert len(events) == 2 and not {k for _, k in events[0]} & {k for _, k in events[1]}  # the failed sources are not copied again
-    with pytest.raises(ValueError, match="split_trial must be in"):
-        recipes.TrainConfig(split_trial=1.0).resolved()
-    with pytest.raises(ValueError, match="0 with merge trials"):
-        recipes.TrainConfig(split_trial=0.5, reseed_trial=10).resolved()
-    assert recipes.TrainConfig(reseed_trial=10).resolved().split_trial == 0  # the recipe's trials give way to merge trials
-    assert recipes.TrainConfig().resolved().split_trial == 0.5 and recipes.TrainConfig(recipe="thesis").resolved().split_trial == 0
+    assert recipes.TrainConfig().resolved().reseed.trial == 0.5 and recipes.TrainConfig(recipe="thesis").resolved().reseed.trial == 0
 
 
 def test_restore_channels_puts_back_only_the_channels_rows_and_their_adam_moments():
@@ -359,40 +336,42 @@ def test_restore_channels_puts_back_only_the_channels_rows_and_their_adam_moment
     assert len(restored) == 4 and sum(1 for p in now.values() if id(p) in restored) == 4
 
 
-def test_split_undo_pairs_undoes_only_the_failed_split_of_an_event(tmp_path, monkeypatch):
-    # an event with two splits, the first copy made to hold nothing and every other channel judged alive. Judged 3 steps later, only
-    # the first pair's rows go back (to a run stopped before the event), the second split and the rest of the networks keep their
-    # training; split_undo="event" puts everything back
+def test_a_trial_undoes_only_the_failed_split_of_an_event_and_the_whole_event_where_all_failed(tmp_path, monkeypatch):
+    # an event with two splits, the first copy (or both) made to hold nothing and every other channel judged alive. Judged 3 steps
+    # later, only the first pair's rows go back (to a run stopped before the event), the second split and the rest of the networks
+    # keep their training; where both failed, everything goes back
     real, real_fit, killed = reseeding.reseed_dead_channels, reseeding.channel_fit, []
 
-    def two_splits_one_killed(rig, opt, share, *args, **kwargs):
-        forced = share.clone()
-        forced[torch.argsort(share)[:2]] = -1.0  # the two emptiest channels are dead: two splits
-        pairs = real(rig, opt, forced, *args, **kwargs)
-        with torch.no_grad():
-            rig.net_a.weights_out.bias[pairs[0][0]] = -1e4
-        killed[:] = [pairs[0][0]]
-        return pairs
+    def two_splits(kill):
+        def reseed(rig, opt, share, *args, **kwargs):
+            forced = share.clone()
+            forced[torch.argsort(share)[:2]] = -1.0  # the two emptiest channels are dead: two splits
+            pairs = real(rig, opt, forced, *args, **kwargs)
+            killed[:] = [d for d, _ in pairs[:kill]]
+            with torch.no_grad():
+                rig.net_a.weights_out.bias[killed] = -1e4
+            return pairs
+        return reseed
 
-    def fit(*args, **kwargs):  # every channel holds pixels but the killed copy
+    def fit(*args, **kwargs):  # every channel holds pixels but the killed copies
         share, blame = real_fit(*args, **kwargs)
         share = share.clamp_min(0.05)
         share[killed] = 0.0
         return share, blame
 
-    base = dict(epochs=10, reseed_every=8, reseed_share=0.01, reseed_won=True, reseed_source="blame", ema=0.0, a_segments=0.0,
-                split_trial=0.375, split_trial_from=0.0, **{**SMALL, "m": 8})
-    training.train(recipes.TrainConfig(max_steps=8, **{**base, "reseed_every": 0}), tmp_path / "stopped", quiet=True)
-    monkeypatch.setattr(training, "reseed_dead_channels", two_splits_one_killed)
-    monkeypatch.setattr(training, "channel_fit", fit)
-    for undo in ("pairs", "event"):
-        training.train(recipes.TrainConfig(max_steps=11, split_undo=undo, **base), tmp_path / undo, quiet=True)
-    trial = [e["split_trial"] for e in losses(tmp_path / "pairs") if "split_trial" in e]
+    base = dict(epochs=10, ema=0.0, a_segments=0.0, **{**SMALL, "m": 8})
+    r = dict(every=8, share=0.01, source="blame", trial=0.375, trial_from=0.0)
+    training.train(recipes.TrainConfig(max_steps=8, reseed=dict(r, every=0), **base), tmp_path / "stopped", quiet=True)
+    monkeypatch.setattr(reseeding, "channel_fit", fit)
+    for name, kill in (("one", 1), ("both", 2)):
+        monkeypatch.setattr(reseeding, "reseed_dead_channels", two_splits(kill))
+        training.train(recipes.TrainConfig(max_steps=11, reseed=r, **base), tmp_path / name, quiet=True)
+    trial = [e["split_trial"] for e in losses(tmp_path / "one") if "split_trial" in e]
     assert len(trial) == 1 and len(trial[0]["pairs"]) == 2 and not trial[0]["kept"]
     (d1, k1), (d2, k2) = trial[0]["pairs"]
     assert trial[0]["shares"][0][0] == 0 and min(trial[0]["shares"][1]) >= 0.05 and trial[0]["undone"] == [[d1, k1]], trial
     stopped = runs.load_run(tmp_path / "stopped")[0]
-    rig = runs.load_run(tmp_path / "pairs")[0]
+    rig = runs.load_run(tmp_path / "one")[0]
     last, rows = reseeding._joint_rows(rig.net_b, [d1, k1])
     last_s, _ = reseeding._joint_rows(stopped.net_b, [d1, k1])
     _, rows2 = reseeding._joint_rows(rig.net_b, [d2])
@@ -401,24 +380,21 @@ def test_split_undo_pairs_undoes_only_the_failed_split_of_an_event(tmp_path, mon
         assert torch.equal(p[r], q[r]) and not torch.equal(p[r2], q[r2])  # the failed pair is back, the living split is not
     trained = dict(rig.named_parameters())  # the networks' other layers kept their three steps of training
     assert any(not torch.equal(p, trained[n]) for n, p in stopped.named_parameters() if ".out." not in n and "weights_out" not in n)
-    whole = [e["split_trial"] for e in losses(tmp_path / "event") if "split_trial" in e]  # the default: the whole event goes back
-    assert whole[0]["undone"] is None and runs.load_run(tmp_path / "event")[0].state_dict().keys() == stopped.state_dict().keys()
-    for k, v in runs.load_run(tmp_path / "event")[0].state_dict().items():
+    whole = [e["split_trial"] for e in losses(tmp_path / "both") if "split_trial" in e]  # both failed: the whole event goes back
+    assert not whole[0]["kept"] and whole[0]["undone"] is None
+    for k, v in runs.load_run(tmp_path / "both")[0].state_dict().items():
         torch.testing.assert_close(v, stopped.state_dict()[k], rtol=0, atol=0, msg=k)
-    with pytest.raises(ValueError, match="split_undo must be"):
-        recipes.TrainConfig(split_undo="channels").resolved()
-    assert recipes.TrainConfig().resolved().split_undo == "pairs" and recipes.TrainConfig(recipe="thesis").resolved().split_undo == "event"
 
 
 def test_a_split_on_trial_survives_a_resume(tmp_path):
     # the checkpoint at step 10 holds the trial of step 8's split (judged at 11): resumed, the run ends where an unbroken one does
     # (no schedule follows the run's progress here: no average, re-seeding to the end, a constant learning rate)
-    base = dict(epochs=10, reseed_every=8, reseed_share=0.1, reseed_won=True, reseed_source="blame", ema=0.0, a_segments=0.0,
-                split_trial=0.375, split_trial_from=0.0, reseed_until=1.0, **{**SMALL, "m": 8, "checkpoint_every": 5})
+    base = dict(epochs=10, ema=0.0, a_segments=0.0, reseed=dict(every=8, share=0.1, source="blame", trial=0.375, trial_from=0.0, until=1.0),
+                **{**SMALL, "m": 8, "checkpoint_every": 5})
     training.train(recipes.TrainConfig(max_steps=20, **base), tmp_path / "whole", quiet=True)
     training.train(recipes.TrainConfig(max_steps=10, **base), tmp_path / "broken", quiet=True)
     ck = torch.load(tmp_path / "broken" / "checkpoints" / "last.pt", weights_only=False)
-    assert ck["step"] == 10 and ck["split_trial"]["until"] == 11
+    assert ck["step"] == 10 and ck["reseeding"]["split_trial"]["until"] == 11
     training.train(recipes.TrainConfig(max_steps=20, **base), tmp_path / "broken", resume=True, quiet=True)
     trials = [[e["step"] for e in losses(tmp_path / name) if "split_trial" in e] for name in ("whole", "broken")]
     assert trials[0] == trials[1] and 11 in trials[0]

@@ -1,5 +1,3 @@
-import copy
-import dataclasses
 import json
 import os
 import signal
@@ -11,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from deeprig_lite import characters, metrics, networks, procedure, recipes, refinement, reseeding, runs, training
+from deeprig_lite import characters, metrics, networks, procedure, recipes, runs, training, viz
 from deeprig_lite.model import RigModel
 
 from helpers import ROOT, SMALL, losses
@@ -41,7 +39,7 @@ def test_run_directory_contents_and_history(tmp_path):
 
 def test_the_loss_plot_is_drawn_at_most_every_plot_every_s_and_at_the_end(tmp_path, monkeypatch):
     drawn = []
-    monkeypatch.setattr(training, "plot_history", lambda history, path: drawn.append(len(history)))
+    monkeypatch.setattr(viz, "plot_history", lambda history, path: drawn.append(len(history)))
     monkeypatch.setattr(training, "PLOT_EVERY_S", 1e9)
     training.train(recipes.TrainConfig(epochs=3, **SMALL), tmp_path / "slow", quiet=True)
     assert drawn == [1, 3]  # the first epoch, then the run's end
@@ -52,8 +50,6 @@ def test_the_loss_plot_is_drawn_at_most_every_plot_every_s_and_at_the_end(tmp_pa
 
 
 def test_the_test_sets_superpixels_are_found_once_per_run(tmp_path, monkeypatch):
-    from deeprig_lite import networks
-
     calls = []
     real = networks.bind_segments
     monkeypatch.setattr(networks, "bind_segments", lambda bind, scale=5.0: calls.append(bind.shape[0]) or real(bind, scale))
@@ -145,7 +141,7 @@ def _train_on_two_ranks(tmp_path, config: str, port: int, prelude: str = "", tim
     script = tmp_path / "ddp.py"
     script.write_text(f"""
 import os, sys, time, torch, deeprig_lite
-from deeprig_lite import training
+from deeprig_lite import recipes, refinement, training
 {prelude}
 res = training.train(recipes.TrainConfig({config}), sys.argv[1], quiet=True)
 flat = torch.cat([p.detach().flatten() for p in res["rig"].parameters()])
@@ -160,9 +156,8 @@ torch.save((flat, res["step"]), sys.argv[1] + f"/params_{{os.environ['RANK']}}.p
 
 
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
-@pytest.mark.parametrize("options", [{}, {"reseed_every": 2, "reseed_share": 0.3, "reseed_source": "gain", "gain_steps": 1,
-                                          "gain_samples": 2, "reseed_teach": 2,
-                                          "teach_keypoints": True}], ids=["plain", "taught-splits"])
+@pytest.mark.parametrize("options", [{}, {"reseed": {"every": 2, "share": 0.3, "source": "gain", "teach": 2}}],
+                         ids=["plain", "taught-splits"])
 def test_two_cpu_ranks_hold_identical_parameters(tmp_path, options):
     out, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{SMALL!r}, **{options!r}", port=29533)
     if options:  # the re-seeding happened, with its teaching
@@ -181,7 +176,7 @@ def _diverging(rig, *args, **kwargs):
             rig.net_a.weights_out.bias[0] -= 50.0
     return _final_splits(rig, *args, **kwargs)
 refinement.final_splits = _diverging"""
-    _, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{dict(SMALL, final_splits=2)!r}", port=29535,
+    _, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{dict(SMALL, events=dict(splits=2, recuts=0))!r}", port=29535,
                                                 prelude=diverge)
     assert torch.equal(p0, p1)
 
@@ -194,14 +189,12 @@ def test_ranks_with_different_clocks_follow_one_schedule_under_a_time_budget(tmp
     t0 = real()
     time.perf_counter = lambda: t0 + 3 * (real() - t0)"""
     _, ((p0, s0), (p1, s1)) = _train_on_two_ranks(
-        tmp_path, f"epochs=10_000, seed=1, max_minutes=0.3, reseed_every=2, reseed_until=0.5, ema=0.9, **{SMALL!r}", port=29534,
+        tmp_path, f"epochs=10_000, seed=1, max_minutes=0.3, reseed=dict(every=2, until=0.5), ema=0.9, **{SMALL!r}", port=29534,
         prelude=fast_clock, timeout=120)
     assert s0 == s1 > 10 and torch.equal(p0, p1)  # the same steps, the same averaged rig
 
 
 def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
-    from deeprig_lite import characters
-
     assert recipes.TrainConfig(recipe="parts").resolved().small_size == 32  # the recipe's curriculum: for the stream ...
     assert recipes.TrainConfig(recipe="parts", data="x.npz").resolved().small_size == 0  # ... not for a dataset file
     assert recipes.TrainConfig(recipe="parts", data="x.npz", small_size=16, small_until=0.5).resolved().small_size == 16
@@ -238,8 +231,6 @@ def test_distal_widens_the_streamed_hands_and_feet_poses_in_both_sizes_of_the_cu
 
 
 def test_batches_made_ahead_on_a_thread_are_the_batches_made_on_demand(tmp_path):
-    from deeprig_lite import networks
-
     cfg = recipes.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
     data = training._Data(cfg)
     fetch = training._Prefetch(data, segments=5.0)
@@ -256,7 +247,7 @@ def test_batches_made_ahead_on_a_thread_are_the_batches_made_on_demand(tmp_path)
     # a whole run: the same parameters and losses, with the batches made ahead or on the main thread
     runs = {}
     for ahead in (True, False):
-        res = training.train(recipes.TrainConfig(max_steps=10, reseed_every=4, prefetch=ahead, **{**SMALL, "size": 32, "small_size": 16,
+        res = training.train(recipes.TrainConfig(max_steps=10, reseed=dict(every=4), prefetch=ahead, **{**SMALL, "size": 32, "small_size": 16,
                                                                                                      "small_until": 0.5}),
                              tmp_path / str(ahead), quiet=True)
         runs[ahead] = (res["rig"].state_dict(), [r["loss"] for r in losses(tmp_path / str(ahead))])
@@ -266,8 +257,6 @@ def test_batches_made_ahead_on_a_thread_are_the_batches_made_on_demand(tmp_path)
 
 
 def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_seeding(tmp_path, monkeypatch):
-    from deeprig_lite import procedure
-
     raw, loss = [], procedure.training_loss
 
     def spy(net_a, net_b, *args, **kw):  # the raw parameters as each step starts: where the step before left them
@@ -275,7 +264,7 @@ def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_se
         return loss(net_a, net_b, *args, **kw)
 
     monkeypatch.setattr(procedure, "training_loss", spy)
-    base = dict(reseed_every=2, reseed_until=0.5, ema=0.6, **{**SMALL, "steps_per_epoch": 1})
+    base = dict(reseed=dict(every=2, until=0.5), ema=0.6, **{**SMALL, "steps_per_epoch": 1})
     res = training.train(recipes.TrainConfig(epochs=10, **base), tmp_path / "run", quiet=True)
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     raw.append(ck["model"])  # raw[k]: the parameters after step k
