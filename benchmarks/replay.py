@@ -1,8 +1,12 @@
 """Replay of the shipped `parts` recipe: fixed-step runs whose weights must not change when the code is
 restructured (issue: one module, one job).
 
-    python benchmarks/replay.py --save results/replay.npz       # record
-    python benchmarks/replay.py --compare results/replay.npz    # run again, print the largest differences
+    python benchmarks/replay.py --compare results/replay/ba7c9b3.npz   # run, print the largest differences (exit 1 if any)
+    python benchmarks/replay.py --save FILE.npz                         # record a new reference (and FILE.json, its log)
+
+`results/replay/ba7c9b3.npz` was recorded on commit ba7c9b3, before the restructure into recipes / model / reseeding /
+refinement / runs; the restructured code reproduces it bit for bit on the 2-core development machine (results/rig_quality.md,
+round 24). A change meant to keep the recipe's behaviour keeps that; one that changes it records a new reference.
 
 Two runs, fixed seeds, a step budget (so a run is bit-reproducible): the stream of Dataset A characters at 64²
 for 200 steps (re-seeding events at steps 50, 100 and 150, split trials from step 100, the moving average from

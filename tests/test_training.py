@@ -159,7 +159,8 @@ torch.save((flat, res["step"]), sys.argv[1] + f"/params_{{os.environ['RANK']}}.p
 @pytest.mark.parametrize("options", [{}, {"reseed": {"every": 2, "share": 0.3, "source": "gain", "teach": 2}}],
                          ids=["plain", "taught-splits"])
 def test_two_cpu_ranks_hold_identical_parameters(tmp_path, options):
-    out, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{SMALL!r}, **{options!r}", port=29533)
+    port = 29533 if not options else 29536  # (xdist may run the two cases at once)
+    out, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{SMALL!r}, **{options!r}", port=port)
     if options:  # the re-seeding happened, with its teaching
         assert any("reseeded" in line for line in open(out / "steps.jsonl"))
     assert torch.equal(p0, p1)
