@@ -132,7 +132,7 @@ def _one_colour_pair(weights: torch.Tensor, bind: torch.Tensor, live: torch.Tens
     return best
 
 
-def _won_shares(rig, stacks: torch.Tensor) -> tuple:
+def won_shares(rig, stacks: torch.Tensor) -> tuple:
     """Network A's weights of the bind images of `stacks` `(N, m, S, S)` (no gradients) and each channel's share of the pixels it
     wins `(m,)` (`reseeding.channel_shares`). The events after training judge by these alone: Network B and the renderer are
     not run (they were 30 % of the events' time)."""
@@ -166,7 +166,7 @@ def final_splits(rig, stacks: torch.Tensor, events: int, min_share: float = 0.01
     made, failed, merges_failed, was = [], [], set(), rig.training
     dead_share = max(min_share, dead_share or 0.0)
     rig.eval()
-    weights, share = _won_shares(rig, stacks)
+    weights, share = won_shares(rig, stacks)
     inside = fg[:, 0] > 0.5  # (N, S, S)
     colour = procedure.straight_colours(stacks[:, 0])  # (N, 3, S, S)
     m = share.shape[0]
@@ -200,7 +200,7 @@ def final_splits(rig, stacks: torch.Tensor, events: int, min_share: float = 0.01
             target = torch.where(~where & torch.isin(target, gone), next_best, target)
         with torch.enable_grad():
             reseeding.teach_split(rig.net_a, stacks[:, 0], target, inside, copies, teach_steps)
-        after, share_after = _won_shares(rig, stacks)
+        after, share_after = won_shares(rig, stacks)
         (d, k), = pairs
         kept_partner = merge is None or min(share_after[merge[0]], share_after[merge[1]]) >= min_share
         if share[d] >= min_share:  # a weak channel, not a dead one: kept only if the labels get more of one colour each
@@ -272,7 +272,7 @@ def final_recuts(rig, stacks: torch.Tensor, events: int, min_share: float = 0.01
     inside = procedure.bind_foreground(stacks)[:, 0] > 0.5  # (N, S, S)
     made, tried, was = [], set(), rig.training
     rig.eval()
-    weights, share = _won_shares(rig, stacks)  # (N, m, S, S), (m,)
+    weights, share = won_shares(rig, stacks)  # (N, m, S, S), (m,)
     for _ in range(events):
         lab = procedure.labels(weights)  # (N, S, S)
         cands = [c for c in recut_candidates(stacks[:, 0], weights, share >= min_share, tried) if c[0] < ratio
@@ -284,7 +284,7 @@ def final_recuts(rig, stacks: torch.Tensor, events: int, min_share: float = 0.01
         before = copy.deepcopy(rig.state_dict())
         with torch.enable_grad():
             reseeding.teach_split(rig.net_a, stacks[:, 0], target, inside, [i, j], teach_steps)
-        after, share_after = _won_shares(rig, stacks)
+        after, share_after = won_shares(rig, stacks)
         agree = [float((labels == target)[region].float().mean()) for labels in (lab, procedure.labels(after))]
         if share_after[i] < min_share or share_after[j] < min_share or agree[1] - agree[0] < min_gain:
             rig.load_state_dict(before)

@@ -47,7 +47,7 @@ def channel_fit(out: procedure.ProcedureOutput, stack: torch.Tensor) -> tuple:
     return share, (moved * err[:, :, None]).sum((0, 1, 3, 4))
 
 
-def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, generator) -> None:
+def copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, generator) -> None:
     """param[dst] = param[src] (+ noise · std of the row), the optimiser's moments likewise."""
     with torch.no_grad():
         rows = param[src].clone()
@@ -61,7 +61,7 @@ def _copy_rows(param: torch.Tensor, opt, dst: list, src: list, noise: float, gen
                 state[key][dst] = state[key][src].clone()
 
 
-def _joint_rows(net_b, joints: list) -> tuple:
+def joint_rows(net_b, joints: list) -> tuple:
     """Network B's output layer and the rows of it that belong to `joints`: the keypoint design's heatmap, cos and
     sin rows (`r · m + j`), or the regressing design's n · k numbers per joint (`(t · m + j) · k + p`)."""
     m = net_b.config.m
@@ -80,7 +80,7 @@ def restore_channels(rig, opt, state: tuple, channels: list) -> None:
     index = {id(p): i for i, p in enumerate(p for group in opt.param_groups for p in group["params"])}  # as state_dict numbers them
     channels = [int(j) for j in channels]
     a = rig.net_a.weights_out
-    last, rows = _joint_rows(rig.net_b, channels)
+    last, rows = joint_rows(rig.net_b, channels)
     with torch.no_grad():
         for param, r in ((a.weight, channels), (a.bias, channels), (last.weight, rows), (last.bias, rows)):
             param[r] = model[names[id(param)]][r].to(param)
@@ -114,13 +114,13 @@ def reseed_dead_channels(rig, opt, share: torch.Tensor, blame, min_share: float 
     g = torch.Generator().manual_seed(seed)
     dst, src = [d for d, _ in pairs], [k for _, k in pairs]
     a = rig.net_a.weights_out
-    _copy_rows(a.weight, opt, dst, src, noise, g)
-    _copy_rows(a.bias, opt, dst, src, 0.0, g)
+    copy_rows(a.weight, opt, dst, src, noise, g)
+    copy_rows(a.bias, opt, dst, src, 0.0, g)
     b = rig.net_b
-    last, rows_d = _joint_rows(b, dst)
-    _, rows_s = _joint_rows(b, src)
-    _copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
-    _copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
+    last, rows_d = joint_rows(b, dst)
+    _, rows_s = joint_rows(b, src)
+    copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
+    copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
     if isinstance(b, networks.KeypointNetworkB):
         with torch.no_grad():
             b.prior_centres[dst] = b.prior_centres[src] + noise * torch.randn(len(dst), 2, generator=g)
@@ -229,10 +229,10 @@ def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Ten
         z = fixed.index_copy(1, index, x @ layer.weight[rows, :, 0, 0].T + layer.bias[rows])  # (P, m)
         return F.cross_entropy(z, labels)
 
-    return _train_rows(layer, rows, loss, steps, lr)
+    return train_rows(layer, rows, loss, steps, lr)
 
 
-def _train_rows(layer: nn.Module, rows: list, loss_fn, steps: int, lr: float) -> float:
+def train_rows(layer: nn.Module, rows: list, loss_fn, steps: int, lr: float) -> float:
     """`steps` Adam steps (an optimiser of its own) on `loss_fn()` that change only the output `rows` of
     `layer`'s weight and bias (Adam leaves a row with zero gradients where it is). Returns the last loss."""
     learn = torch.zeros(layer.weight.shape[0], dtype=torch.bool, device=layer.weight.device)

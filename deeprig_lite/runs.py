@@ -33,9 +33,8 @@ def atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
-    """Read a checkpoint to resume `cfg`'s run; a corrupt file, one made by an older deeprig-lite or one made with
-    another configuration is a clear error."""
+def _read(path) -> dict:
+    """A checkpoint's contents; a missing, corrupt or foreign file is a clear error."""
     path = Path(path)
     if not path.exists():
         raise TrainingError(f"no checkpoint at {path}")
@@ -45,6 +44,13 @@ def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
         raise TrainingError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e}); delete it to start again") from e
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise TrainingError(f"checkpoint {path} is not a deeprig-lite checkpoint")
+    return ck
+
+
+def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
+    """Read a checkpoint to resume `cfg`'s run; a corrupt file, one made by an older deeprig-lite or one made with
+    another configuration is a clear error."""
+    ck = _read(path)
     if "kept" not in ck:
         raise TrainingError(f"checkpoint {path} was made by an older deeprig-lite: its rig loads (load_run), but the run cannot "
                             f"be resumed; start a fresh run")
@@ -104,13 +110,7 @@ def load_run(run_dir, device="cpu") -> tuple:
     """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel`."""
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
-    path = run_dir / "checkpoints" / "last.pt"
-    if not path.exists():
-        raise TrainingError(f"no checkpoint at {path}")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise TrainingError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e})") from e
+    ck = _read(run_dir / "checkpoints" / "last.pt")
     rig = RigModel(cfg, in_channels=ck.get("in_channels", 4))
     rig.load_state_dict(kept(ck)[0])
     return rig.to(device).eval(), cfg

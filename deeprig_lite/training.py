@@ -40,7 +40,7 @@ FINAL_EVAL_SECONDS = 10.0  # a time budget ends training this much earlier for t
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot costs ~0.5 s
 
 
-class _Data:
+class Batches:
     """Training batches by step and a fixed test set, for a file or the stream."""
 
     def __init__(self, cfg: recipes.TrainConfig, rank: int = 0, world: int = 1):
@@ -95,14 +95,14 @@ class _Data:
         return self.stream.batch(step)
 
 
-class _Prefetch:
+class Prefetch:
     """The next step's batch made on a thread while this step trains. A streamed batch is drawn and
     rendered on the CPU, and its superpixels found there too (at 64², 42 and 22 ms of a 220 ms step on two
     threads; most of it overlaps the step's convolutions: results/rig_quality.md). A batch is a
     pure function of its step and side, so what training sees is the same, made ahead or not; a batch
     made for another side than the step needs (the size curriculum switched) is made again."""
 
-    def __init__(self, data: "_Data", segments: float = 0.0, ahead: bool = True):
+    def __init__(self, data: "Batches", segments: float = 0.0, ahead: bool = True):
         from concurrent.futures import ThreadPoolExecutor
 
         self.data, self.segments = data, segments
@@ -183,7 +183,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             torch.cuda.set_device(device)
     out_dir = Path(out_dir)
     is_main = rank == 0
-    data = _Data(cfg, rank, world)
+    data = Batches(cfg, rank, world)
     cfg.size, cfg.n = data.size, data.n
     ckpt_path = out_dir / "checkpoints" / "last.pt"
     if is_main:
@@ -298,7 +298,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
                disable=quiet or not is_main, dynamic_ncols=True)
     stopped, epoch_losses, last_good, last_plot = "done", [], step, -math.inf
     # the next batch is made on a thread (the stream's superpixels too: one character's file needs them once, NetworkA keeps them)
-    fetch = _Prefetch(data, 0.0 if cfg.data else cfg.a_segments, ahead=cfg.prefetch)
+    fetch = Prefetch(data, 0.0 if cfg.data else cfg.a_segments, ahead=cfg.prefetch)
     while step < total:
         epoch = step // spe
         locked = locked_parameters(epoch)

@@ -50,7 +50,7 @@ def test_the_events_judge_by_network_as_weights_alone():
     stacks = training.stack_of(d)
     torch.manual_seed(0)
     rig = RigModel(recipes.TrainConfig(**{**SMALL, "size": 32, "m": 6}).resolved()).eval()
-    weights, share = refinement._won_shares(rig, stacks)
+    weights, share = refinement.won_shares(rig, stacks)
     with torch.no_grad():
         out = rig.procedure(stacks)
     torch.testing.assert_close(weights, out.weights)
@@ -100,7 +100,7 @@ def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_
     owner[foot] = shin
     rig.net_a = _PartsNetworkA(d["parts"], owner)
     a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
-    b_last, rows = reseeding._joint_rows(rig.net_b, [foot])
+    b_last, rows = reseeding.joint_rows(rig.net_b, [foot])
     made = refinement.final_splits(rig, stacks, events=3, min_share=0.01, teach_steps=10, seed=1)
     assert made == [(foot, shin)], made  # the dead channel split the two-coloured shin + foot ...
     with torch.no_grad():
@@ -112,7 +112,7 @@ def test_final_splits_give_a_dead_channel_the_far_side_of_the_most_two_coloured_
     keep = torch.ones(15, dtype=torch.bool)
     keep[foot] = False
     assert torch.equal(rig.net_a.weights_out.weight[keep], a_before["weights_out.weight"][keep])  # only the copy's row learned
-    _, rows_src = reseeding._joint_rows(rig.net_b, [shin])
+    _, rows_src = reseeding.joint_rows(rig.net_b, [shin])
     torch.testing.assert_close(b_last.bias[rows], b_last.bias[rows_src])  # Network B moves the copy as its source
 
 

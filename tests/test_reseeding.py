@@ -128,7 +128,7 @@ def _before_a_split(net, bind, labels, inside, steps=60):
         ce.mean().backward()
         opt.step()
     for param in (net.weights_out.weight, net.weights_out.bias):  # the re-seeding's own copy, without its noise
-        reseeding._copy_rows(param, None, [2], [1], 0.0, None)
+        reseeding.copy_rows(param, None, [2], [1], 0.0, None)
 
 
 def test_a_reseeded_copy_is_taught_the_far_half_of_its_sources_region():
@@ -179,7 +179,7 @@ def test_teach_split_takes_the_same_steps_as_resizing_and_pooling_the_logits_eve
         return torch.nn.functional.cross_entropy(ref.weight_logits(ref.output_logits(feats, bind.shape[-2:])[:, :6], bind), target,
                                                  reduction="none")[mask].mean()
 
-    want = reseeding._train_rows(ref.weights_out, [2, 4], ce, 20, 1e-2)
+    want = reseeding.train_rows(ref.weights_out, [2, 4], ce, 20, 1e-2)
     got = reseeding.teach_split(net, bind, target, mask, [2, 4], steps=20)
     assert abs(got - want) < 1e-4 * want
     torch.testing.assert_close(net.weights_out.weight, ref.weights_out.weight, rtol=1e-4, atol=1e-5)
@@ -321,7 +321,7 @@ def test_restore_channels_puts_back_only_the_channels_rows_and_their_adam_moment
     moments = {n: opt.state[p]["exp_avg"].clone() for n, p in rig.named_parameters()}
     reseeding.restore_channels(rig, opt, state, [1, 4])
     now = dict(rig.named_parameters())
-    last, rows = reseeding._joint_rows(rig.net_b, [1, 4])
+    last, rows = reseeding.joint_rows(rig.net_b, [1, 4])
     restored = {id(rig.net_a.weights_out.weight): [1, 4], id(rig.net_a.weights_out.bias): [1, 4], id(last.weight): rows,
                 id(last.bias): rows}
     for name, p in now.items():
@@ -372,9 +372,9 @@ def test_a_trial_undoes_only_the_failed_split_of_an_event_and_the_whole_event_wh
     assert trial[0]["shares"][0][0] == 0 and min(trial[0]["shares"][1]) >= 0.05 and trial[0]["undone"] == [[d1, k1]], trial
     stopped = runs.load_run(tmp_path / "stopped")[0]
     rig = runs.load_run(tmp_path / "one")[0]
-    last, rows = reseeding._joint_rows(rig.net_b, [d1, k1])
-    last_s, _ = reseeding._joint_rows(stopped.net_b, [d1, k1])
-    _, rows2 = reseeding._joint_rows(rig.net_b, [d2])
+    last, rows = reseeding.joint_rows(rig.net_b, [d1, k1])
+    last_s, _ = reseeding.joint_rows(stopped.net_b, [d1, k1])
+    _, rows2 = reseeding.joint_rows(rig.net_b, [d2])
     for p, q, r, r2 in ((rig.net_a.weights_out.weight, stopped.net_a.weights_out.weight, [d1, k1], [d2]),
                         (last.weight, last_s.weight, rows, rows2)):
         assert torch.equal(p[r], q[r]) and not torch.equal(p[r2], q[r2])  # the failed pair is back, the living split is not

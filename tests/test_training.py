@@ -202,14 +202,14 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     assert recipes.TrainConfig(recipe="parts", data="x.npz").resolved().b_read_size == 32  # the rest of the recipe holds for files
 
     cfg = recipes.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
-    data = training._Data(cfg)
+    data = training.Batches(cfg)
     assert data.batch(0, progress=0.2)["bind"].shape[-1] == 16 and data.batch(0, progress=0.6)["bind"].shape[-1] == 32
     assert data.test["bind"].shape[-1] == 32
-    same = training._Data(recipes.TrainConfig(**{**SMALL, "size": 16, "small_size": 32, "small_until": 0.5}).resolved())
+    same = training.Batches(recipes.TrainConfig(**{**SMALL, "size": 16, "small_size": 32, "small_until": 0.5}).resolved())
     assert same.batch(0, progress=0.2)["bind"].shape[-1] == 16  # images no larger than small_size train as they are
     f = tmp_path / "a.npz"
     characters.make_dataset_a(f, 10, characters.CharacterConfig(size=32, n=2), seed=0, quiet=True)
-    data = training._Data(recipes.TrainConfig(**{**SMALL, "data": str(f), "small_size": 16, "small_until": 0.5}).resolved())
+    data = training.Batches(recipes.TrainConfig(**{**SMALL, "data": str(f), "small_size": 16, "small_until": 0.5}).resolved())
     small, full = data.batch(0, progress=0.2), data.batch(0, progress=0.6)
     assert small["targets"].shape[-3:] == (4, 16, 16) and full["targets"].shape[-3:] == (4, 32, 32)
     # the shrunk images are the full ones, anti-aliased: their mean colour agrees
@@ -221,7 +221,7 @@ def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
 def test_distal_widens_the_streamed_hands_and_feet_poses_in_both_sizes_of_the_curriculum():
     rel = lambda T: torch.atan2(T[..., 1, 0], T[..., 0, 0])  # (B, n, P) world angles
     cfg = dict(SMALL, size=32, small_size=16, small_until=0.5)
-    one, two = training._Data(recipes.TrainConfig(**cfg).resolved()), training._Data(recipes.TrainConfig(**cfg, distal=2.0).resolved())
+    one, two = training.Batches(recipes.TrainConfig(**cfg).resolved()), training.Batches(recipes.TrainConfig(**cfg, distal=2.0).resolved())
     for progress in (0.2, 0.6):  # the 16² batches of the curriculum, then the 32² ones
         a, b = rel(one.batch(3, progress)["target_transforms"]), rel(two.batch(3, progress)["target_transforms"])
         foot = lambda w: torch.atan2(torch.sin(w[..., 14] - w[..., 13]), torch.cos(w[..., 14] - w[..., 13]))  # the foot against its shin
@@ -233,8 +233,8 @@ def test_distal_widens_the_streamed_hands_and_feet_poses_in_both_sizes_of_the_cu
 
 def test_batches_made_ahead_on_a_thread_are_the_batches_made_on_demand(tmp_path):
     cfg = recipes.TrainConfig(**{**SMALL, "size": 32, "small_size": 16, "small_until": 0.5}).resolved()
-    data = training._Data(cfg)
-    fetch = training._Prefetch(data, segments=5.0)
+    data = training.Batches(cfg)
+    fetch = training.Prefetch(data, segments=5.0)
     try:
         for step, progress in [(0, 0.1), (1, 0.2), (2, 0.6), (3, 0.7), (5, 0.8)]:  # the side switches at step 2; step 4 is skipped
             b = fetch.get(step, progress)
