@@ -417,10 +417,6 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def config_dict(net) -> dict:
-    return asdict(net.config)
-
-
 __all__ = ["NetworkA", "NetworkAConfig", "bind_segments", "segment_mean", "NetworkB", "NetworkBConfig", "joint_hints", "coord_channels"]
 
 
