@@ -48,6 +48,11 @@ DRAW_ORDER = [9, 10, 11, 12, 13, 14, 0, 3, 4, 5, 6, 7, 8, 1, 2]  # back to front
 BOX_PARTS = (0, 1)  # pelvis and chest are rounded boxes, the rest capsules
 TEXTURES = ("solid", "stripes", "checker", "dots", "noise")
 BACKGROUNDS = ("none", "solid", "noise", "image")
+# how a character is painted (the ground truth is the same for every paint): "parts", one colour and texture per part (the
+# thesis's Dataset A); "clothed", garments shared by the parts they cover; "patterned", textures that cross the parts and parts
+# of two colours; "mono", one colour; "mixed", one of these four per character
+PAINTS = ("parts", "clothed", "patterned", "mono", "mixed")
+ARMS, LEGS = ((3, 4), (6, 7)), ((9, 10), (12, 13))  # (upper arm, forearm) and (thigh, shin) per side
 
 
 @dataclass
@@ -61,6 +66,7 @@ class CharacterConfig:
     distal: float = 1.0  # the distal joints' range, a multiple of α's (after coupling)
     shift: float = 0.05  # root translation range, fraction of S
     background: str = "none"  # none / solid / noise / image
+    paint: str = "parts"  # PAINTS
 
     def validate(self):
         if self.size < 16:
@@ -75,6 +81,8 @@ class CharacterConfig:
             raise ValueError(f"alpha must be in [0, 180] degrees, got {self.alpha}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
+        if self.paint not in PAINTS:
+            raise ValueError(f"paint must be one of {PAINTS}, got {self.paint!r}")
         return self
 
     def to_dict(self):
@@ -158,13 +166,93 @@ def sample_angles(N: int, n: int, alpha_deg: float, coupling: float, g: torch.Ge
 # textures and shapes
 
 
-def _sample_appearance(N: int, g: torch.Generator) -> dict:
+def _sample_appearance(N: int, g: torch.Generator, paint: str = "parts", geom: dict | None = None,
+                       g_paint: torch.Generator | None = None) -> dict:
+    """The paint of N characters (`PAINTS`): per part a colour `colour (N, P, 3)`, a second colour `second` that it turns
+    into past the fraction `cut (N, P)` of its length (`_paint_axes`), a texture (`kind`, `freq`, `dir`, `phase`) of
+    strength `amp (N, P)`, drawn in the part's own frame (`frame` 0) or the character's bind frame (1: it crosses the
+    parts' boundaries), and `outline (N, P)`, the darkening of a part's edge. `geom` (`bind_geometry`) sizes the garments.
+    `g` draws what the parts paint draws, every paint alike, so that the same seed gives the same characters in the same
+    poses whatever the paint; the other paints draw the rest from `g_paint`."""
     colour = 0.1 + 0.85 * torch.rand(N, P, 3, generator=g)
     kind = torch.randint(0, len(TEXTURES), (N, P), generator=g)
     freq = (0.12 + 0.2 * torch.rand(N, P, 2, generator=g))  # cycles per pixel at S = 64 (scaled by S)
     ang = math.pi * torch.rand(N, P, 2, generator=g)
     phase = 2 * math.pi * torch.rand(N, P, 2, generator=g)
-    return {"colour": colour, "kind": kind, "freq": freq, "dir": torch.stack([ang.cos(), ang.sin()], -1), "phase": phase}
+    app = {"colour": colour, "kind": kind, "freq": freq, "dir": torch.stack([ang.cos(), ang.sin()], -1), "phase": phase,
+           "second": colour.clone(), "cut": torch.ones(N, P), "amp": torch.full((N, P), 0.5), "frame": torch.zeros(N, P),
+           "outline": torch.zeros(N, P)}
+    if paint == "parts":
+        return app
+    g_paint = g_paint if g_paint is not None else torch.Generator().manual_seed(0)
+    if paint == "mixed":
+        pick = torch.randint(0, 4, (N,), generator=g_paint)
+        apps = [_repaint(dict(app), p, geom, g_paint) for p in PAINTS[:4]]
+        return {k: torch.stack([a[k] for a in apps])[pick, torch.arange(N)] for k in app}
+    return _repaint(app, paint, geom, g_paint)
+
+
+def _repaint(app: dict, paint: str, geom: dict | None, g: torch.Generator) -> dict:
+    """The parts paint `app` of N characters made into `paint` (not "parts"), drawing from `g`."""
+    N = app["colour"].shape[0]
+    colour = app["colour"]
+    every = lambda x: x[:, None].expand(N, P, *x.shape[1:]).clone()  # (N, ...) -> the same for every part (N, P, ...)
+    app["frame"] = torch.ones(N, P)
+    for k in ("freq", "dir", "phase"):  # one texture over the whole character
+        app[k] = every(app[k][:, 0])
+    if paint == "mono":
+        app["colour"] = app["second"] = every(colour[:, 0])
+        app["kind"] = torch.full((N, P), TEXTURES.index("noise"))
+        app["freq"] = 0.25 * app["freq"]  # light, smooth shading
+        app["amp"] = torch.full((N, P), 0.2)
+        return app
+    if paint == "patterned":  # the character's texture over every part, each part of two colours, dark outlines
+        app["kind"] = every(torch.randint(1, len(TEXTURES), (N,), generator=g))
+        app["second"] = 0.1 + 0.85 * torch.rand(N, P, 3, generator=g)
+        app["cut"] = 0.5 + 0.5 * torch.rand(N, P, generator=g)  # cuffs, a face, a belt: the far part of a part
+        app["amp"] = torch.full((N, P), 0.6)
+        app["outline"] = torch.full((N, P), 0.6)
+        return app
+    # clothed: skin, a shirt over the chest and the arms down to a sleeve's length, trousers over the pelvis and the legs down to
+    # theirs, shoes, and sometimes gloves and a hat; a garment's texture crosses the parts it covers
+    garment = lambda: 0.1 + 0.85 * torch.rand(N, 3, generator=g)  # (N, 3)
+    skin = 0.55 + 0.4 * torch.rand(N, 1, generator=g) * torch.tensor([1.0, 0.8, 0.65])
+    shirt, trousers, shoes, gloves, hat = garment(), garment(), garment(), garment(), garment()
+    sleeve = torch.rand(N, generator=g)  # 0: no sleeve, 1: down to the wrist (the arm's chain)
+    leg = 0.3 + 0.7 * torch.rand(N, generator=g)  # the trousers' length along the leg's chain
+    wears = torch.rand(N, 2, generator=g) < 0.3  # gloves, a hat
+    shirt_kind = torch.randint(0, len(TEXTURES), (N,), generator=g)
+    colour, second, cut = torch.empty(N, P, 3), torch.empty(N, P, 3), torch.ones(N, P)
+    colour[:, [0]], colour[:, [1]] = trousers[:, None], shirt[:, None]
+    colour[:, 2], second[:, 2] = hat, skin  # the head: a hat's brim, then the face
+    cut[:, 2] = torch.where(wears[:, 1], 0.35, 0.0)
+    hands, feet = [5, 8], [11, 14]
+    colour[:, hands] = torch.where(wears[:, :1, None], gloves[:, None], skin[:, None])
+    colour[:, feet] = shoes[:, None]
+    length = (lambda j: (geom["b"][:, j] - geom["a"][:, j]).norm(dim=-1)) if geom is not None else (lambda j: torch.ones(N))
+    for chain, cover, reach in ((ARMS, shirt, sleeve), (LEGS, trousers, leg)):
+        for upper, lower in chain:  # the garment ends at `reach` of the upper part + the lower part
+            lu, ll = length(upper), length(lower)
+            end = reach * (lu + ll)
+            colour[:, upper], colour[:, lower], second[:, upper], second[:, lower] = cover, cover, skin, skin
+            cut[:, upper], cut[:, lower] = (end / lu.clamp_min(1e-6)).clamp(0, 1), ((end - lu) / ll.clamp_min(1e-6)).clamp(0, 1)
+    for j in (0, 1, *hands, *feet):
+        second[:, j] = colour[:, j]
+    kinds = torch.full((N, P), TEXTURES.index("noise"))
+    kinds[:, [1, 3, 4, 6, 7]] = shirt_kind[:, None]  # the shirt's pattern on the chest and on both arms
+    app.update(colour=colour, second=second, cut=cut, kind=kinds, amp=torch.full((N, P), 0.35))
+    return app
+
+
+def _paint_axes(geom: dict, j: int) -> tuple:
+    """Where part j's `cut` is measured: an origin `(N, 2)`, a unit direction `(N, 2)` and a length `(N,)` in the bind frame
+    (its axis from the proximal end; the head, a disc, from its top down)."""
+    a, b, r = geom["a"][:, j], geom["b"][:, j], geom["radius"][:, j]
+    if j == 2:
+        down = torch.tensor([0.0, 1.0]).expand_as(a)
+        return a - r[:, None] * down, down, 2 * r
+    L = (b - a).norm(dim=-1)
+    return a, (b - a) / L.clamp_min(1e-6)[:, None], L
 
 
 def _texture(q: torch.Tensor, app: dict, j: int, S: int) -> torch.Tensor:
@@ -255,9 +343,18 @@ def render_views(geom: dict, app: dict, world: torch.Tensor, S: int) -> tuple:
         wy, wx = torch.meshgrid(k, k, indexing="ij")
         pix = origin[:, :, None, :] + torch.stack([wx, wy], -1).reshape(1, 1, K * K, 2)  # (N, V, K², 2)
         q = transforms.apply(inv[:, :, j], pix)  # (N, V, K², 2) bind-pose coordinates of the window
-        cov = (0.5 - _sdf(q, a, b, r, j in BOX_PARTS)).clamp(0, 1)  # (N, V, K²) anti-aliased coverage
-        t = _texture(q - a[:, None, None], app, j, S)
-        col = app["colour"][:, j][:, None, None, :] * (1 - 0.5 * t[..., None])  # (N, V, K², 3)
+        sdf = _sdf(q, a, b, r, j in BOX_PARTS)  # (N, V, K²)
+        cov = (0.5 - sdf).clamp(0, 1)  # anti-aliased coverage
+        frame = app["frame"][:, j][:, None, None, None]  # (N, 1, 1, 1): 1 = the texture is fixed in the character's frame
+        t = _texture(q - (1 - frame) * a[:, None, None], app, j, S)
+        o, e, L = _paint_axes(geom, j)
+        along = torch.einsum("nvkc,nc->nvk", q - o[:, None, None], e)  # (N, V, K²) pixels past the origin, along the part
+        first = (app["cut"][:, j] * L)[:, None, None] - along + 0.5  # > 0: the first colour (anti-aliased over a pixel)
+        w = first.clamp(0, 1)[..., None]  # (N, V, K², 1)
+        second = app["second"][:, j][:, None, None, :]
+        base = second + w * (app["colour"][:, j][:, None, None, :] - second)  # (exactly `colour` where the two are one)
+        edge = 1 - app["outline"][:, j][:, None, None] * (sdf > -1.5).float()  # a dark outline along the part's edge
+        col = base * (1 - app["amp"][:, j][:, None, None, None] * t[..., None]) * edge[..., None]  # (N, V, K², 3)
         xi, yi = pix[..., 0].long(), pix[..., 1].long()
         inside = (xi >= 0) & (xi < S) & (yi >= 0) & (yi < S) & (cov > 0)
         idx = torch.where(inside, img_base + yi.clamp(0, S - 1) * S + xi.clamp(0, S - 1), N * V * S * S).reshape(-1)
@@ -296,8 +393,10 @@ def generate(
     from tqdm.auto import tqdm
 
     bar = tqdm(total=N, desc="Dataset A", unit="sample", disable=not progress)
+    g_paint = torch.Generator().manual_seed(int(seed) + 1_000_003)  # the paints' own draws (`_sample_appearance`)
     if same_character:
-        geom1, app1 = bind_geometry(1, S, g), _sample_appearance(1, g)
+        geom1 = bind_geometry(1, S, g)
+        app1 = _sample_appearance(1, g, cfg.paint, geom1, g_paint)
     for start in range(0, N, chunk):
         Nc = min(chunk, N - start)
         if same_character:
@@ -305,7 +404,7 @@ def generate(
             app = {k: v.expand(Nc, *v.shape[1:]).clone() for k, v in app1.items()}
         else:
             geom = bind_geometry(Nc, S, g)
-            app = _sample_appearance(Nc, g)
+            app = _sample_appearance(Nc, g, cfg.paint, geom, g_paint)
         angles = sample_angles(Nc, n, cfg.alpha, cfg.coupling, g, cfg.distal)  # (Nc, n, P)
         shift = (2 * torch.rand(Nc, n, 2, generator=g) - 1) * cfg.shift * S
         T = skeleton.forward_kinematics(angles, geom["joints"][:, None], PARENTS, root_translation=shift)
@@ -380,6 +479,8 @@ def make_dataset_a(out, samples: int, config: CharacterConfig | None = None, see
             old = dataset.load(out)["meta"]
         except ValueError:
             old = None
+        if old is not None:  # files made before a generator parameter existed made its default
+            old = {**old, "params": {**CharacterConfig().to_dict(), **old.get("params", {})}}
         same = old is not None and all(old.get(k) == meta[k] for k in ("generator", "params", "seed", "samples"))
         if same:
             if not quiet:

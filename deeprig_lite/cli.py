@@ -75,7 +75,7 @@ def _cmd_make_dataset(args) -> int:
 
     if args.kind == "a":
         cfg = characters.CharacterConfig(size=args.size, n=args.n, alpha=args.alpha, coupling=args.coupling,
-                                         shift=args.shift, background=args.background)
+                                         shift=args.shift, background=args.background, paint=args.paint)
         bg_image = None
         if args.background == "image":
             if not args.background_image:
@@ -173,7 +173,7 @@ def _cmd_train(args) -> int:
     fields = dict(recipe=args.recipe, data=args.data, m=args.m, size=args.size, n=args.n, max_minutes=args.max_minutes,
                   max_steps=args.max_steps, seed=args.seed, epochs=args.epochs, mask=args.mask,
                   lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs)
-    for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling"):
+    for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling", "paint"):
         if getattr(args, k) is not None:
             fields[k] = getattr(args, k)
     try:
@@ -268,6 +268,8 @@ def _cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .characters import PAINTS
+
     ap = argparse.ArgumentParser(prog="deeprig-lite", description="Unsupervised 2D attachment weights (Deep Rigging).")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("make-dataset", help="write a dataset file (.npz)")
@@ -282,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--shift", type=float, default=0.05, help="root translation range as a fraction of S (default 0.05)")
     a.add_argument("--background", default="none", choices=["none", "solid", "noise", "image"])
     a.add_argument("--background-image", help="image file for --background image")
+    a.add_argument("--paint", default="parts", choices=list(PAINTS),
+                   help="how characters are painted (the ground truth is the same): one colour per part (the thesis), garments "
+                        "shared by parts, patterns across parts, one colour, or a mix")
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -324,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="streaming: targets per sample (default 4; --targets under torchrun)")
     t.add_argument("--alpha", type=float, help="streaming: pose range in degrees")
     t.add_argument("--coupling", type=float, help="streaming: coupling in [0, 1]")
+    t.add_argument("--paint", choices=list(PAINTS), help="streaming: how the characters are painted (default parts)")
     t.add_argument("--lr", type=float)
     t.add_argument("--batch-size", type=int)
     t.add_argument("--regularizer", choices=["none", "thesis", "identity", "equivariance"])

@@ -81,6 +81,7 @@ class TrainConfig:
     coupling: float = 0.0  # streaming coupling
     distal: float = 1.0  # streaming: the distal joints' pose range, a multiple of alpha's (characters.CharacterConfig.distal)
     background: str = "none"  # streaming background (masking experiments)
+    paint: str = "parts"  # streaming: how the characters are painted (characters.PAINTS; the held-out ones too)
     test_fraction: float = 0.1  # fixed data: held-out share
     test_samples: int = 32  # streaming: held-out characters
     # the networks (§3.3)

@@ -21,7 +21,8 @@
 #    the per-part rigid transforms, and the "idealised weights" of Fig. 4-9;
 # 3. check that ground truth against the images, by skinning the bind image with it;
 # 4. see how the pose range α and the coupling parameter change pose variance (for §5.1.2);
-# 5. write and read a dataset file, and measure the generator's speed.
+# 5. repaint the same characters so that their colours do not name their parts (clothes, patterns, one colour);
+# 6. write and read a dataset file, and measure the generator's speed.
 
 # %%
 import time
@@ -156,7 +157,39 @@ for alpha, coupling, knee, spread in rows:
     print(f"{alpha:6.0f} {coupling:9.2f} {knee:18.2f} {spread:23.4f}")
 
 # %% [markdown]
-# ## 5. Files and speed
+# ## 5. Paints: colours that do not name the parts (our addition)
+#
+# The thesis's Dataset A paints every part its own colour, so a method can find the parts by colour
+# alone. Characters people rig wear clothes. `CharacterConfig.paint` repaints the same characters in
+# the same poses (the same seed draws the same geometry, poses and ground truth; the paint draws from
+# a generator of its own): `"clothed"` — skin, a shirt over the chest and the arms down to a sleeve's
+# length, trousers down to theirs, shoes, sometimes gloves and a hat, a garment's texture crossing the
+# parts it covers; `"patterned"` — one texture over the whole character, each part of two colours
+# (cuffs, a face), dark outlines; `"mono"` — one colour, light shading; `"mixed"` — one of these per
+# character. From the shell: `deeprig-lite make-dataset a --paint clothed ...`, `train --stream --paint mixed`.
+
+# %%
+PAINTS = ["parts", "clothed", "patterned", "mono"]
+painted = {p: characters.generate(N_SHOW, characters.CharacterConfig(size=S, n=1, paint=p), seed=SEED) for p in PAINTS}
+fig, axs = plt.subplots(N_SHOW, len(PAINTS) + 1, figsize=(1.9 * (len(PAINTS) + 1), 2.0 * N_SHOW), squeeze=False)
+for i in range(N_SHOW):
+    for k, p in enumerate(PAINTS):
+        viz.show(axs[i, k], painted[p]["bind"][i], p)
+    axs[i, -1].imshow(np.ma.masked_less(painted["parts"]["parts"][i].numpy(), 0), cmap="tab20", vmin=0, vmax=19, interpolation="nearest")
+    axs[i, -1].set_title("the same parts")
+    axs[i, -1].axis("off")
+viz.savefig(fig, "02_paints")
+plt.show()
+for p in PAINTS[1:]:  # the check: a paint changes the colours, never the ground truth
+    assert all(torch.equal(painted[p][k], painted["parts"][k]) for k in ("parts", "target_parts", "target_transforms"))
+    assert not torch.equal(painted[p]["bind"], painted["parts"]["bind"])
+inside = painted["parts"]["bind"][:, 3] > 0.99
+spread = {p: float(torch.stack([(painted[p]["bind"][i, :3] / painted[p]["bind"][i, 3:].clamp_min(1e-3))[:, inside[i]].std(1).mean()
+                                for i in range(N_SHOW)]).mean()) for p in PAINTS}
+print("colour spread inside the character (mean per-channel std):", {p: round(v, 3) for p, v in spread.items()})
+
+# %% [markdown]
+# ## 6. Files and speed
 #
 # One `.npz` schema serves Dataset A and Dataset B (see `deeprig_lite.dataset`): uint8 straight-RGBA
 # `bind (N, S, S, 4)` and `targets (N, n, S, S, 4)`, the ground truth when there is one, and a JSON
@@ -195,8 +228,11 @@ print(f"generator at {S}²: {rate:.0f} samples/s in bulk; one batch of 8 for str
 # - Exact LBS with the idealised weights and the ground-truth transforms reproduces the targets,
 #   which checks the ground truth and gives the ceiling a learned rig can reach.
 # - α and the coupling control pose variance; coupling 1 makes a limb one rigid piece.
+# - The paints keep the characters, poses and ground truth and change only what colour says about the parts:
+#   clothed, patterned and one-colour characters are what a method that reads the paint must also handle.
 #
 # ## Exercises
 # 1. Generate characters at S = 128 with `background="noise"`: what does the alpha channel hold now?
 # 2. Set α = 90°: how often do parts leave the canvas? Count the targets whose labels miss a part.
 # 3. Which part is most often hidden in the targets? (Compare label areas in bind and targets.)
+# 4. With `paint="clothed"`, how often does a sleeve end within two pixels of the elbow? (`return_state=True` gives the cuts.)

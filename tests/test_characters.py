@@ -189,3 +189,50 @@ def test_streaming_is_deterministic_and_fresh_across_workers():
             break
     for k in range(4):  # two workers, interleaved back into stream order
         assert torch.equal(got[k], s.batch(k)["bind"])
+
+
+def test_the_paints_change_the_colours_and_never_the_ground_truth():
+    cfg = lambda paint: ch.CharacterConfig(size=48, n=2, paint=paint)
+    ref = ch.generate(6, cfg("parts"), seed=4)
+    straight = lambda d: d["bind"][:, :3] / d["bind"][:, 3:].clamp_min(1e-3)  # (N, 3, S, S)
+    for paint in ch.PAINTS[1:]:
+        d = ch.generate(6, cfg(paint), seed=4)
+        for k in ("parts", "target_parts", "target_transforms", "joints"):  # the same characters in the same poses
+            assert torch.equal(d[k], ref[k]), (paint, k)
+        torch.testing.assert_close(d["bind"][:, 3], ref["bind"][:, 3])  # the same silhouettes
+        assert not torch.equal(d["bind"], ref["bind"]), paint
+    # mono: one colour over the whole character, light shading; the parts paint's parts differ far more
+    parts, inside = ref["parts"], ref["bind"][:, 3] > 0.99
+    spread = lambda d: torch.stack([straight(d)[i][:, inside[i]].std(1).mean() for i in range(6)]).mean()
+    mono = ch.generate(6, cfg("mono"), seed=4)
+    assert spread(mono) < 0.06 < spread(ref), (spread(mono), spread(ref))
+    # clothed: the shirt covers the chest and the upper arms (same colour up to its texture), the trousers the pelvis and thighs
+    clothed = ch.generate(6, cfg("clothed"), seed=4, return_state=True)
+    app, names = clothed["state"]["app"], ch.PART_NAMES
+    chest, arm, pelvis, thigh = (names.index(k) for k in ("chest", "l_upper_arm", "pelvis", "l_thigh"))
+    assert torch.equal(app["colour"][:, chest], app["colour"][:, arm]) and torch.equal(app["colour"][:, pelvis], app["colour"][:, thigh])
+    mean = lambda d, i, p: straight(d)[i][:, (parts[i] == p) & inside[i]].mean(1)
+    sleeved = [i for i in range(6) if app["cut"][i, arm] == 1]  # the sleeve covers the whole upper arm ...
+    assert sleeved and len(sleeved) < 6  # (sleeves of several lengths)
+    for i in sleeved:  # ... which is then the shirt's colour, as the chest is (up to the shirt's texture)
+        assert (mean(clothed, i, chest) - mean(clothed, i, arm)).abs().max() < 0.15, i
+    # mixed: several paints in one batch; every paint is deterministic from the seed
+    assert torch.equal(ch.generate(6, cfg("mixed"), seed=4)["bind"], ch.generate(6, cfg("mixed"), seed=4)["bind"])
+    with pytest.raises(ValueError, match="paint must be one of"):
+        ch.CharacterConfig(paint="oil").validate()
+
+
+def test_a_dataset_file_made_before_the_paints_is_kept_as_the_parts_paint(tmp_path):
+    import json
+
+    from deeprig_lite import dataset
+
+    out = tmp_path / "a.npz"
+    ch.make_dataset_a(out, 2, ch.CharacterConfig(size=16, n=1), quiet=True)
+    arrays = dict(np.load(out, allow_pickle=False))
+    meta = json.loads(str(arrays["meta"]))
+    del meta["params"]["paint"]  # the meta of a file made before the option
+    dataset.save(out, {k: v for k, v in dataset.load(out).items() if k != "meta"}, meta)
+    assert ch.make_dataset_a(out, 2, ch.CharacterConfig(size=16, n=1), quiet=True) == out  # same parameters: kept
+    with pytest.raises(ValueError, match="different parameters"):
+        ch.make_dataset_a(out, 2, ch.CharacterConfig(size=16, n=1, paint="mono"), quiet=True)

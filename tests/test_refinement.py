@@ -409,4 +409,5 @@ def test_the_rig_re_cuts_its_band_in_eval_mode_only_and_where_asked():
         banded = rig.attachment_weights(d["bind"])
         torch.testing.assert_close(banded, refinement.band_recut(d["bind"], own, 3, refinement.BAND_PASSES))
         torch.testing.assert_close(rig.attachment_weights(d["bind"], band=False), own)
-        torch.testing.assert_close(rig.procedure(training.stack_of(d), band=True).weights, banded)
+        torch.testing.assert_close(rig.procedure(training.stack_of(d)).weights, banded)  # a finished rig's Procedure A: its weights
+        torch.testing.assert_close(rig.procedure(training.stack_of(d), band=False).weights, own)
