@@ -1,18 +1,23 @@
-"""Rig quality (issue: make the learned weights isolate body parts): both regimes within their budgets.
+"""Rig quality: how well the learned weights isolate body parts, in both regimes, on paints that name the parts and ones
+that do not (`characters.PAINTS`).
 
-    python benchmarks/rig_quality.py [--recipe NAME] [--minutes 10]      # full size (default)
+    python benchmarks/rig_quality.py [--recipe NAME] [--minutes 10]      # full size (default): 1 + 4 x 3 runs of 10 minutes
     python benchmarks/rig_quality.py --set composite=normalized          # a recipe with TrainConfig fields changed
+    python benchmarks/rig_quality.py --characters 2 --character-paints parts clothed --minutes 3   # a cheaper screen
     DEEPRIG_SMOKE=1 python benchmarks/rig_quality.py                      # a quick check of the code path
 
-1. Streaming Dataset A at 64², m = 15, for `--minutes` on this machine: held-out part mIoU (characters
-   never seen in training), grouped channels per character, largest-channel share.
-2. Per-character: one Dataset A character, 300 samples of it (10 % held out), for `--minutes`:
-   part mIoU of its weights, and the reconstruction MSE of its held-out poses against the
-   true-parts ceiling (idealised weights and ground-truth transforms through the same renderer as the rig).
-In both, the rig PSNR on novel poses (bar 3; `metrics.rig_error`): the learned weights (soft, and as a cut-out
-rig of their labels) and the idealised weights, each by exact LBS against the ground-truth render.
-Ends with one JSON line: `streaming_part_miou`, `streaming_grouped`, `character_part_miou`,
-`character_mse`, `seconds` (and more).
+1. Streaming Dataset A at 64², m = 15, trained for `--minutes` on characters in `--train-paint` (default: the parts paint),
+   judged on 64 held-out characters (never seen in training) in each paint of `--paints`: the same characters and poses,
+   repainted, so the paints' figures are paired. Part mIoU, grouped channels per character, largest-channel share.
+2. Per character: `--characters` Dataset A characters (seeds seed + 7, + 8, ...), 300 samples of each (10 % held out), each
+   painted in each of `--character-paints` and trained for `--minutes`: part mIoU of its weights, and the reconstruction MSE
+   of its held-out poses against the true-parts ceiling (idealised weights and ground-truth transforms through the same
+   renderer as the rig). The mean over the characters, and the worst.
+In both, the rig PSNR on novel poses (`metrics.rig_error`): the learned weights (soft, and as a cut-out rig of their labels)
+and the idealised weights, each by exact LBS against the ground-truth render; `*_rig_psnr_gap` is idealised minus learned.
+Ends with one JSON line: `streaming_part_miou`, `clothed_streaming_part_miou`, `mono_streaming_part_miou`, ...,
+`character_part_miou` (mean), `character_part_miou_worst`, `clothed_character_part_miou`, `mono_character_part_miou`,
+`character_mse`, `seconds` (and more); a paint's keys are prefixed with its name, the parts paint's are not.
 """
 
 import argparse
@@ -57,9 +62,10 @@ def parse_overrides(items: list) -> dict:
 RIG_KEYS = ("rig_psnr", "rig_psnr_hard", "ideal_psnr")
 
 
-def held_out_set(size: int, n: int, seed: int) -> dict:
-    """The streaming regime's held-out characters: a seed the training stream never uses (with `state`, to render new poses)."""
-    return characters.generate(n, characters.CharacterConfig(size=size), seed=424_242 + seed, return_state=True)
+def held_out_set(size: int, n: int, seed: int, paint: str = "parts") -> dict:
+    """The streaming regime's held-out characters: a seed the training stream never uses (with `state`, to render new poses);
+    every paint gives the same characters in the same poses."""
+    return characters.generate(n, characters.CharacterConfig(size=size, paint=paint), seed=424_242 + seed, return_state=True)
 
 
 def streaming_figures(rig, held: dict, poses: int = 10) -> dict:
@@ -95,20 +101,25 @@ def character_figures(rig, test: dict) -> dict:
             "ceiling_mse": float(ceiling)}
 
 
-def character_rig_figures(rig, size: int, seed: int, poses: int) -> dict:
+def character_rig_figures(rig, size: int, seed: int, poses: int, paint: str = "parts") -> dict:
     """Rig PSNR of the per-character regime's weights on `poses` novel poses of its character, drawn afresh
     (`generate` draws the character first, so one sample of the dataset's seed is the same character)."""
-    one = characters.generate(1, characters.CharacterConfig(size=size), seed=seed, return_state=True, same_character=True)
+    one = characters.generate(1, characters.CharacterConfig(size=size, paint=paint), seed=seed, return_state=True, same_character=True)
     state = one.pop("state")
     w = metrics.learned_weights(rig, one["bind"])
     ev = metrics.evaluate_weights(w, one, poses=poses, state=state)
     return {k: ev[k] for k in ("part_miou", *RIG_KEYS)}
 
 
+def prefix(paint: str) -> str:
+    """A paint's prefix of the JSON keys: none for the parts paint (the keys of earlier rounds), `clothed_` for clothed, ..."""
+    return "" if paint == "parts" else f"{paint}_"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipe", default=recipes.DEFAULT_RECIPE, choices=sorted(recipes.RECIPES))
-    ap.add_argument("--minutes", type=float, default=0.2 if SMOKE else 10.0, help="budget of each regime")
+    ap.add_argument("--minutes", type=float, default=0.2 if SMOKE else 10.0, help="budget of each run")
     ap.add_argument("--size", type=int, default=32 if SMOKE else 64)
     ap.add_argument("--held-out", type=int, default=8 if SMOKE else 64)
     ap.add_argument("--samples", type=int, default=40 if SMOKE else 300, help="per-character regime: samples")
@@ -116,7 +127,13 @@ def main(argv=None):
     ap.add_argument("--poses", type=int, default=2 if SMOKE else 10,
                     help="novel poses per held-out character for the rig PSNR (per character: 32 times as many)")
     ap.add_argument("--out", help="keep the runs here (default: a temporary folder)")
-    ap.add_argument("--regimes", nargs="+", default=["streaming", "character"])
+    ap.add_argument("--regimes", nargs="+", default=["streaming", "character"], choices=["streaming", "character"])
+    ap.add_argument("--train-paint", default="parts", choices=characters.PAINTS, help="the stream's paint in training")
+    ap.add_argument("--paints", nargs="+", default=["parts", "clothed", "mono"], choices=characters.PAINTS[:4],
+                    help="the streaming regime's held-out characters in these paints")
+    ap.add_argument("--characters", type=int, default=1 if SMOKE else 4, help="per-character regime: how many characters")
+    ap.add_argument("--character-paints", nargs="+", default=["parts"] if SMOKE else ["parts", "clothed", "mono"],
+                    choices=characters.PAINTS[:4], help="per-character regime: each character trained in each of these paints")
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
                     help="override TrainConfig fields (JSON values: reseed.every=0 composite=normalized)")
     args = ap.parse_args(argv)
@@ -131,40 +148,51 @@ def main(argv=None):
         run = work / "streaming"
         shutil.rmtree(run, ignore_errors=True)
         cfg = recipes.TrainConfig(recipe=args.recipe, size=S, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
-                                   snapshot=False, **overrides)
+                                  snapshot=False, paint=args.train_paint, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
         t_train = time.perf_counter() - t0
-        fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed), args.poses)
-        res.update(streaming_part_miou=round(fig["part_miou"], 4), streaming_grouped=round(fig["grouped"], 3),
-                   streaming_split=round(fig["split"], 3), streaming_largest_share=round(fig["largest_share"], 4),
-                   **{f"streaming_{k}": round(fig[k], 2) for k in RIG_KEYS},
-                   streaming_steps=r["step"], streaming_seconds=round(t_train, 1))
-        print(f"streaming: {r['step']} steps, held-out part mIoU {fig['part_miou']:.3f}, grouped {fig['grouped']:.2f}, "
-              f"largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB (cut-out {fig['rig_psnr_hard']:.2f}, "
-              f"idealised {fig['ideal_psnr']:.2f})", flush=True)
+        res.update(streaming_train_paint=args.train_paint, streaming_steps=r["step"], streaming_seconds=round(t_train, 1))
+        for paint in args.paints:
+            fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed, paint), args.poses)
+            key = f"{prefix(paint)}streaming"
+            res.update({f"{key}_part_miou": round(fig["part_miou"], 4), f"{key}_grouped": round(fig["grouped"], 3),
+                        f"{key}_split": round(fig["split"], 3), f"{key}_largest_share": round(fig["largest_share"], 4),
+                        **{f"{key}_{k}": round(fig[k], 2) for k in RIG_KEYS}, f"{key}_rig_psnr_gap": round(fig["ideal_psnr"] - fig["rig_psnr"], 2)})
+            print(f"streaming ({args.train_paint} in training), {paint} held out: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, "
+                  f"grouped {fig['grouped']:.2f}, largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB "
+                  f"(cut-out {fig['rig_psnr_hard']:.2f}, idealised {fig['ideal_psnr']:.2f})", flush=True)
 
     if "character" in args.regimes:
-        data = work / "character.npz"
-        characters.make_dataset_a(data, args.samples, characters.CharacterConfig(size=S), seed=args.seed + 7, force=True, quiet=True,
-                                  same_character=True)
-        run = work / "character"
-        shutil.rmtree(run, ignore_errors=True)
-        cfg = recipes.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
-                                   seed=args.seed, snapshot=False, **overrides)
-        t0 = time.perf_counter()
-        r = training.train(cfg, run, quiet=True)
-        t_train = time.perf_counter() - t0
-        fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
-        rigf = character_rig_figures(r["rig"], S, args.seed + 7, 32 * args.poses)
-        mse, ceiling = fig["mse"], fig["ceiling_mse"]
-        res.update(character_part_miou=round(fig["part_miou"], 4), character_mse=round(mse, 6), character_ceiling_mse=round(ceiling, 6),
-                   character_mse_ratio=round(mse / ceiling, 2), character_grouped=fig["grouped"],
-                   **{f"character_{k}": round(rigf[k], 2) for k in RIG_KEYS}, character_steps=r["step"],
-                   character_seconds=round(t_train, 1))
-        print(f"per-character: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE {mse:.5f} "
-              f"(ceiling {ceiling:.5f}, ratio {mse / ceiling:.2f}); rig PSNR {rigf['rig_psnr']:.2f} dB "
-              f"(cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
+        for paint in args.character_paints:
+            rows = []
+            for c in range(args.characters):
+                seed = args.seed + 7 + c  # the character (every paint: the same one, repainted)
+                data = work / f"character_{c}_{paint}.npz"
+                characters.make_dataset_a(data, args.samples, characters.CharacterConfig(size=S, paint=paint), seed=seed, force=True,
+                                          quiet=True, same_character=True)
+                run = work / f"character_{c}_{paint}"
+                shutil.rmtree(run, ignore_errors=True)
+                cfg = recipes.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
+                                          seed=args.seed, snapshot=False, **overrides)
+                t0 = time.perf_counter()
+                r = training.train(cfg, run, quiet=True)
+                t_train = time.perf_counter() - t0
+                fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
+                rigf = character_rig_figures(r["rig"], S, seed, 32 * args.poses, paint)
+                rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train})
+                print(f"per character {c} (seed {seed}), {paint}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
+                      f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}); rig PSNR "
+                      f"{rigf['rig_psnr']:.2f} dB (cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
+            mean = lambda k: sum(row[k] for row in rows) / len(rows)
+            key = f"{prefix(paint)}character"
+            res.update({f"{key}_part_miou": round(mean("part_miou"), 4), f"{key}_part_miou_worst": round(min(r["part_miou"] for r in rows), 4),
+                        f"{key}_part_mious": [round(r["part_miou"], 4) for r in rows], f"{key}_mse": round(mean("mse"), 6),
+                        f"{key}_ceiling_mse": round(mean("ceiling_mse"), 6),
+                        f"{key}_mse_ratio": round(sum(r["mse"] / r["ceiling_mse"] for r in rows) / len(rows), 2),
+                        f"{key}_grouped": round(mean("grouped"), 2), **{f"{key}_{k}": round(mean(k), 2) for k in RIG_KEYS},
+                        f"{key}_rig_psnr_gap": round(mean("ideal_psnr") - mean("rig_psnr"), 2),
+                        f"{key}_steps": [r["steps"] for r in rows], f"{key}_seconds": round(max(r["seconds"] for r in rows), 1)})
     res["seconds"] = round(time.perf_counter() - t_all, 1)
     if not args.out:
         shutil.rmtree(work, ignore_errors=True)

@@ -309,12 +309,22 @@ def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_wi
     spec.loader.exec_module(bench)
     threads = torch.get_num_threads()
     try:
-        bench.main(["--regimes", "streaming", "--minutes", "0.01", "--size", "32", "--held-out", "2", "--out", str(tmp_path),
+        bench.main(["--regimes", "streaming", "character", "--minutes", "0.01", "--size", "32", "--held-out", "2", "--samples", "12",
+                    "--characters", "2", "--paints", "parts", "clothed", "--character-paints", "parts", "mono", "--out", str(tmp_path),
                     "--set", "threads=1", "small_size=0"])
     finally:
         torch.set_num_threads(threads)  # (the run set one thread for this process)
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["threads"] == 1 and res["set"] == {"threads": 1, "small_size": 0}
-    assert 0 <= res["streaming_part_miou"] <= 1 and res["streaming_steps"] >= 1 and (tmp_path / "streaming" / "history.jsonl").exists()
+    assert res["streaming_steps"] >= 1 and (tmp_path / "streaming" / "history.jsonl").exists()
+    for key in ("streaming", "clothed_streaming"):  # one model, judged on the held-out characters in both paints
+        assert res[f"{key}_rig_psnr_gap"] == pytest.approx(res[f"{key}_ideal_psnr"] - res[f"{key}_rig_psnr"], abs=0.011)
+    assert "mono_streaming_part_miou" not in res
+    for key in ("character", "mono_character"):  # two characters in each paint: their mean and the worst of them
+        mious = res[f"{key}_part_mious"]
+        assert len(mious) == 2 and res[f"{key}_part_miou"] == pytest.approx(sum(mious) / 2, abs=1e-4)
+        assert res[f"{key}_part_miou_worst"] == min(mious) and len(res[f"{key}_steps"]) == 2
+    assert (tmp_path / "character_1_mono.npz").exists() and "clothed_character_part_miou" not in res
+    assert bench.parse_overrides(["reseed.every=0", "composite=sum"]) == {"reseed": {"every": 0}, "composite": "sum"}
     with pytest.raises(SystemExit, match="--set takes FIELD=VALUE"):
         bench.parse_overrides(["no_such_field=1"])
