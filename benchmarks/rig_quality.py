@@ -17,7 +17,8 @@ In both, the rig PSNR on novel poses (`metrics.rig_error`): the learned weights 
 and the idealised weights, each by exact LBS against the ground-truth render; `*_rig_psnr_gap` is idealised minus learned.
 Ends with one JSON line: `streaming_part_miou`, `clothed_streaming_part_miou`, `mono_streaming_part_miou`, ...,
 `character_part_miou` (mean), `character_part_miou_worst`, `clothed_character_part_miou`, `mono_character_part_miou`,
-`character_mse`, `seconds` (and more); a paint's keys are prefixed with its name, the parts paint's are not.
+`character_mse`, `seconds` (and more); a paint's keys are prefixed with its name, the parts paint's are not. With `--mocap`,
+`mocap_streaming_*`: the same held-out characters (parts paint) in motion-captured poses (`characters.POSES`).
 """
 
 import argparse
@@ -62,10 +63,11 @@ def parse_overrides(items: list) -> dict:
 RIG_KEYS = ("rig_psnr", "rig_psnr_hard", "ideal_psnr")
 
 
-def held_out_set(size: int, n: int, seed: int, paint: str = "parts") -> dict:
+def held_out_set(size: int, n: int, seed: int, paint: str = "parts", poses: str = "alpha") -> dict:
     """The streaming regime's held-out characters: a seed the training stream never uses (with `state`, to render new poses);
-    every paint gives the same characters in the same poses."""
-    return characters.generate(n, characters.CharacterConfig(size=size, paint=paint), seed=424_242 + seed, return_state=True)
+    every paint gives the same characters in the same poses, and the motion-captured poses the same characters."""
+    cfg = characters.CharacterConfig(size=size, paint=paint, poses=poses)
+    return characters.generate(n, cfg, seed=424_242 + seed, return_state=True)
 
 
 def streaming_figures(rig, held: dict, poses: int = 10) -> dict:
@@ -131,6 +133,9 @@ def main(argv=None):
     ap.add_argument("--train-paint", default="parts", choices=characters.PAINTS, help="the stream's paint in training")
     ap.add_argument("--paints", nargs="+", default=["parts", "clothed", "mono"], choices=characters.PAINTS[:4],
                     help="the streaming regime's held-out characters in these paints")
+    ap.add_argument("--mocap", action="store_true",
+                    help="also judge the streaming model on the held-out characters posed by motion capture (`mocap_streaming_*`; "
+                         "needs pybullet)")
     ap.add_argument("--characters", type=int, default=1 if SMOKE else 4, help="per-character regime: how many characters")
     ap.add_argument("--character-paints", nargs="+", default=["parts"] if SMOKE else ["parts", "clothed", "mono"],
                     choices=characters.PAINTS[:4], help="per-character regime: each character trained in each of these paints")
@@ -153,13 +158,13 @@ def main(argv=None):
         r = training.train(cfg, run, quiet=True)
         t_train = time.perf_counter() - t0
         res.update(streaming_train_paint=args.train_paint, streaming_steps=r["step"], streaming_seconds=round(t_train, 1))
-        for paint in args.paints:
-            fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed, paint), args.poses)
-            key = f"{prefix(paint)}streaming"
+        for paint, poses in [(p, "alpha") for p in args.paints] + ([("parts", "mocap")] if args.mocap else []):
+            fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed, paint, poses), args.poses)
+            key = f"{prefix(paint)}streaming" if poses == "alpha" else "mocap_streaming"
             res.update({f"{key}_part_miou": round(fig["part_miou"], 4), f"{key}_grouped": round(fig["grouped"], 3),
                         f"{key}_split": round(fig["split"], 3), f"{key}_largest_share": round(fig["largest_share"], 4),
                         **{f"{key}_{k}": round(fig[k], 2) for k in RIG_KEYS}, f"{key}_rig_psnr_gap": round(fig["ideal_psnr"] - fig["rig_psnr"], 2)})
-            print(f"streaming ({args.train_paint} in training), {paint} held out: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, "
+            print(f"streaming ({args.train_paint} in training), {paint} held out{' (mocap poses)' if poses == 'mocap' else ''}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, "
                   f"grouped {fig['grouped']:.2f}, largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB "
                   f"(cut-out {fig['rig_psnr_hard']:.2f}, idealised {fig['ideal_psnr']:.2f})", flush=True)
 

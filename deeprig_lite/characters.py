@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from . import dataset, skeleton, transforms
+from . import dataset, mocap, skeleton, transforms
 
 PART_NAMES = [
     "pelvis", "chest", "head",
@@ -53,6 +53,7 @@ BACKGROUNDS = ("none", "solid", "noise", "image")
 # of two colours; "mono", one colour; "mixed", one of these four per character
 PAINTS = ("parts", "clothed", "patterned", "mono", "mixed")
 ARMS, LEGS = ((3, 4), (6, 7)), ((9, 10), (12, 13))  # (upper arm, forearm) and (thigh, shin) per side
+POSES = ("alpha", "mocap")  # the target poses: Algorithm 1's α ranges, or DeepMimic's motion capture (`mocap`)
 
 
 @dataclass
@@ -67,6 +68,7 @@ class CharacterConfig:
     shift: float = 0.05  # root translation range, fraction of S
     background: str = "none"  # none / solid / noise / image
     paint: str = "parts"  # PAINTS
+    poses: str = "alpha"  # POSES: the α-range sampler (Algorithm 1) or motion capture retargeted (`mocap`, needs pybullet)
 
     def validate(self):
         if self.size < 16:
@@ -83,6 +85,8 @@ class CharacterConfig:
             raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
         if self.paint not in PAINTS:
             raise ValueError(f"paint must be one of {PAINTS}, got {self.paint!r}")
+        if self.poses not in POSES:
+            raise ValueError(f"poses must be one of {POSES}, got {self.poses!r}")
         return self
 
     def to_dict(self):
@@ -394,6 +398,7 @@ def generate(
 
     bar = tqdm(total=N, desc="Dataset A", unit="sample", disable=not progress)
     g_paint = torch.Generator().manual_seed(int(seed) + 1_000_003)  # the paints' own draws (`_sample_appearance`)
+    g_pose = torch.Generator().manual_seed(int(seed) + 2_000_003)  # the motion capture's
     if same_character:
         geom1 = bind_geometry(1, S, g)
         app1 = _sample_appearance(1, g, cfg.paint, geom1, g_paint)
@@ -406,6 +411,9 @@ def generate(
             geom = bind_geometry(Nc, S, g)
             app = _sample_appearance(Nc, g, cfg.paint, geom, g_paint)
         angles = sample_angles(Nc, n, cfg.alpha, cfg.coupling, g, cfg.distal)  # (Nc, n, P)
+        if cfg.poses == "mocap":  # real motion instead, drawn on a generator of its own (the characters stay the same)
+            world = mocap.sampler().sample(Nc, n, g_pose)  # (Nc, n, P) world 2D angles
+            angles = world - torch.cat([torch.zeros_like(world[..., :1]), world[..., PARENTS[1:]]], -1)
         shift = (2 * torch.rand(Nc, n, 2, generator=g) - 1) * cfg.shift * S
         T = skeleton.forward_kinematics(angles, geom["joints"][:, None], PARENTS, root_translation=shift)
         world = torch.cat([transforms.identity(Nc, 1, P), T], 1)  # (Nc, V, P, 2, 3), view 0 = bind

@@ -75,7 +75,7 @@ def _cmd_make_dataset(args) -> int:
 
     if args.kind == "a":
         cfg = characters.CharacterConfig(size=args.size, n=args.n, alpha=args.alpha, coupling=args.coupling,
-                                         shift=args.shift, background=args.background, paint=args.paint)
+                                         shift=args.shift, background=args.background, paint=args.paint, poses=args.poses)
         bg_image = None
         if args.background == "image":
             if not args.background_image:
@@ -173,7 +173,7 @@ def _cmd_train(args) -> int:
     fields = dict(recipe=args.recipe, data=args.data, m=args.m, size=args.size, n=args.n, max_minutes=args.max_minutes,
                   max_steps=args.max_steps, seed=args.seed, epochs=args.epochs, mask=args.mask,
                   lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs)
-    for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling", "paint"):
+    for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling", "paint", "poses"):
         if getattr(args, k) is not None:
             fields[k] = getattr(args, k)
     try:
@@ -268,7 +268,7 @@ def _cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .characters import PAINTS
+    from .characters import PAINTS, POSES
 
     ap = argparse.ArgumentParser(prog="deeprig-lite", description="Unsupervised 2D attachment weights (Deep Rigging).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -287,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--paint", default="parts", choices=list(PAINTS),
                    help="how characters are painted (the ground truth is the same): one colour per part (the thesis), garments "
                         "shared by parts, patterns across parts, one colour, or a mix")
+    a.add_argument("--poses", default="alpha", choices=list(POSES),
+                   help="target poses: the alpha-range sampler, or DeepMimic motion capture (pip install pybullet)")
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -330,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--alpha", type=float, help="streaming: pose range in degrees")
     t.add_argument("--coupling", type=float, help="streaming: coupling in [0, 1]")
     t.add_argument("--paint", choices=list(PAINTS), help="streaming: how the characters are painted (default parts)")
+    t.add_argument("--poses", choices=list(POSES), help="streaming: target poses, alpha (default) or mocap (pip install pybullet)")
     t.add_argument("--lr", type=float)
     t.add_argument("--batch-size", type=int)
     t.add_argument("--regularizer", choices=["none", "thesis", "identity", "equivariance"])

@@ -82,6 +82,7 @@ class TrainConfig:
     distal: float = 1.0  # streaming: the distal joints' pose range, a multiple of alpha's (characters.CharacterConfig.distal)
     background: str = "none"  # streaming background (masking experiments)
     paint: str = "parts"  # streaming: how the characters are painted (characters.PAINTS; the held-out ones too)
+    poses: str = "alpha"  # streaming: the target poses, the α-range sampler or motion capture (characters.POSES)
     test_fraction: float = 0.1  # fixed data: held-out share
     test_samples: int = 32  # streaming: held-out characters
     # the networks (§3.3)

@@ -61,7 +61,8 @@ class Batches:
         else:
             self.size, self.n = cfg.size, cfg.n
             self.char_cfg = characters.CharacterConfig(size=cfg.size, n=cfg.n, alpha=cfg.alpha, coupling=cfg.coupling,
-                                                       distal=cfg.distal, background=cfg.background, paint=cfg.paint)
+                                                       distal=cfg.distal, background=cfg.background, paint=cfg.paint,
+                                                       poses=cfg.poses)
             self.stream = characters.StreamingDatasetA(cfg.batch_size, self.char_cfg, seed=cfg.seed, rank=rank)
             # held-out characters: a seed the stream never uses
             self.test = characters.generate(cfg.test_samples, self.char_cfg, seed=10_000_019 + cfg.seed)

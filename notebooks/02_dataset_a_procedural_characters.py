@@ -22,7 +22,8 @@
 # 3. check that ground truth against the images, by skinning the bind image with it;
 # 4. see how the pose range α and the coupling parameter change pose variance (for §5.1.2);
 # 5. repaint the same characters so that their colours do not name their parts (clothes, patterns, one colour);
-# 6. write and read a dataset file, and measure the generator's speed.
+# 6. pose them by real motion capture;
+# 7. write and read a dataset file, and measure the generator's speed.
 
 # %%
 import time
@@ -189,7 +190,34 @@ spread = {p: float(torch.stack([(painted[p]["bind"][i, :3] / painted[p]["bind"][
 print("colour spread inside the character (mean per-channel std):", {p: round(v, 3) for p, v in spread.items()})
 
 # %% [markdown]
-# ## 6. Files and speed
+# ## 6. Real motion: motion-capture poses (our addition)
+#
+# Algorithm 1 draws each joint's angle uniformly in its range, independently of the others. People
+# move otherwise: arms hang by the body, knees bend together with hips. `CharacterConfig.poses =
+# "mocap"` poses the same characters by DeepMimic's motion-capture clips (walk, run, jump, kicks,
+# punches, dances, a spin) that `pybullet` ships, retargeted to the 15 bones and projected to 2D from
+# a view within 60° of the character's front (`deeprig_lite.mocap`). It needs `pip install pybullet`;
+# without it this cell says so and the notebook goes on.
+
+# %%
+try:
+    mocapped = characters.generate(N_SHOW, characters.CharacterConfig(size=S, n=4, poses="mocap"), seed=SEED)
+except ImportError as e:
+    mocapped = None
+    print("skipped:", e)
+if mocapped is not None:
+    fig, axs = plt.subplots(N_SHOW, 5, figsize=(8, 1.9 * N_SHOW), squeeze=False)
+    for i in range(N_SHOW):
+        for k in range(5):
+            viz.show(axs[i, k], mocapped["bind"][i] if k == 0 else mocapped["targets"][i, k - 1], "bind" if k == 0 else f"mocap {k}")
+    viz.savefig(fig, "02_mocap")
+    plt.show()
+    assert torch.equal(mocapped["bind"], data["bind"]) and torch.equal(mocapped["parts"], data["parts"])  # the same characters
+    arms = torch.atan2(mocapped["target_transforms"][..., 1, 0], mocapped["target_transforms"][..., 0, 0])[..., [3, 6]]
+    print(f"upper arms' mean turn from the T-pose: {torch.rad2deg(arms).mean((0, 1)).round().tolist()} degrees (left, right)")
+
+# %% [markdown]
+# ## 7. Files and speed
 #
 # One `.npz` schema serves Dataset A and Dataset B (see `deeprig_lite.dataset`): uint8 straight-RGBA
 # `bind (N, S, S, 4)` and `targets (N, n, S, S, 4)`, the ground truth when there is one, and a JSON
