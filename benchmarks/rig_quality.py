@@ -18,7 +18,8 @@ and the idealised weights, each by exact LBS against the ground-truth render; `*
 Ends with one JSON line: `streaming_part_miou`, `clothed_streaming_part_miou`, `mono_streaming_part_miou`, ...,
 `character_part_miou` (mean), `character_part_miou_worst`, `clothed_character_part_miou`, `mono_character_part_miou`,
 `character_mse`, `seconds` (and more); a paint's keys are prefixed with its name, the parts paint's are not. With `--mocap`,
-`mocap_streaming_*`: the same held-out characters (parts paint) in motion-captured poses (`characters.POSES`).
+`mocap_character_*`: the same characters in the parts paint, their 300 samples posed by motion capture (`characters.POSES`:
+the held-out MSE is then on real motion; the rig PSNR's novel poses stay the α sampler's).
 """
 
 import argparse
@@ -63,11 +64,10 @@ def parse_overrides(items: list) -> dict:
 RIG_KEYS = ("rig_psnr", "rig_psnr_hard", "ideal_psnr")
 
 
-def held_out_set(size: int, n: int, seed: int, paint: str = "parts", poses: str = "alpha") -> dict:
+def held_out_set(size: int, n: int, seed: int, paint: str = "parts") -> dict:
     """The streaming regime's held-out characters: a seed the training stream never uses (with `state`, to render new poses);
-    every paint gives the same characters in the same poses, and the motion-captured poses the same characters."""
-    cfg = characters.CharacterConfig(size=size, paint=paint, poses=poses)
-    return characters.generate(n, cfg, seed=424_242 + seed, return_state=True)
+    every paint gives the same characters in the same poses."""
+    return characters.generate(n, characters.CharacterConfig(size=size, paint=paint), seed=424_242 + seed, return_state=True)
 
 
 def streaming_figures(rig, held: dict, poses: int = 10) -> dict:
@@ -133,8 +133,9 @@ def main(argv=None):
     ap.add_argument("--train-paint", default="parts", choices=characters.PAINTS, help="the stream's paint in training")
     ap.add_argument("--paints", nargs="+", default=["parts", "clothed", "mono"], choices=characters.PAINTS[:4],
                     help="the streaming regime's held-out characters in these paints")
+    ap.add_argument("--train-poses", default="alpha", choices=characters.POSES, help="the stream's target poses in training")
     ap.add_argument("--mocap", action="store_true",
-                    help="also judge the streaming model on the held-out characters posed by motion capture (`mocap_streaming_*`; "
+                    help="per-character regime: also the characters in the parts paint posed by motion capture (`mocap_character_*`; "
                          "needs pybullet)")
     ap.add_argument("--characters", type=int, default=1 if SMOKE else 4, help="per-character regime: how many characters")
     ap.add_argument("--character-paints", nargs="+", default=["parts"] if SMOKE else ["parts", "clothed", "mono"],
@@ -153,30 +154,32 @@ def main(argv=None):
         run = work / "streaming"
         shutil.rmtree(run, ignore_errors=True)
         cfg = recipes.TrainConfig(recipe=args.recipe, size=S, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
-                                  snapshot=False, paint=args.train_paint, **overrides)
+                                  snapshot=False, paint=args.train_paint, poses=args.train_poses, **overrides)
         t0 = time.perf_counter()
         r = training.train(cfg, run, quiet=True)
         t_train = time.perf_counter() - t0
-        res.update(streaming_train_paint=args.train_paint, streaming_steps=r["step"], streaming_seconds=round(t_train, 1))
-        for paint, poses in [(p, "alpha") for p in args.paints] + ([("parts", "mocap")] if args.mocap else []):
-            fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed, paint, poses), args.poses)
-            key = f"{prefix(paint)}streaming" if poses == "alpha" else "mocap_streaming"
+        res.update(streaming_train_paint=args.train_paint, streaming_train_poses=args.train_poses, streaming_steps=r["step"],
+                   streaming_seconds=round(t_train, 1))
+        for paint in args.paints:  # (the weights depend on the bind image alone: the held-out characters' poses do not matter)
+            fig = streaming_figures(r["rig"], held_out_set(S, args.held_out, args.seed, paint), args.poses)
+            key = f"{prefix(paint)}streaming"
             res.update({f"{key}_part_miou": round(fig["part_miou"], 4), f"{key}_grouped": round(fig["grouped"], 3),
                         f"{key}_split": round(fig["split"], 3), f"{key}_largest_share": round(fig["largest_share"], 4),
                         **{f"{key}_{k}": round(fig[k], 2) for k in RIG_KEYS}, f"{key}_rig_psnr_gap": round(fig["ideal_psnr"] - fig["rig_psnr"], 2)})
-            print(f"streaming ({args.train_paint} in training), {paint} held out{' (mocap poses)' if poses == 'mocap' else ''}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, "
+            print(f"streaming ({args.train_paint} in training), {paint} held out: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, "
                   f"grouped {fig['grouped']:.2f}, largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB "
                   f"(cut-out {fig['rig_psnr_hard']:.2f}, idealised {fig['ideal_psnr']:.2f})", flush=True)
 
     if "character" in args.regimes:
-        for paint in args.character_paints:
+        for paint, poses in [(p, "alpha") for p in args.character_paints] + ([("parts", "mocap")] if args.mocap else []):
             rows = []
             for c in range(args.characters):
                 seed = args.seed + 7 + c  # the character (every paint: the same one, repainted)
-                data = work / f"character_{c}_{paint}.npz"
-                characters.make_dataset_a(data, args.samples, characters.CharacterConfig(size=S, paint=paint), seed=seed, force=True,
-                                          quiet=True, same_character=True)
-                run = work / f"character_{c}_{paint}"
+                name = f"{paint}_mocap" if poses == "mocap" else paint
+                data = work / f"character_{c}_{name}.npz"
+                characters.make_dataset_a(data, args.samples, characters.CharacterConfig(size=S, paint=paint, poses=poses), seed=seed,
+                                          force=True, quiet=True, same_character=True)
+                run = work / f"character_{c}_{name}"
                 shutil.rmtree(run, ignore_errors=True)
                 cfg = recipes.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
                                           seed=args.seed, snapshot=False, **overrides)
@@ -186,11 +189,11 @@ def main(argv=None):
                 fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
                 rigf = character_rig_figures(r["rig"], S, seed, 32 * args.poses, paint)
                 rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train})
-                print(f"per character {c} (seed {seed}), {paint}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
+                print(f"per character {c} (seed {seed}), {name}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
                       f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}); rig PSNR "
                       f"{rigf['rig_psnr']:.2f} dB (cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
             mean = lambda k: sum(row[k] for row in rows) / len(rows)
-            key = f"{prefix(paint)}character"
+            key = "mocap_character" if poses == "mocap" else f"{prefix(paint)}character"
             res.update({f"{key}_part_miou": round(mean("part_miou"), 4), f"{key}_part_miou_worst": round(min(r["part_miou"] for r in rows), 4),
                         f"{key}_part_mious": [round(r["part_miou"], 4) for r in rows], f"{key}_mse": round(mean("mse"), 6),
                         f"{key}_ceiling_mse": round(mean("ceiling_mse"), 6),
