@@ -23,4 +23,5 @@ dependencies:
       - ruff>=0.1
       - nbclient>=0.8
       - ipykernel>=6.0
+      - pybullet>=3.2  # the mocap extra: DeepMimic's motion-capture clips
       - -e .[dev]
