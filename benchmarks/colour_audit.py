@@ -10,10 +10,7 @@ run on one character's file, that file's held-out poses (its own paint). Variant
 - `no events`: the moving average before the events after training (`refinement`: colour cuts and re-cuts), with the band;
 - `no events, no band`;
 - `no superpixels`: the kept rig with Network A's logits left per pixel (the superpixels are Felzenszwalb's colour graph;
-  the network was trained pooled, so this reads what it learned before the pooling);
-- `pure superpixels τ`: pooled only over the superpixels where at least τ of the pixels agree on their per-pixel label
-  (a superpixel that spans several of the network's own parts is left per pixel), with the band (an experiment: the
-  library has no such option).
+  the network was trained pooled, so this reads what it learned before the pooling).
 Prints a table of part mIoU per variant and paint, and one JSON line.
 """
 
@@ -58,30 +55,12 @@ def variants(run_dir) -> dict:
     return {k: v.eval() for k, v in out.items()}, cfg
 
 
-def gated_weights(rig, bind: torch.Tensor, purity: float) -> torch.Tensor:
-    """The rig's weights `(N, m, S, S)` with Network A's logits pooled only over the superpixels whose pixels agree on their
-    per-pixel argmax label in at least `purity` of them, then the band's re-cut (where the rig has one)."""
-    from deeprig_lite import networks, refinement
-
-    net = rig.net_a
-    with torch.no_grad():
-        z = net.logits(bind)[:, :net.config.m]  # (N, m, S, S) per pixel
-        seg = net.segments(bind)  # (N, S, S) ids distinct across the batch
-        pooled = networks.segment_mean(z, seg)
-        m, ids = z.shape[1], seg.reshape(-1)
-        counts = torch.bincount(ids * m + z.argmax(1).reshape(-1), minlength=(int(ids.max()) + 1) * m).view(-1, m)  # (segments, m)
-        pure = (counts.max(1).values / counts.sum(1).clamp_min(1)) >= purity  # (segments,)
-        w = torch.softmax(torch.where(pure[ids].view(seg.shape)[:, None], pooled, z), 1)
-        return refinement.band_recut(bind, w, rig.band) if rig.band else w
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="run directories (deeprig-lite train / benchmarks/rig_quality.py --out)")
     ap.add_argument("--paints", nargs="+", default=["parts", "clothed", "patterned", "mono"])
     ap.add_argument("--held-out", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0, help="the streamed runs' held-out seed (rig_quality's --seed)")
-    ap.add_argument("--purity", type=float, nargs="*", default=[], help="also the pure-superpixel experiment at these τ")
     args = ap.parse_args(argv)
     rq = _rig_quality()
     table = {}
@@ -94,9 +73,8 @@ def main(argv=None):
         else:
             sets = {p: rq.held_out_set(cfg.size, args.held_out, args.seed, p) for p in args.paints}
         for paint, held in sets.items():
-            gated = {f"pure superpixels {t}": t for t in args.purity} if rigs["kept"].net_a.config.segments > 0 else {}
-            for name, rig in {**rigs, **{k: rigs["kept"] for k in gated}}.items():
-                w = gated_weights(rig, held["bind"], gated[name]) if name in gated else metrics.learned_weights(rig, held["bind"])
+            for name, rig in rigs.items():
+                w = metrics.learned_weights(rig, held["bind"])
                 one = {k: v for k, v in held.items() if k != "state"}
                 if cfg.data:  # one character: its weights are judged once
                     w, one = w[:1], {k: (v[:1] if torch.is_tensor(v) and v.ndim > 1 else v) for k, v in one.items()}
