@@ -2,6 +2,7 @@ import copy
 import dataclasses
 import json
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -411,3 +412,25 @@ def test_the_rig_re_cuts_its_band_in_eval_mode_only_and_where_asked():
         torch.testing.assert_close(rig.attachment_weights(d["bind"], band=False), own)
         torch.testing.assert_close(rig.procedure(training.stack_of(d)).weights, banded)  # a finished rig's Procedure A: its weights
         torch.testing.assert_close(rig.procedure(training.stack_of(d), band=False).weights, own)
+
+
+def test_the_colour_audit_judges_a_rig_with_and_without_each_colour_step(tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "colour_audit.py"
+    spec = importlib.util.spec_from_file_location("colour_audit", path)
+    audit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(audit)
+    cfg = recipes.TrainConfig(epochs=2, **{**SMALL, "size": 32, "m": 6, "a_segments": 5.0, "a_band": 2, "ema": 0.5,
+                                           "reseed": dict(every=0), "events": dict(splits=3, recuts=0)})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    rigs, _ = audit.variants(tmp_path / "run")
+    assert set(rigs) == {"kept", "no band", "no events", "no events, no band", "no superpixels"}
+    assert rigs["kept"].band == 2 and rigs["no band"].band == 0 and rigs["no superpixels"].net_a.config.segments == 0
+    audit.main([str(tmp_path / "run"), "--paints", "parts", "mono", "--held-out", "3"])
+    table = json.loads(capsys.readouterr().out.strip().splitlines()[-1])[str(tmp_path / "run")]
+    assert set(table) == {"parts", "mono"} and set(table["mono"]) == set(rigs)
+    held = audit._rig_quality().held_out_set(32, 3, 0, "mono")  # the table's figure is the metrics' figure of that rig
+    want = metrics.evaluate_weights(metrics.learned_weights(rigs["kept"], held["bind"]),
+                                    {k: v for k, v in held.items() if k != "state"}, poses=0)["part_miou"]
+    assert table["mono"]["kept"] == round(want, 4)
