@@ -175,7 +175,8 @@ def _sample_appearance(N: int, g: torch.Generator, paint: str = "parts", geom: d
     """The paint of N characters (`PAINTS`): per part a colour `colour (N, P, 3)`, a second colour `second` that it turns
     into past the fraction `cut (N, P)` of its length (`_paint_axes`), a texture (`kind`, `freq`, `dir`, `phase`) of
     strength `amp (N, P)`, drawn in the part's own frame (`frame` 0) or the character's bind frame (1: it crosses the
-    parts' boundaries), and `outline (N, P)`, the darkening of a part's edge. `geom` (`bind_geometry`) sizes the garments.
+    parts' boundaries), and `outline (N, P)`, the darkening of a part's edge. `geom` (`bind_geometry`) sizes the garments
+    (every paint but "parts" needs it, and `g_paint`).
     `g` draws what the parts paint draws, every paint alike, so that the same seed gives the same characters in the same
     poses whatever the paint; the other paints draw the rest from `g_paint`."""
     colour = 0.1 + 0.85 * torch.rand(N, P, 3, generator=g)
@@ -188,7 +189,6 @@ def _sample_appearance(N: int, g: torch.Generator, paint: str = "parts", geom: d
            "outline": torch.zeros(N, P)}
     if paint == "parts":
         return app
-    g_paint = g_paint if g_paint is not None else torch.Generator().manual_seed(0)
     if paint == "mixed":
         pick = torch.randint(0, 4, (N,), generator=g_paint)
         apps = [_repaint(dict(app), p, geom, g_paint) for p in PAINTS[:4]]
@@ -196,7 +196,7 @@ def _sample_appearance(N: int, g: torch.Generator, paint: str = "parts", geom: d
     return _repaint(app, paint, geom, g_paint)
 
 
-def _repaint(app: dict, paint: str, geom: dict | None, g: torch.Generator) -> dict:
+def _repaint(app: dict, paint: str, geom: dict, g: torch.Generator) -> dict:
     """The parts paint `app` of N characters made into `paint` (not "parts"), drawing from `g`."""
     N = app["colour"].shape[0]
     colour = app["colour"]
@@ -233,7 +233,7 @@ def _repaint(app: dict, paint: str, geom: dict | None, g: torch.Generator) -> di
     hands, feet = [5, 8], [11, 14]
     colour[:, hands] = torch.where(wears[:, :1, None], gloves[:, None], skin[:, None])
     colour[:, feet] = shoes[:, None]
-    length = (lambda j: (geom["b"][:, j] - geom["a"][:, j]).norm(dim=-1)) if geom is not None else (lambda j: torch.ones(N))
+    length = lambda j: (geom["b"][:, j] - geom["a"][:, j]).norm(dim=-1)  # (N,) part j's axis
     for chain, cover, reach in ((ARMS, shirt, sleeve), (LEGS, trousers, leg)):
         for upper, lower in chain:  # the garment ends at `reach` of the upper part + the lower part
             lu, ll = length(upper), length(lower)

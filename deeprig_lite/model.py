@@ -39,11 +39,10 @@ class RigModel(nn.Module):
             return refinement.band_recut(bind, a[0], self.band), a[1]
         return refinement.band_recut(bind, a, self.band)
 
-    def procedure(self, stack: torch.Tensor, hints=None, band: bool = True) -> procedure.ProcedureOutput:
+    def procedure(self, stack: torch.Tensor, band: bool = True) -> procedure.ProcedureOutput:
         """Procedure A (Fig. 3-12) with this rig's networks and compositing; with `band`, in eval mode, on the weights the rig
         gives (`attachment_weights`), else on Network A's own."""
-        net_a = (lambda bind, *h: self.attachment_weights(bind)) if band else self.net_a
-        return procedure.procedure_a(net_a, self.net_b, stack, hints, composite=self.composite)
+        return procedure.procedure_a(self.attachment_weights if band else self.net_a, self.net_b, stack, composite=self.composite)
 
     def forward(self, stack: torch.Tensor, **options):
         """`procedure.training_loss` of this rig's networks, with its compositing; `options` are that function's keyword
