@@ -10,7 +10,9 @@ run on one character's file, that file's held-out poses (its own paint). Variant
 - `no events`: the moving average before the events after training (`refinement`: colour cuts and re-cuts), with the band;
 - `no events, no band`;
 - `no superpixels`: the kept rig with Network A's logits left per pixel (the superpixels are Felzenszwalb's colour graph;
-  the network was trained pooled, so this reads what it learned before the pooling).
+  the network was trained pooled, so this reads what it learned before the pooling);
+- `no motion`: where the run kept the motion relabelling (`grouping`, one character's file), the rig before it (the last
+  step's, with the run's superpixels and band).
 Prints a table of part mIoU per variant and paint, and one JSON line.
 """
 
@@ -24,6 +26,7 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
 from deeprig_lite import dataset, metrics, runs
+from deeprig_lite.model import RigModel
 
 
 def _rig_quality():
@@ -48,6 +51,10 @@ def variants(run_dir) -> dict:
         plain = copy.deepcopy(before)
         plain.band = 0
         out["no events, no band"] = plain
+    if ck["kept"]["from"] == "motion relabelling":
+        trained = RigModel(cfg, in_channels=ck.get("in_channels", 4))
+        trained.load_state_dict(ck["model"])
+        out["no motion"] = trained
     if kept.net_a.config.segments > 0:
         flat = copy.deepcopy(no_band)
         flat.net_a.config.segments = 0.0

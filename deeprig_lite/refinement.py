@@ -18,7 +18,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from . import procedure, reseeding
+from . import grouping, procedure, reseeding
 
 BATCHES = 8  # the events judge and teach on this many batches of fresh training characters (64 in the stream)
 TEACH_STEPS = 100  # teaching steps of a split's copy
@@ -30,11 +30,13 @@ BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gain
 
 
 def seconds_needed(cfg) -> float:
-    """Seconds a time budget keeps for the events after training of a resolved `recipes.TrainConfig` (0 where they are off)."""
+    """Seconds a time budget keeps for the events after training of a resolved `recipes.TrainConfig`, the motion event's
+    (`grouping`) included (0 where they are off)."""
     e = cfg.events
+    motion = grouping.SECONDS * e.motion / grouping.ITERATIONS if e.motion else 0.0
     if not (e.splits or e.recuts):
-        return 0.0
-    return SPLIT_SECONDS * bool(e.splits) + RECUT_SECONDS * bool(e.recuts) + ROUND_SECONDS * (ROUNDS - 1)
+        return motion
+    return SPLIT_SECONDS * bool(e.splits) + RECUT_SECONDS * bool(e.recuts) + ROUND_SECONDS * (ROUNDS - 1) + motion
 
 
 def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) -> dict:

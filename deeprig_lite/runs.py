@@ -12,6 +12,7 @@ training where they ran, else the moving average where the run keeps one, else t
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -19,7 +20,7 @@ import torch
 from .model import RigModel
 from .recipes import TrainConfig
 
-KEPT_FROM = ("events after training", "moving average", "last step")  # what `kept` can be, best first
+KEPT_FROM = ("motion relabelling", "events after training", "moving average", "last step")  # what `kept` can be, best first
 
 
 class TrainingError(RuntimeError):
@@ -68,7 +69,7 @@ def kept(ck: dict) -> tuple:
     if "kept" in ck:
         return ck["kept"]["state"], ck["kept"]["from"]
     # checkpoints of older deeprig-lite: the same order, under their old names, and a buffer Network A no longer has
-    state, source = next((ck[k], name) for k, name in zip(("final_model", "ema_model", "model"), KEPT_FROM) if ck.get(k))
+    state, source = next((ck[k], name) for k, name in zip(("final_model", "ema_model", "model"), KEPT_FROM[1:]) if ck.get(k))
     return {k: v for k, v in state.items() if k != "net_a.active"}, source
 
 
@@ -84,7 +85,7 @@ _FLAT = {"reseed_every": ("reseed", "every"), "reseed_share": ("reseed", "share"
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 _BEFORE = dict(composite="sum", b_read_size=0, small_size=0, small_until=0.0, a_segments=0.0, ema=0.0, a_band=0,
                reseed=dict(until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
-               events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0))
+               events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0))
 
 
 def read_config(run_dir) -> TrainConfig:
@@ -107,10 +108,12 @@ def read_config(run_dir) -> TrainConfig:
 
 
 def load_run(run_dir, device="cpu") -> tuple:
-    """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel`."""
+    """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel` (made
+    with the settings the checkpoint keeps beside it, where an event changed them: `grouping.KEPT_SETTINGS`); the config
+    is the run's own."""
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
     ck = _read(run_dir / "checkpoints" / "last.pt")
-    rig = RigModel(cfg, in_channels=ck.get("in_channels", 4))
+    rig = RigModel(replace(cfg, **ck.get("kept", {}).get("settings", {})), in_channels=ck.get("in_channels", 4))
     rig.load_state_dict(kept(ck)[0])
     return rig.to(device).eval(), cfg

@@ -4,7 +4,8 @@ One step reads as the method does (Fig. 3-13): a batch of input stacks → Netwo
 images and Network B's transforms (`model.RigModel`, Procedure A) → the Eq. 3.2 renderer's output stack → the L2 loss
 (Eq. 3.3) → backward → Adam's step. Around it: staggered training (§3.4.2, frozen parts get no update), the channel
 moves of `reseeding` after every step, the moving average of the weights, an evaluation on held-out data at every
-epoch's end, checkpoints (`runs`), and at the end the events after training (`refinement`) on the rig the run keeps.
+epoch's end, checkpoints (`runs`), and at the end the events after training (`refinement`; on one character's file the
+motion relabelling of `grouping`) on the rig the run keeps.
 
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a stream of fresh
 Dataset A characters (an "epoch" is `steps_per_epoch` steps) with a fixed held-out set of characters the model never
@@ -32,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import characters, dataset, metrics, networks, procedure, recipes, refinement, reseeding, runs
+from . import characters, dataset, grouping, metrics, networks, procedure, recipes, refinement, reseeding, runs
 from .model import RigModel
 from .runs import TrainingError
 
@@ -58,6 +59,8 @@ class Batches:
             self.steps_per_epoch = max(1, math.ceil(len(self.train) / cfg.batch_size))
             self.has_gt = "parts" in arrays
             self.meta = arrays["meta"]
+            binds = self.tensors["bind"][self.train]
+            self.one_character = bool(torch.equal(binds, binds[:1].expand_as(binds)))  # the per-character regime (Dataset B)
         else:
             self.size, self.n = cfg.size, cfg.n
             self.char_cfg = characters.CharacterConfig(size=cfg.size, n=cfg.n, alpha=cfg.alpha, coupling=cfg.coupling,
@@ -69,6 +72,7 @@ class Batches:
             self.steps_per_epoch = cfg.steps_per_epoch
             self.has_gt = True
             self.meta = {"generator": "dataset_a (streaming)", "params": self.char_cfg.to_dict()}
+            self.one_character = False
 
     def small_side(self, progress: float) -> int:
         """The side the size curriculum trains at, at this `progress` (0: the data's own)."""
@@ -216,6 +220,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     # so that the rig's state dict with these in place is the averaged rig's)
     ema = {k: v.clone() for k, v in ck["average"].items()} if ck and ck.get("average") else None
     final_model = None  # the rig kept after the events after training, where they changed it
+    final_from, final_settings = "events after training", {}  # what made it, and the settings it needs (grouping.KEPT_SETTINGS)
 
     if is_main:
         (out_dir / "config.json").write_text(json.dumps({**asdict(cfg), "world_size": world}, indent=2, default=str))
@@ -243,13 +248,14 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if not is_main:
             return
         state = rig.state_dict()
-        kept = (final_model, "events after training") if final_model is not None else \
+        kept = (final_model, final_from) if final_model is not None else \
             ({**state, **ema}, "moving average") if ema is not None else (state, "last step")
         runs.atomic_save({
             "model": state, "optimizer": opt.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch,
-            "reseeding": reseeder.state_dict(), "average": ema, "kept": {"state": kept[0], "from": kept[1]},
+            "reseeding": reseeder.state_dict(), "average": ema,
+            "kept": {"state": kept[0], "from": kept[1], **({"settings": final_settings} if final_settings else {})},
         }, ckpt_path)
 
     def evaluated(final, band: bool = False):
@@ -393,6 +399,21 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if events["final_splits"] or events["final_recuts"]:
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
+    if cfg.events.motion and data.one_character:  # a file of one character's poses: relabel its weights by them
+        say = None if quiet or not is_main else (lambda text: print(text, flush=True))
+        moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, cfg.events.motion, say)
+        if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
+            box = [moved]
+            dist.broadcast_object_list(box, 0)
+            moved = box[0]
+            if moved["motion_kept"]:
+                kept.net_a.config.segments, kept.band = grouping.KEPT_SETTINGS["a_segments"], grouping.KEPT_SETTINGS["a_band"]
+            with torch.no_grad():
+                for tensor in kept.state_dict().values():
+                    dist.broadcast(tensor, 0)
+        events.update(moved)
+        if moved["motion_kept"]:
+            final_model, final_from, final_settings = kept.state_dict(), "motion relabelling", dict(grouping.KEPT_SETTINGS)
     if final_model is not None or cfg.a_band:  # the figures of the rig kept, where they are not the last ones evaluated
         rec, _ = evaluated(kept.eval(), band=True)
         history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, **events,

@@ -1,0 +1,172 @@
+"""Parts from motion (our addition): which channel's transforms explain each pixel of a character's bind image across its
+target poses, the relabelling of one character's weights that follows from it, and the event after training that keeps
+the relabelled rig where it fits the character's motion better than the rig trained.
+
+What moves together belongs together (the thesis's premise). Under channel j's transform for target t, bind pixel p lands
+at `T_tj p`; where j is p's part, the target shows there what the bind image shows at p. So each pose votes, at each
+pixel, for the channels whose transforms bring the target's colour back best (`votes`). Inside a region of one colour
+every transform that stays inside it fits as well as the true one (the aperture problem): those pixels' votes tie and the
+edges, the textures and the silhouette decide, spread over a pixel's neighbourhood (`smooth`). Relabelling every pixel by its votes and
+refitting each channel's transforms to the new labels (`procedure.refine_transforms`) is an EM of motion layers (Wang &
+Adelson 1994) started from the trained rig's labels (`relabel`). It reads motion only, never colour.
+
+`after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
+character's four targets, with Network B's transforms, the votes alone score part mIoU 0.28-0.40: results round 25).
+The relabelled labels replace the rig's only where, with each labelling's transforms refitted, they reconstruct poses
+they were not made on better (`hard_fit`); then Network A is taught them pixel by pixel, and the superpixels and the band's
+re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).
+"""
+
+import time
+
+import torch
+import torch.nn.functional as F
+
+from . import procedure, skinning, transforms
+
+ITERATIONS = 4  # EM rounds of `relabel` (on held-out poses the labels' part mIoU settles after 3-4)
+REFINE_STEPS = 10  # Adam steps of `procedure.refine_transforms` per round (from the last round's transforms)
+KERNEL = 3  # the side of the neighbourhood whose votes a pixel adds up (`smooth`)
+PRIOR = 0.05  # a pixel keeps its label unless another channel wins this much more of the votes around it
+TIE = 1e-3  # a channel within this squared error of a pixel's best one ties with it (`votes`)
+SAMPLES = 32  # training samples (each with the file's n targets) whose poses vote
+CHECK_SAMPLES = 16  # other training samples on which the two labellings' fit is compared (`hard_fit`)
+CHECK_STEPS = 20  # refine_transforms steps per labelling in that comparison
+MARGIN = 0.03  # the relabelled labels are kept where their fit's error is at least this fraction below the rig's
+TEACH_STEPS = 100  # Adam steps teaching Network A the kept labels (agreement 0.97 with labels unlike its own, 64²)
+TEACH_LR = 3e-3
+SECONDS = 30.0  # a time budget ends training this much earlier with the event on (18-21 s at 64², 2 threads: round 25)
+KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
+
+
+def residuals(bind: torch.Tensor, targets: torch.Tensor, tinv: torch.Tensor) -> torch.Tensor:
+    """How badly each channel's transform explains each bind pixel in each target: `|bind(p) - target_t(T_tj p)|²` summed
+    over the colour channels. bind `(B, C, S, S)` (B or 1: one character for all), targets `(B, n, C, S, S)`, tinv
+    `(B, n, m, 2, 3)` pixel-space inverse transforms (as Network B gives them) -> `(B, n, m, S, S)`."""
+    B, n, m = tinv.shape[:3]
+    C, H, W = targets.shape[2:]
+    theta = transforms.to_normalized(transforms.invert(tinv), H, W)  # (B, n, m, 2, 3) forward maps T, normalised
+    grid = skinning.sampling_grid(theta.reshape(-1, 2, 3), H, W).view(B * n, m * H, W, 2)  # each channel's map, stacked in height
+    pulled = F.grid_sample(targets.reshape(B * n, C, H, W), grid, align_corners=False)  # (B*n, C, m*H, W) target_t(T_tj p)
+    pulled = pulled.view(B, n, C, m, H, W)
+    return (pulled - bind[:, None, :, None]).square().sum(2)  # (B, n, m, S, S)
+
+
+def votes(bind: torch.Tensor, targets: torch.Tensor, tinv: torch.Tensor, tie: float = TIE, chunk: int = 32) -> torch.Tensor:
+    """One character's votes: the share of its poses in which each channel explains each pixel best (every channel within
+    `tie` of the best counts). bind `(1, C, S, S)`, targets `(P, C, S, S)` its posed images, tinv `(P, m, 2, 3)` -> `(m, S, S)`
+    (a pixel's shares add up to 1 or more: ties count for each channel in them)."""
+    if bind.ndim != 4 or bind.shape[0] != 1:
+        raise ValueError(f"bind must be one character's (1, C, S, S), got {tuple(bind.shape)}")
+    if targets.ndim != 4 or tinv.ndim != 4 or len(targets) != len(tinv):
+        raise ValueError(f"targets (P, C, S, S) and tinv (P, m, 2, 3) must give the same P poses, got "
+                         f"{tuple(targets.shape)} and {tuple(tinv.shape)}")
+    total = 0
+    for k in range(0, len(targets), chunk):
+        e = residuals(bind, targets[None, k:k + chunk], tinv[None, k:k + chunk])[0]  # (p, m, S, S)
+        total = total + (e <= e.min(1, keepdim=True).values + tie).sum(0)
+    return total.to(bind.dtype) / len(targets)  # (m, S, S)
+
+
+def smooth(x: torch.Tensor, kernel: int = KERNEL) -> torch.Tensor:
+    """The mean of `x (B, k, S, S)` over each pixel's `kernel`² neighbourhood (inside the image). The background's votes
+    count: a pixel just outside a limb that the limb's transform keeps on background is evidence for that limb too."""
+    return F.avg_pool2d(x, kernel, 1, kernel // 2, count_include_pad=False) if kernel > 1 else x
+
+
+def one_hot(labels: torch.Tensor, m: int) -> torch.Tensor:
+    """`(B, S, S)` labels -> `(B, m, S, S)` hard weights."""
+    return F.one_hot(labels, m).permute(0, 3, 1, 2).float()
+
+
+def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, iterations: int = ITERATIONS,
+            steps: int = REFINE_STEPS, composite: str = "normalized", kernel: int = KERNEL, prior: float = PRIOR,
+            say=None) -> tuple:
+    """The EM of motion layers on one character: with the hard weights of `labels`, refit every pose's transforms
+    (`procedure.refine_transforms`, from `tinv`), then give each foreground pixel the channel with the most votes around it
+    (`votes`, `smooth`) unless its own channel has within `prior` of that; `iterations` times. bind `(1, C, S, S)`, labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets
+    `(N, n, C, S, S)` (N samples of the character) -> `(labels (1, S, S), tinv (N, n, m, 2, 3))`. Background pixels keep
+    their labels."""
+    m = tinv.shape[2]
+    fg = (bind[:, 3:4] > 0.5).to(bind.dtype) if bind.shape[1] == 4 else torch.ones_like(bind[:, :1])
+    for k in range(iterations):
+        tinv = procedure.refine_transforms(bind, one_hot(labels, m), tinv, targets, steps, composite=composite)
+        with torch.no_grad():
+            v = votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))[None]  # (1, m, S, S)
+            new = (smooth(v, kernel) + prior * one_hot(labels, m)).argmax(1)  # (1, S, S)
+            labels = torch.where(fg[:, 0] > 0, new, labels)
+        if say is not None:
+            say(f"  motion relabelling, round {k + 1} of {iterations}")
+    return labels, tinv
+
+
+def hard_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
+             steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
+    """How well the hard weights of `labels (1, S, S)` reconstruct `targets (N, n, C, S, S)` with their transforms refitted
+    (`steps` of `procedure.refine_transforms` from `tinv (N, n, m, 2, 3)`): the mean squared error."""
+    w = one_hot(labels, m)
+    t = procedure.refine_transforms(bind, w, tinv, targets, steps, composite=composite)
+    with torch.no_grad():
+        return float((skinning.render_eq32(bind, w, t, composite=composite) - targets).square().mean())
+
+
+def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_STEPS, lr: float = TEACH_LR) -> float:
+    """Adam steps on all of Network A (an optimiser of its own) towards `labels (1, S, S)` on the foreground of
+    `bind (1, C, S, S)`: cross-entropy through its softmax. Returns the share of foreground pixels whose largest weight is
+    their label afterwards."""
+    fg = bind[0, 3] > 0.5 if bind.shape[1] == 4 else torch.ones(bind.shape[-2:], dtype=torch.bool, device=bind.device)
+    opt = torch.optim.Adam(net_a.parameters(), lr=lr)
+    target = labels[0][fg]
+    with torch.enable_grad():
+        for _ in range(steps):
+            z = net_a.weight_logits(net_a.logits(bind)[:, :net_a.config.m], bind)  # (1, m, S, S)
+            loss = F.cross_entropy(z[0].permute(1, 2, 0)[fg], target)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        got = net_a.weight_logits(net_a.logits(bind)[:, :net_a.config.m], bind).argmax(1)[0]
+    return float((got[fg] == target).float().mean())
+
+
+def after_training(rig, batch_stack, first: int, iterations: int = ITERATIONS, say=None) -> dict:
+    """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
+    labels), in `iterations` rounds of `relabel`. `batch_stack(k)` gives training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the
+    event reads batches `first`, `first + 1`, ... until it has `SAMPLES` samples to relabel on and `CHECK_SAMPLES` more to
+    judge on. Returns what to log: both labellings' fit, whether the relabelled labels were kept (`motion_kept`), how many
+    pixels changed, the taught agreement and the seconds."""
+    t0 = time.perf_counter()
+    stacks, k = [], first
+    while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
+        stacks.append(batch_stack(k))
+        k += 1
+    stack = torch.cat(stacks)[:SAMPLES + CHECK_SAMPLES]  # (N, n+1, C, S, S)
+    bind = stack[:1, 0]
+    if not torch.equal(stack[:, 0], bind.expand_as(stack[:, 0])):
+        raise ValueError("the motion event relabels one character: the batches' bind images differ")
+    was_training = rig.training
+    rig.eval()
+    with torch.no_grad():
+        w = rig.attachment_weights(bind)  # (1, m, S, S) the weights the rig gives now (band included)
+        w = w[0] if isinstance(w, tuple) else w
+        tinv = torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])  # (N, n, m, 2, 3)
+    m = w.shape[1]
+    fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
+    before = w.argmax(1)
+    labels, _ = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
+    fit_before = hard_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    fit_after = hard_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    fg = bind[0, 3] > 0.5 if bind.shape[1] == 4 else torch.ones_like(before[0], dtype=torch.bool)
+    out = {"motion_fit_before": round(fit_before, 7), "motion_fit_after": round(fit_after, 7),
+           "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
+           "motion_kept": fit_after < (1 - MARGIN) * fit_before}
+    if out["motion_kept"]:
+        rig.net_a.config.segments = KEPT_SETTINGS["a_segments"]
+        rig.band = KEPT_SETTINGS["a_band"]
+        out["motion_taught"] = round(teach(rig.net_a, bind, labels), 4)
+    if say is not None:
+        say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "
+            f"{'kept' if out['motion_kept'] else 'not kept'}; {time.perf_counter() - t0:.0f} s")
+    out["motion_seconds"] = round(time.perf_counter() - t0, 2)
+    rig.train(was_training)
+    return out

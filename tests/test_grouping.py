@@ -1,0 +1,141 @@
+import json
+
+import pytest
+import torch
+
+from deeprig_lite import characters, grouping, metrics, recipes, runs, training, transforms
+
+from helpers import ROOT, SMALL
+
+
+@pytest.fixture(scope="module")
+def one_character():
+    """One 64² Dataset A character (mono paint: its colours say nothing of its parts) in 24 samples of 4 poses, with the
+    true transforms."""
+    return characters.generate(24, characters.CharacterConfig(size=64, n=4, paint="mono"), seed=3, same_character=True)
+
+
+def _colour_audit():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("colour_audit", ROOT / "benchmarks" / "colour_audit.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _stack(sample, k=slice(None)):
+    return sample["bind"][:1], sample["targets"][k], transforms.invert(sample["target_transforms"][k])
+
+
+def test_residuals_are_zero_where_nothing_moved_and_shaped_per_pose_and_channel():
+    s = characters.generate(2, characters.CharacterConfig(size=16, n=3), seed=0)
+    bind = s["bind"]
+    tinv = transforms.identity(2, 3, 5)  # (B, n, m, 2, 3)
+    e = grouping.residuals(bind, bind[:, None].expand(2, 3, *bind.shape[1:]), tinv)
+    assert e.shape == (2, 3, 5, 16, 16) and float(e.abs().max()) < 1e-10
+    moved = grouping.residuals(bind, s["targets"], tinv)  # the targets are posed: the identity no longer explains them
+    assert float(moved.mean()) > 1e-3
+
+
+def test_the_true_transforms_explain_each_pixel_best_with_its_own_part_even_in_one_colour(one_character):
+    bind, targets, tinv = _stack(one_character)
+    v = grouping.votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))  # (15, S, S)
+    parts = one_character["parts"][0]
+    fg = parts >= 0
+    own = v.gather(0, parts.clamp_min(0)[None])[0]  # the vote share of each pixel's own part
+    assert v.shape == (15, 64, 64) and float(v.min()) >= 0 and float(v.sum(0).min()) >= 1 - 1e-6  # ties count for each
+    assert float(own[fg].mean()) > float(v[:, fg].mean()) + 0.2  # its own part's transform wins far more often than most
+    lab = grouping.smooth(v[None]).argmax(1)[0]
+    assert float((lab[fg] == parts[fg]).float().mean()) > 0.6  # a third of the pixels of one colour still tie (aperture)
+
+
+def test_votes_name_what_they_need():
+    bind = torch.zeros(2, 4, 8, 8)
+    with pytest.raises(ValueError, match="one character"):
+        grouping.votes(bind, torch.zeros(3, 4, 8, 8), transforms.identity(3, 2))
+    with pytest.raises(ValueError, match="same P poses"):
+        grouping.votes(bind[:1], torch.zeros(3, 4, 8, 8), transforms.identity(4, 2))
+
+
+def test_relabel_gives_a_part_back_to_the_channel_whose_motion_it_follows(one_character):
+    bind, targets, tinv = _stack(one_character)
+    parts = one_character["parts"][:1]  # (1, S, S)
+    wrong = parts.clone()
+    wrong[parts == 4] = 3  # the left forearm given to the upper arm's channel, as a rig that merged them
+    wrong = wrong.clamp_min(0)
+    m = 15
+    ideal = {k: v[:1] for k, v in one_character.items() if torch.is_tensor(v) and v.ndim > 1}
+    score = lambda lab: metrics.evaluate_weights(grouping.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
+    # the true transforms, kept; a firmer prior than the event's, whose start (a trained rig's labels) is further from the truth
+    labels, refit = grouping.relabel(bind, wrong, tinv, targets, iterations=1, steps=0, prior=0.2)
+    assert torch.equal(refit, tinv)
+    assert score(wrong) < score(labels)
+    fg, part4 = parts[0] >= 0, parts[0] == 4
+    assert float((labels[0][part4] == 4).float().mean()) > 0.4  # the forearm's far end: its elbow end ties (it moves least)
+    assert float((labels[0][fg] == parts[0][fg]).float().mean()) > 0.95 > float((wrong[0][fg] == parts[0][fg]).float().mean())
+    # hard_fit: the true labels reconstruct the poses better than the merged ones
+    assert grouping.hard_fit(bind, parts.clamp_min(0), tinv, targets, m, steps=0) < grouping.hard_fit(bind, wrong, tinv, targets, m, steps=0)
+
+
+def test_teach_makes_network_a_give_the_labels_pixel_by_pixel(one_character):
+    from deeprig_lite.networks import NetworkA
+
+    torch.manual_seed(0)
+    net = NetworkA(m=15, segments=0.0)
+    bind, labels = one_character["bind"][:1], one_character["parts"][:1].clamp_min(0)
+    agreement = grouping.teach(net, bind, labels, steps=150, lr=3e-3)
+    fg = bind[0, 3] > 0.5
+    got = net(bind).argmax(1)[0]
+    assert agreement == pytest.approx(float((got[fg] == labels[0][fg]).float().mean()))
+    assert agreement > 0.9
+
+
+def test_the_motion_event_needs_one_character_s_file():
+    with pytest.raises(ValueError, match="needs a dataset file"):
+        recipes.TrainConfig(events=dict(motion=2)).resolved()
+    with pytest.raises(ValueError, match="events.motion"):
+        recipes.TrainConfig(data="x.npz", events=dict(motion=-1)).resolved()
+    assert recipes.TrainConfig(data="x.npz").resolved().events.motion == grouping.ITERATIONS  # the parts recipe, on a file
+    assert recipes.TrainConfig().resolved().events.motion == 0 and recipes.TrainConfig(recipe="thesis", data="x").resolved().events.motion == 0
+
+
+@pytest.mark.parametrize("margin", [-10.0, 10.0])  # always kept / never kept
+def test_a_per_character_run_keeps_the_relabelled_rig_with_its_settings_where_it_fits_better(tmp_path, monkeypatch, margin):
+    monkeypatch.setattr(grouping, "MARGIN", margin)
+    monkeypatch.setattr(grouping, "SAMPLES", 4)
+    monkeypatch.setattr(grouping, "CHECK_SAMPLES", 2)
+    monkeypatch.setattr(grouping, "TEACH_STEPS", 20)
+    data = tmp_path / "one.npz"
+    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
+    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
+    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2,
+                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=1)})
+    res = training.train(cfg, tmp_path / "run", quiet=True)
+    last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
+    assert last["motion_kept"] is (margin < 0) and "motion_fit_after" in last
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    rig, c = runs.load_run(tmp_path / "run")
+    assert c.a_segments == 5.0 and c.a_band == 2  # the run's own config ...
+    test_bind = training.Batches(c).test["bind"]
+    if margin < 0:  # ... the kept rig made without superpixels and the band, and it gives what the run's rig gave
+        assert ck["kept"]["from"] == "motion relabelling" and ck["kept"]["settings"] == grouping.KEPT_SETTINGS
+        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_taught" in last
+        audit = _colour_audit().variants(tmp_path / "run")[0]  # the audit compares it with the rig trained
+        assert audit["no motion"].net_a.config.segments == 5.0 and audit["no motion"].band == 2
+        torch.testing.assert_close(audit["no motion"].state_dict(), {k: v for k, v in ck["model"].items()})
+    else:
+        assert ck["kept"]["from"] == "last step" and "settings" not in ck["kept"]
+        assert rig.net_a.config.segments == 5.0 and rig.band == 2
+    torch.testing.assert_close(metrics.learned_weights(rig, test_bind), metrics.learned_weights(res["rig"].eval(), test_bind))
+
+
+def test_a_file_of_many_characters_skips_the_motion_event(tmp_path):
+    data = tmp_path / "many.npz"
+    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True)  # ten characters
+    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
+    cfg = recipes.TrainConfig(data=str(data), epochs=1, test_fraction=0.2, **{**base, "events": dict(splits=0, recuts=0, motion=1)})
+    training.train(cfg, tmp_path / "run", quiet=True)
+    records = [json.loads(line) for line in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
+    assert records and not any("motion_kept" in r for r in records)
+    assert torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["kept"]["from"] == "last step"
