@@ -11,7 +11,7 @@ refitting each channel's transforms to the new labels (`procedure.refine_transfo
 Adelson 1994) started from the trained rig's labels (`relabel`). It reads motion only, never colour.
 
 `after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
-character's four targets, with Network B's transforms, the votes alone score part mIoU 0.28-0.40: results round 25).
+character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results round 25).
 The relabelled labels replace the rig's only where, with each labelling's transforms refitted, they reconstruct poses
 they were not made on better (`hard_fit`); then Network A is taught them pixel by pixel, and the superpixels and the band's
 re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).

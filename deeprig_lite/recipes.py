@@ -63,7 +63,8 @@ RECIPES = {
 }
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh characters:
 # no size curriculum, splits by blamed error (every event is at full size there), untaught, never undone, re-seeding
-# until half the run, no moving average and no events after training (results/rig_quality.md)
+# until half the run, no moving average, and after training not the colour events but the motion relabelling, on a file of
+# one character's poses (`grouping`; results/rig_quality.md, round 25)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
                            events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=4))}

@@ -43,6 +43,7 @@ RESULTS = Path("../results/ablations") if Path("../results/ablations").exists() 
 LIVE_MINUTES = 0.05 if SMOKE else 0.5  # budget of each live run
 LIVE_MS = [5, 15] if SMOKE else [5, 10, 15]  # the live sweep
 LIVE_OUT = viz.fig_dir() / "10_live"
+MOTION_SAMPLES = 12 if SMOKE else 48  # section 5: samples (of 4 poses each) of one character that vote
 
 # %% [markdown]
 # ## 1-2. The committed sweep and the rule
@@ -99,10 +100,65 @@ assert live["chosen_m"] in LIVE_MS
 assert run_ablations.choose_m([5, 10, 15, 20], [1.0, 0.5, 0.3, 0.29]) == 15  # the rule on a clear elbow
 
 # %% [markdown]
+# ## 5. Grouping by motion (`grouping`, our addition)
+# What moves together belongs together. Under channel j's transform for target t, bind pixel p lands at `T_tj p`; where
+# j is p's part, the target shows there what the bind image shows at p. `grouping.residuals` measures
+# `|bind(p) − target_t(T_tj p)|²` for every pixel, pose and channel; each pose then votes, at each pixel, for the channels
+# that explain it best (`grouping.votes`). Here one character painted in **one colour** (colour says nothing of its parts),
+# with the true transforms.
+
+# %%
+import torch  # noqa: E402
+
+from deeprig_lite import grouping, transforms  # noqa: E402
+
+one = characters.generate(MOTION_SAMPLES, characters.CharacterConfig(size=64, n=4, paint="mono"), seed=3, same_character=True)
+bind, targets, tinv = one["bind"][:1], one["targets"], transforms.invert(one["target_transforms"])
+
+# check: one pixel's residuals under every channel's transform, by hand (pixel centres at integers; bilinear, zero outside)
+e = grouping.residuals(bind, targets[:1], tinv[:1])  # (1, n, 15, S, S)
+ys, xs = (one["parts"][0] == 3).nonzero(as_tuple=True)  # the left upper arm
+y, x = int(ys[len(ys) // 2]), int(xs[len(xs) // 2])
+img = torch.nn.functional.pad(targets[0, 0], (1, 2, 1, 2))  # target 0, zero outside (indices shifted by 1)
+by_hand = []
+for j in range(15):
+    T = one["target_transforms"][0, 0, j]  # bind -> target 0, bone j
+    qx, qy = (T[:, :2] @ torch.tensor([x, y], dtype=torch.float32) + T[:, 2]).tolist()
+    x0, y0 = int(qx // 1), int(qy // 1)
+    fx, fy = qx - x0, qy - y0
+    sample = sum(wt * img[:, y0 + 1 + dy, x0 + 1 + dx] if 0 <= y0 + 1 + dy < img.shape[1] and 0 <= x0 + 1 + dx < img.shape[2] else 0
+                 for dx, dy, wt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)))
+    by_hand.append(float(((sample - bind[0, :, y, x]) ** 2).sum()))
+torch.testing.assert_close(torch.tensor(by_hand), e[0, 0, :, y, x], rtol=1e-4, atol=1e-6)
+print(f"pixel ({x}, {y}) of the left upper arm in target 0: its own bone's transform {by_hand[3]:.5f}, the worst "
+      f"(bone {max(range(15), key=by_hand.__getitem__)}) {max(by_hand):.5f}")
+
+# the votes of all poses, and each pixel's winner (its 3x3 neighbourhood's votes added up)
+v = grouping.votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))  # (15, S, S)
+labels = grouping.smooth(v[None]).argmax(1)[0]
+fg = one["parts"][0] >= 0
+agree = float((labels[fg] == one["parts"][0][fg]).float().mean())
+print(f"{len(targets) * 4} poses: {agree:.0%} of the pixels take their own part's channel")
+assert agree > 0.6  # inside a region of one colour every transform that stays inside it ties: the edges decide
+fig, axs = viz.image_grid([viz.to_display(bind[0]),
+                           viz.colorize_weights(characters.idealised_weights(one["parts"][:1])[0], bind[0, 3]),
+                           viz.colorize_weights(grouping.one_hot(labels[None], 15)[0], bind[0, 3]),
+                           v.max(0).values.numpy()],
+                          ["bind (one colour)", "true parts", "labels from the votes", "the winner's vote share"], size=2.6)
+plt.show()
+
+# %% [markdown]
+# With a trained rig, the transforms are its channels', not the parts': `grouping.relabel` alternates the votes with
+# refitting each channel's transforms to the new labels (an EM of motion layers), and a per-character run keeps the result
+# only where it reconstructs poses it was not made on better (`grouping.after_training`; results/rig_quality.md, round 25:
+# true transforms label a character's parts at 0.83–0.90 on every paint, a trained rig's at 0.39–0.58).
+
+# %% [markdown]
 # ## Summary
 # - The sweep turns Fig. 5-2's qualitative procedure into numbers; the elbow rule needs no ground
 #   truth and is checked above against m* = 15.
 # - Channels that take disconnected parts are counted by `disconnected_channels`.
+- Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5).
 #
 # ## Exercises
 # 1. Use "channels carrying mass at a large m" as the rule instead: what does it give here?
