@@ -6,12 +6,14 @@ What moves together belongs together (the thesis's premise). Under channel j's t
 at `T_tj p`; where j is p's part, the target shows there what the bind image shows at p. So each pose votes, at each
 pixel, for the channels whose transforms bring the target's colour back best (`votes`). Inside a region of one colour
 every transform that stays inside it fits as well as the true one (the aperture problem): those pixels' votes tie and the
-edges, the textures and the silhouette decide, spread over a pixel's neighbourhood (`smooth`). Relabelling every pixel by its votes and
-refitting each channel's transforms to the new labels (`procedure.refine_transforms`) is an EM of motion layers (Wang &
-Adelson 1994) started from the trained rig's labels (`relabel`). It reads motion only, never colour.
+edges, the textures and the silhouette decide, spread over a pixel's neighbourhood (`smooth`). Relabelling every pixel by
+its votes and refitting each channel's transforms to the new labels (`procedure.refine_transforms`) is an EM of motion
+layers (Wang & Adelson 1994) started from the trained rig's labels (`relabel`). It compares each pixel only with where each
+transform takes it: unlike the superpixels and the band's re-cut, it never assumes that colours bound the parts.
 
 `after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
-character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results round 25).
+character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results
+round 25).
 The relabelled labels replace the rig's only where, with each labelling's transforms refitted, they reconstruct poses
 they were not made on better (`hard_fit`); then Network A is taught them pixel by pixel, and the superpixels and the band's
 re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).
@@ -84,7 +86,8 @@ def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, target
             say=None) -> tuple:
     """The EM of motion layers on one character: with the hard weights of `labels`, refit every pose's transforms
     (`procedure.refine_transforms`, from `tinv`), then give each foreground pixel the channel with the most votes around it
-    (`votes`, `smooth`) unless its own channel has within `prior` of that; `iterations` times. bind `(1, C, S, S)`, labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets
+    (`votes`, `smooth`) unless its own channel has within `prior` of that; `iterations` times. bind `(1, C, S, S)`,
+    labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets
     `(N, n, C, S, S)` (N samples of the character) -> `(labels (1, S, S), tinv (N, n, m, 2, 3))`. Background pixels keep
     their labels."""
     m = tinv.shape[2]
@@ -131,10 +134,11 @@ def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_ST
 
 def after_training(rig, batch_stack, first: int, iterations: int = ITERATIONS, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
-    labels), in `iterations` rounds of `relabel`. `batch_stack(k)` gives training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the
-    event reads batches `first`, `first + 1`, ... until it has `SAMPLES` samples to relabel on and `CHECK_SAMPLES` more to
-    judge on. Returns what to log: both labellings' fit, whether the relabelled labels were kept (`motion_kept`), how many
-    pixels changed, the taught agreement and the seconds."""
+    labels), in `iterations` rounds of `relabel`. `batch_stack(k)` gives training batch k as an input stack
+    `(B, n+1, C, S, S)` of the one character; the event reads batches `first`, `first + 1`, ... until it has `SAMPLES`
+    samples to relabel on and `CHECK_SAMPLES` more to judge on (a file with fewer repeats some). Returns what to log:
+    both labellings' fit, whether the relabelled labels were kept (`motion_kept`), how many pixels changed, the taught
+    agreement and the seconds."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:

@@ -158,7 +158,7 @@ plt.show()
 # - The sweep turns Fig. 5-2's qualitative procedure into numbers; the elbow rule needs no ground
 #   truth and is checked above against m* = 15.
 # - Channels that take disconnected parts are counted by `disconnected_channels`.
-- Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5).
+# - Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5).
 #
 # ## Exercises
 # 1. Use "channels carrying mass at a large m" as the rule instead: what does it give here?
