@@ -76,9 +76,15 @@ def smooth(x: torch.Tensor, kernel: int = KERNEL) -> torch.Tensor:
     return F.avg_pool2d(x, kernel, 1, kernel // 2, count_include_pad=False) if kernel > 1 else x
 
 
-def one_hot(labels: torch.Tensor, m: int) -> torch.Tensor:
-    """`(B, S, S)` labels -> `(B, m, S, S)` hard weights."""
-    return F.one_hot(labels, m).permute(0, 3, 1, 2).float()
+def use_kept_settings(rig) -> None:
+    """Make `rig` (`model.RigModel`) the rig the event keeps: no superpixel pooling, no band re-cut (`KEPT_SETTINGS`)."""
+    rig.net_a.config.segments = KEPT_SETTINGS["a_segments"]
+    rig.band = KEPT_SETTINGS["a_band"]
+
+
+def _inside(bind: torch.Tensor) -> torch.Tensor:
+    """The character's pixels of bind images `(B, C, S, S)` -> `(B, S, S)` bool (`procedure.bind_foreground` over 0.5)."""
+    return procedure.bind_foreground(bind[:, None])[:, 0] > 0.5
 
 
 def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, iterations: int = ITERATIONS,
@@ -91,13 +97,13 @@ def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, target
     `(N, n, C, S, S)` (N samples of the character) -> `(labels (1, S, S), tinv (N, n, m, 2, 3))`. Background pixels keep
     their labels."""
     m = tinv.shape[2]
-    fg = (bind[:, 3:4] > 0.5).to(bind.dtype) if bind.shape[1] == 4 else torch.ones_like(bind[:, :1])
+    inside = _inside(bind)  # (1, S, S)
     for k in range(iterations):
-        tinv = procedure.refine_transforms(bind, one_hot(labels, m), tinv, targets, steps, composite=composite)
+        hard = procedure.one_hot(labels, m)  # (1, m, S, S)
+        tinv = procedure.refine_transforms(bind, hard, tinv, targets, steps, composite=composite)
         with torch.no_grad():
             v = votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))[None]  # (1, m, S, S)
-            new = (smooth(v, kernel) + prior * one_hot(labels, m)).argmax(1)  # (1, S, S)
-            labels = torch.where(fg[:, 0] > 0, new, labels)
+            labels = torch.where(inside, procedure.labels(smooth(v, kernel) + prior * hard), labels)
         if say is not None:
             say(f"  motion relabelling, round {k + 1} of {iterations}")
     return labels, tinv
@@ -107,7 +113,7 @@ def hard_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targe
              steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
     """How well the hard weights of `labels (1, S, S)` reconstruct `targets (N, n, C, S, S)` with their transforms refitted
     (`steps` of `procedure.refine_transforms` from `tinv (N, n, m, 2, 3)`): the mean squared error."""
-    w = one_hot(labels, m)
+    w = procedure.one_hot(labels, m)
     t = procedure.refine_transforms(bind, w, tinv, targets, steps, composite=composite)
     with torch.no_grad():
         return float((skinning.render_eq32(bind, w, t, composite=composite) - targets).square().mean())
@@ -117,18 +123,18 @@ def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_ST
     """Adam steps on all of Network A (an optimiser of its own) towards `labels (1, S, S)` on the foreground of
     `bind (1, C, S, S)`: cross-entropy through its softmax. Returns the share of foreground pixels whose largest weight is
     their label afterwards."""
-    fg = bind[0, 3] > 0.5 if bind.shape[1] == 4 else torch.ones(bind.shape[-2:], dtype=torch.bool, device=bind.device)
+    fg = _inside(bind)[0]  # (S, S)
     opt = torch.optim.Adam(net_a.parameters(), lr=lr)
     target = labels[0][fg]
+    weight_logits = lambda: net_a.weight_logits(net_a.logits(bind)[:, :net_a.config.m], bind)  # (1, m, S, S) what the softmax reads
     with torch.enable_grad():
         for _ in range(steps):
-            z = net_a.weight_logits(net_a.logits(bind)[:, :net_a.config.m], bind)  # (1, m, S, S)
-            loss = F.cross_entropy(z[0].permute(1, 2, 0)[fg], target)
+            loss = F.cross_entropy(weight_logits()[0].permute(1, 2, 0)[fg], target)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
     with torch.no_grad():
-        got = net_a.weight_logits(net_a.logits(bind)[:, :net_a.config.m], bind).argmax(1)[0]
+        got = procedure.labels(weight_logits())[0]
     return float((got[fg] == target).float().mean())
 
 
@@ -156,17 +162,16 @@ def after_training(rig, batch_stack, first: int, iterations: int = ITERATIONS, s
         tinv = torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])  # (N, n, m, 2, 3)
     m = w.shape[1]
     fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
-    before = w.argmax(1)
+    before = procedure.labels(w)  # (1, S, S)
     labels, _ = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
     fit_before = hard_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
     fit_after = hard_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
-    fg = bind[0, 3] > 0.5 if bind.shape[1] == 4 else torch.ones_like(before[0], dtype=torch.bool)
+    fg = _inside(bind)[0]
     out = {"motion_fit_before": round(fit_before, 7), "motion_fit_after": round(fit_after, 7),
            "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
            "motion_kept": fit_after < (1 - MARGIN) * fit_before}
     if out["motion_kept"]:
-        rig.net_a.config.segments = KEPT_SETTINGS["a_segments"]
-        rig.band = KEPT_SETTINGS["a_band"]
+        use_kept_settings(rig)
         out["motion_taught"] = round(teach(rig.net_a, bind, labels), 4)
     if say is not None:
         say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "

@@ -50,9 +50,14 @@ def labels(weights: torch.Tensor) -> torch.Tensor:
     return weights.max(1).indices
 
 
+def one_hot(labels: torch.Tensor, m: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The hard weights of a labelling: `(B, S, S)` channel indices -> `(B, m, S, S)` of 0 and 1."""
+    return F.one_hot(labels, m).permute(0, 3, 1, 2).to(dtype)
+
+
 def hard_weights(weights: torch.Tensor) -> torch.Tensor:
     """One-hot of each pixel's largest channel: `(B, m, S, S)` -> `(B, m, S, S)` of 0 and 1."""
-    return F.one_hot(labels(weights), weights.shape[1]).permute(0, 3, 1, 2).to(weights.dtype)
+    return one_hot(labels(weights), weights.shape[1], weights.dtype)
 
 
 def channel_centres(weights: torch.Tensor) -> torch.Tensor:

@@ -220,7 +220,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     # so that the rig's state dict with these in place is the averaged rig's)
     ema = {k: v.clone() for k, v in ck["average"].items()} if ck and ck.get("average") else None
     final_model = None  # the rig kept after the events after training, where they changed it
-    final_from, final_settings = "events after training", {}  # what made it, and the settings it needs (grouping.KEPT_SETTINGS)
+    final_from = "events after training"  # what made it (the motion relabelling's rig needs grouping.KEPT_SETTINGS)
 
     if is_main:
         (out_dir / "config.json").write_text(json.dumps({**asdict(cfg), "world_size": world}, indent=2, default=str))
@@ -255,7 +255,8 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch,
             "reseeding": reseeder.state_dict(), "average": ema,
-            "kept": {"state": kept[0], "from": kept[1], **({"settings": final_settings} if final_settings else {})},
+            "kept": {"state": kept[0], "from": kept[1],
+                     **({"settings": dict(grouping.KEPT_SETTINGS)} if kept[1] == "motion relabelling" else {})},
         }, ckpt_path)
 
     def evaluated(final, band: bool = False):
@@ -381,18 +382,24 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
 
     # the events after training on the rig kept, on batches the run has not drawn (the stream's next ones)
     kept, t_events, events = averaged(), time.perf_counter(), {}
+    say = None if quiet or not is_main else (lambda text: print(text, flush=True))  # the events' progress (~10-30 s, no bar)
+
+    def first_ranks(result):
+        """Every rank takes the first rank's kept rig (its tensors) and its event's `result` (a dict)."""
+        with torch.no_grad():
+            for tensor in kept.state_dict().values():
+                dist.broadcast(tensor, 0)
+        box = [result]
+        dist.broadcast_object_list(box, 0)
+        return box[0]
+
     if cfg.events.splits or cfg.events.recuts:
         time_left = None if cfg.max_minutes is None else \
             (lambda: 60 * cfg.max_minutes - (seconds_before + time.perf_counter() - t_start))
-        say = None if quiet or not is_main else (lambda text: print(text, flush=True))  # ~10-30 s without a bar
         events = refinement.after_training(kept, cfg, lambda k: stack_of(data.batch(k)).to(device), total, time_left, say)
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
-            with torch.no_grad():
-                for tensor in kept.state_dict().values():
-                    dist.broadcast(tensor, 0)
-                box = [events]
-                dist.broadcast_object_list(box, 0)
-            events = {**box[0], **{k: [tuple(p) for p in box[0][k]] for k in ("final_splits", "final_recuts")}}
+            events = first_ranks(events)
+            events.update({k: [tuple(p) for p in events[k]] for k in ("final_splits", "final_recuts")})
         if say is not None:
             say(f"  splits (copy, source) {events['final_splits'] or 'none'}, re-cuts {events['final_recuts'] or 'none'}; "
                 f"{time.perf_counter() - t_events:.0f} s")
@@ -400,20 +407,14 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
     if cfg.events.motion and data.one_character:  # a file of one character's poses: relabel its weights by them
-        say = None if quiet or not is_main else (lambda text: print(text, flush=True))
         moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, cfg.events.motion, say)
         if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
-            box = [moved]
-            dist.broadcast_object_list(box, 0)
-            moved = box[0]
+            moved = first_ranks(moved)
             if moved["motion_kept"]:
-                kept.net_a.config.segments, kept.band = grouping.KEPT_SETTINGS["a_segments"], grouping.KEPT_SETTINGS["a_band"]
-            with torch.no_grad():
-                for tensor in kept.state_dict().values():
-                    dist.broadcast(tensor, 0)
+                grouping.use_kept_settings(kept)
         events.update(moved)
         if moved["motion_kept"]:
-            final_model, final_from, final_settings = kept.state_dict(), "motion relabelling", dict(grouping.KEPT_SETTINGS)
+            final_model, final_from = kept.state_dict(), "motion relabelling"
     if final_model is not None or cfg.a_band:  # the figures of the rig kept, where they are not the last ones evaluated
         rec, _ = evaluated(kept.eval(), band=True)
         history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, **events,

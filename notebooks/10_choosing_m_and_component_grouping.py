@@ -110,7 +110,7 @@ assert run_ablations.choose_m([5, 10, 15, 20], [1.0, 0.5, 0.3, 0.29]) == 15  # t
 # %%
 import torch  # noqa: E402
 
-from deeprig_lite import grouping, transforms  # noqa: E402
+from deeprig_lite import grouping, procedure, transforms  # noqa: E402
 
 one = characters.generate(MOTION_SAMPLES, characters.CharacterConfig(size=64, n=4, paint="mono"), seed=3, same_character=True)
 bind, targets, tinv = one["bind"][:1], one["targets"], transforms.invert(one["target_transforms"])
@@ -142,7 +142,7 @@ print(f"{len(targets) * 4} poses: {agree:.0%} of the pixels take their own part'
 assert agree > 0.6  # inside a region of one colour every transform that stays inside it ties: the edges decide
 fig, axs = viz.image_grid([viz.to_display(bind[0]),
                            viz.colorize_weights(characters.idealised_weights(one["parts"][:1])[0], bind[0, 3]),
-                           viz.colorize_weights(grouping.one_hot(labels[None], 15)[0], bind[0, 3]),
+                           viz.colorize_weights(procedure.one_hot(labels[None], 15)[0], bind[0, 3]),
                            v.max(0).values.numpy()],
                           ["bind (one colour)", "true parts", "labels from the votes", "the winner's vote share"], size=2.6)
 plt.show()

@@ -3,7 +3,7 @@ import json
 import pytest
 import torch
 
-from deeprig_lite import characters, grouping, metrics, recipes, runs, training, transforms
+from deeprig_lite import characters, grouping, metrics, procedure, recipes, runs, training, transforms
 
 from helpers import ROOT, SMALL
 
@@ -66,7 +66,7 @@ def test_relabel_gives_a_part_back_to_the_channel_whose_motion_it_follows(one_ch
     wrong = wrong.clamp_min(0)
     m = 15
     ideal = {k: v[:1] for k, v in one_character.items() if torch.is_tensor(v) and v.ndim > 1}
-    score = lambda lab: metrics.evaluate_weights(grouping.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
+    score = lambda lab: metrics.evaluate_weights(procedure.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
     # the true transforms, kept; a firmer prior than the event's, whose start (a trained rig's labels) is further from the truth
     labels, refit = grouping.relabel(bind, wrong, tinv, targets, iterations=1, steps=0, prior=0.2)
     assert torch.equal(refit, tinv)
