@@ -135,30 +135,22 @@ def _check_size(cfg, S, what):
         raise UserError(f"size mismatch: the model was trained at {cfg.size}x{cfg.size}, {what} is {S}x{S}")
 
 
-def _read_image(path, S):
-    """An RGBA/RGB image file -> premultiplied (1, 4, S, S), resized with anti-aliasing."""
-    import imageio.v3 as iio
-    import numpy as np
-    import torch
-    import torch.nn.functional as F
+def _read_character(path, run_dir, cfg, rig):
+    """A character's picture framed for the run's rig (`images`), with what the reader did said on stderr."""
+    from . import images, runs
 
-    p = Path(path)
-    if not p.exists():
-        raise UserError(f"no image file at {p}")
+    if rig.net_a.config.in_channels != 4:
+        raise UserError(f"the run in {run_dir} was trained on {rig.net_a.config.in_channels}-channel images; a character's picture "
+                        f"needs a run trained on RGBA characters")
     try:
-        img = np.asarray(iio.imread(p))
-    except Exception as e:
-        raise UserError(f"cannot read image {p}: {e}") from e
-    if img.ndim != 3 or img.shape[-1] not in (3, 4):
-        raise UserError(f"image must be (H, W, 4) RGBA or (H, W, 3) RGB, got {img.shape}")
-    x = torch.as_tensor(img[..., :4].astype(np.float32) / 255).permute(2, 0, 1)[None]
-    if x.shape[1] == 3:
-        x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
-    x = torch.cat([x[:, :3] * x[:, 3:], x[:, 3:]], 1)  # premultiply
-    h, w = x.shape[-2:]
-    side = max(h, w)  # pad to a square, keep the aspect ratio
-    x = F.pad(x, ((side - w) // 2, side - w - (side - w) // 2, (side - h) // 2, side - h - (side - h) // 2))
-    return F.interpolate(x, size=(S, S), mode="bilinear", antialias=True, align_corners=False).clamp(0, 1)
+        picture = images.read(path)
+        framed = images.frame(picture, cfg.size, runs.framing(run_dir, cfg))
+    except images.ImageError as e:
+        raise UserError(str(e)) from e
+    if picture.note:
+        print(f"deeprig-lite: {path}: {picture.note}", file=sys.stderr)
+    print(f"{path}: {framed.describe()}")
+    return framed
 
 
 def _cmd_train(args) -> int:
@@ -192,28 +184,32 @@ def _cmd_train(args) -> int:
 def _cmd_weights(args) -> int:
     import numpy as np
 
-    from . import dataset, metrics, viz
+    from . import dataset, images, metrics
 
     rig, cfg = _load_run(args.run)
     if bool(args.data) == bool(args.image):
         raise UserError("give exactly one of --data FILE.npz or --image PNG")
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise UserError(f"--out must be a .npz file, got {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
     if args.data:
         arrays = _load_data(args.data)
         _check_size(cfg, arrays["bind"].shape[1], args.data)
-        bind = dataset.from_uint8(arrays["bind"])
-    else:
-        bind = _read_image(args.image, cfg.size)
-    w = metrics.learned_weights(rig, bind)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, weights=w.numpy().astype(np.float32))
-    print(f"wrote {out}: weights {tuple(w.shape)} (partition of unity, max |sum - 1| = {(w.sum(1) - 1).abs().max():.1e})")
-    if args.image:
-        import matplotlib.pyplot as plt
-
-        png = out.with_suffix(".png")
-        plt.imsave(png, viz.colorize_weights(w[0], bind[0, 3]))
-        print(f"wrote {png}")
+        w = metrics.learned_weights(rig, dataset.from_uint8(arrays["bind"]))
+        tmp = out.with_name(out.stem + f".tmp{os.getpid()}.npz")
+        np.savez_compressed(tmp, weights=w.numpy().astype(np.float32))
+        os.replace(tmp, out)
+        print(f"wrote {out}: weights {tuple(w.shape)} (partition of unity, max |sum - 1| = {(w.sum(1) - 1).abs().max():.1e})")
+        return 0
+    framed = _read_character(args.image, args.run, cfg, rig)
+    w = metrics.learned_weights(rig, framed.bind)[0]  # (m, S, S) in the model's frame
+    shape = images.write_weights(out, framed, w)
+    print(f"wrote {out}: weights {shape} in the image's frame (zero outside the character), model_weights "
+          f"{(1, *w.shape)} as the model gave them")
+    png = out.with_suffix(".png")
+    images.write_colours(png, framed, w)
+    print(f"wrote {png}")
     return 0
 
 
@@ -246,7 +242,7 @@ def _cmd_animate(args) -> int:
     from . import metrics, rigging
 
     rig, cfg = _load_run(args.run)
-    bind = _read_image(args.image, cfg.size)
+    bind = _read_character(args.image, args.run, cfg, rig).bind
     w = metrics.learned_weights(rig, bind)[0]
     character = rigging.Rig.from_weights(bind[0], w)
     angles = rigging.wave_motion(character.skeleton.P, args.frames, amplitude=args.amplitude)
@@ -322,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--m", "--channels", dest="m", type=int, default=15,
                    help="weight channels / joints (default 15; --channels under torchrun, which reads --m as its own)")
     t.add_argument("--recipe", default=DEFAULT_RECIPE, choices=sorted(RECIPES), help=f"training recipe (default {DEFAULT_RECIPE})")
-    t.add_argument("--max-minutes", type=float, help="stop cleanly after this many minutes")
+    t.add_argument("--max-minutes", type=float, help="stop cleanly after this many minutes in all (a resumed run counts its earlier time)")
     t.add_argument("--max-steps", type=int, help="stop cleanly after this many steps")
     t.add_argument("--epochs", type=int, default=500)
     t.add_argument("--steps-per-epoch", type=int, help="streaming: steps per epoch (default 50)")
@@ -340,15 +336,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lock-b-epochs", type=int, default=0, help="staggered training: freeze Network B for h epochs")
     t.add_argument("--lock-mask-epochs", type=int, default=0, help="staggered training: freeze the mask head for k epochs")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run in --out (killed, stopped or finished) to the budget given now; with the same budget a "
+                        "finished run is kept as it is")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
 
     w = sub.add_parser("weights", help="attachment weights of a trained run")
     w.add_argument("--run", required=True)
     w.add_argument("--data", help="dataset .npz: one row of weights per sample's bind image")
-    w.add_argument("--image", help="one RGBA image (a colourised PNG is written beside the array)")
-    w.add_argument("--out", required=True, help="output .npz with array `weights` (N, m, S, S)")
+    w.add_argument("--image", help="one character's picture, any size (PNG/WebP/TIFF/JPEG; alpha or a plain background): weights "
+                                   "in the picture's frame, and a colourised PNG beside them")
+    w.add_argument("--out", required=True, help="output .npz with array `weights`: (N, m, S, S) for --data, (1, m, H, W) for --image")
     w.set_defaults(func=_cmd_weights)
 
     e = sub.add_parser("evaluate", help="metrics of a trained run on a dataset file with ground truth")

@@ -109,7 +109,7 @@ class TrainConfig:
     epochs: int = 500  # epochs (fixed data) or epochs of steps_per_epoch steps (streaming)
     steps_per_epoch: int = 50  # streaming: steps per "epoch"
     max_steps: int | None = None  # stop after this many steps (a clean stop with a checkpoint)
-    max_minutes: float | None = None  # stop after this wall time (the events after training included)
+    max_minutes: float | None = None  # stop after this much time in all (a resumed run's earlier time and the events included)
     seed: int = 0  # everything random derives from it
     lock_b_epochs: int = 0  # staggered training (§3.4.2): Network B frozen for the first h epochs
     lock_mask_epochs: int = 0  # staggered training: the mask head frozen for the first k epochs
@@ -149,6 +149,17 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def schedule_points(self) -> tuple:
+        """The fractions of the run at which a schedule switches (of a resolved config): the size curriculum's end,
+        re-seeding's end (where the moving average starts), the split trials' start. A run resumed under another budget
+        is the run that budget would have made only up to the first of these its old budget had passed and its new one
+        has not (`training.train` resumes from there)."""
+        r = self.reseed
+        points = {self.small_until} if self.small_size and self.small_size < self.size else set()
+        if r.every:
+            points |= {r.until, *([r.trial_from] if r.trial else [])}
+        return tuple(sorted(p for p in points if 0 < p <= 1))
 
     @classmethod
     def from_dict(cls, saved: dict) -> "TrainConfig":

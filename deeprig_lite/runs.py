@@ -6,8 +6,12 @@ ground truth; a last record for the kept rig where it differs from the last epoc
 step, and its re-seeding events), `loss.png`, `snapshots/` and `checkpoints/last.pt`.
 
 A checkpoint holds the training state (`model`, `optimizer`, RNG states, `step`, `history`, the re-seeding state, the
-moving average `average`) and, under `kept`, the one model the run's weights come from: the rig after the events after
-training where they ran, else the moving average where the run keeps one, else the last step's rig — with its name.
+moving average `average`, Adam's epoch so far, the seconds trained and the last step's progress) and, under `kept`, the
+one model the run's weights come from: the rig after the events after training where they ran, else the moving average
+where the run keeps one, else the last step's rig — with its name. A finished run's `last.pt` holds the training state
+from before the events (`finished`, and its closing history records under `after`). Beside it, `branch-STEP.pt`: the
+state at each step where a schedule switched (`recipes.TrainConfig.schedule_points`), where a resume under a larger
+budget may have to continue from (`resume_point`).
 """
 
 import json
@@ -64,6 +68,46 @@ def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
     return ck
 
 
+def resume_point(folder, cfg: TrainConfig, total: int, progress_at, points) -> dict | None:
+    """The checkpoint a run resumed under `cfg`'s budget continues from. Of `last.pt` and the branch checkpoints (saved
+    where the old budget's schedules switched: `branch-STEP.pt`), the latest whose steps the new budget would have
+    taken alike: at most `total` steps, each schedule point in `points` that the old run passed passed at the same step
+    under the new budget (`progress_at(step, seconds)`), and none passed that the old run had not. None: no state
+    qualifies; start again."""
+    best = None
+    for path in [Path(folder) / "last.pt", *sorted(Path(folder).glob("branch-*.pt"))]:
+        ck = load_checkpoint(path, cfg)
+        if ck["step"] <= total and _same_steps(ck, progress_at, points) and (best is None or ck["step"] > best["step"]):
+            best = ck
+    return best
+
+
+def _same_steps(ck: dict, progress_at, points) -> bool:
+    k, crossed = ck["step"], ck.get("crossed")
+    if not k or crossed is None:  # the start, or a checkpoint of an older deeprig-lite (resumed as it is)
+        return True
+    for p in points:
+        if p in crossed:
+            c, before, at = crossed[p]
+            if not progress_at(c - 1, before) < p <= progress_at(c, at):
+                return False
+        elif progress_at(k - 1, ck["seconds_last"]) >= p:
+            return False
+    return True
+
+
+def read_step(path) -> int:
+    """The step a checkpoint was saved at."""
+    return _read(path)["step"]
+
+
+def drop_branches_after(folder, step: int) -> None:
+    """Delete the branch checkpoints past `step`: a run resumed from `step` leaves their timeline."""
+    for path in Path(folder).glob("branch-*.pt"):
+        if int(path.stem.split("-")[1]) > step:
+            path.unlink()
+
+
 def kept(ck: dict) -> tuple:
     """`(state_dict, what it is)` of the rig a checkpoint keeps (one of `KEPT_FROM`)."""
     if "kept" in ck:
@@ -107,6 +151,17 @@ def read_config(run_dir) -> TrainConfig:
     return TrainConfig.from_dict({**_BEFORE, **saved, **groups})
 
 
+def framing(run_dir, cfg: TrainConfig) -> dict:
+    """How the run's training data framed its characters (`images.framing_of`, in its `config.json`); for runs written
+    before it was kept, that of Dataset A's characters at the run's size."""
+    saved = json.loads((Path(run_dir) / "config.json").read_text()).get("framing")
+    if saved:
+        return saved
+    from . import characters, images
+
+    return images.framing_of(characters.generate(64, characters.CharacterConfig(size=cfg.size), seed=0)["bind"])
+
+
 def load_run(run_dir, device="cpu") -> tuple:
     """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel` (made
     with the settings the checkpoint keeps beside it, where an event changed them: `grouping.KEPT_SETTINGS`); the config
@@ -115,5 +170,9 @@ def load_run(run_dir, device="cpu") -> tuple:
     cfg = read_config(run_dir)
     ck = _read(run_dir / "checkpoints" / "last.pt")
     rig = RigModel(replace(cfg, **ck.get("kept", {}).get("settings", {})), in_channels=ck.get("in_channels", 4))
-    rig.load_state_dict(kept(ck)[0])
+    try:
+        rig.load_state_dict(kept(ck)[0])
+    except RuntimeError as e:  # a config.json edited or copied from another run
+        first = str(e).strip().splitlines()
+        raise TrainingError(f"{run_dir}: the checkpoint does not fit the run's config.json ({first[-1].strip() if first else e})") from e
     return rig.to(device).eval(), cfg

@@ -9,11 +9,20 @@ motion relabelling of `grouping`) on the rig the run keeps.
 
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a stream of fresh
 Dataset A characters (an "epoch" is `steps_per_epoch` steps) with a fixed held-out set of characters the model never
-trains on. Every batch is a pure function of (seed, rank, step), so a run killed at any point and resumed from its
-last checkpoint reproduces the same losses; the next step's batch is made on a thread while a step trains
-(`prefetch`), which changes nothing but the time. Schedules (the size curriculum, re-seeding, split trials, the moving
-average) follow the run's progress: the larger of steps done / step budget and time used / time budget — so a run
-under a time budget is not bit-reproducible on resume, one under a step budget is.
+trains on. Every batch is a pure function of (seed, rank, step); the next step's batch is made on a thread while a
+step trains (`prefetch`), which changes nothing but the time. Schedules (the size curriculum, re-seeding, split
+trials, the moving average) follow the run's progress: the larger of steps done / step budget and time used / time
+budget (budgets count the whole run, across resumes).
+
+Resuming (`resume=True`) continues any run this trainer wrote — killed, stopped by its steps or its time, or finished
+with its events after training — under the budget given now. It continues from the training state before the events
+(a finished run's `last.pt` keeps it beside the rig kept), and runs the events again at the new end. A larger budget
+moves the schedules' switch points (re-seeding to half the run ends later), so the state to continue from is the
+latest one that the new budget would have reached alike: the last checkpoint, or the one saved just before the first
+switch point the old budget passed and the new one would pass later (`runs.resume_point`; `branch-STEP.pt`). Under a
+step budget a run of 6 steps resumed to 12 is the straight run of 12, bit for bit; under a time budget the clock
+decides where the switches fall, so it is the same recipe, not the same bits. A finished run resumed with no more
+budget keeps what its end made.
 
 Several processes: under `torchrun --nproc_per_node=N` the same entry point runs DistributedDataParallel (gloo on CPU,
 NCCL on GPU), each rank with its own data shard and seed; rank 0 writes the files.
@@ -33,7 +42,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import characters, dataset, grouping, metrics, networks, procedure, recipes, refinement, reseeding, runs
+from . import characters, dataset, grouping, images, metrics, networks, procedure, recipes, refinement, reseeding, runs
 from .model import RigModel
 from .runs import TrainingError
 
@@ -197,15 +206,31 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if not resume and ckpt_path.exists():
             raise TrainingError(f"{out_dir} already holds a run; use --resume to continue it or another --out")
 
-    # the model and the optimiser (§3.4: Adam), or the state a checkpoint left them in
+    spe = data.steps_per_epoch
+    total = cfg.epochs * spe if cfg.max_steps is None else min(cfg.epochs * spe, cfg.max_steps)
+    points = cfg.schedule_points()
+
+    def progress_at(k: int, seconds: float) -> float:
+        """How far the run is at step `k` (0-based) begun after `seconds` of training, by steps or by the time budget,
+        whichever is further (the schedules use it)."""
+        progress = k / total
+        return max(progress, seconds / (60 * cfg.max_minutes)) if cfg.max_minutes is not None else progress
+
+    # the model and the optimiser (§3.4: Adam), or the state a checkpoint left them in: under a new budget the latest
+    # state the new budget's schedules would have reached alike (runs.resume_point), else from the start
     torch.manual_seed(cfg.seed)
     in_ch = data.test["bind"].shape[1]
-    ck = runs.load_checkpoint(ckpt_path, cfg) if resume and ckpt_path.exists() else None
+    ck = runs.resume_point(ckpt_path.parent, cfg, total, progress_at, points) if resume and ckpt_path.exists() else None
+    if resume and ckpt_path.exists() and is_main:
+        runs.drop_branches_after(ckpt_path.parent, ck["step"] if ck else 0)
+        if not quiet and (ck is None or ck["step"] < runs.read_step(ckpt_path)):
+            print(f"resuming from step {ck['step'] if ck else 0}: the new budget's schedules part from the old one's there", flush=True)
     rig = RigModel(cfg, in_channels=in_ch).to(device)
     if device.type == "cpu":  # oneDNN's convolutions run faster with channels-last weights (a 32² step 94-99 ms vs 106-117 ms)
         rig = rig.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
-    step, history = 0, []
+    step, history, epoch_losses, seconds_before, last_seconds = 0, [], [], 0.0, 0.0
+    crossed = {}  # schedule point -> (the step whose progress first reached it, the seconds before that step and at it)
     if ck is not None:
         rig.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -213,6 +238,9 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         np.random.set_state(ck["rng"]["numpy"])
         random.setstate(ck["rng"]["python"])
         step, history = ck["step"], ck["history"]
+        epoch_losses = list(ck.get("epoch_losses", []))
+        seconds_before = ck.get("seconds", history[-1]["seconds"] if history else 0.0)
+        last_seconds, crossed = ck.get("seconds_last", 0.0), dict(ck.get("crossed", {}))
     model = nn.parallel.DistributedDataParallel(rig, device_ids=[device.index] if device.type == "cuda" else None) \
         if distributed else rig
     reseeder = reseeding.Reseeder(cfg, rig, opt, (ck or {}).get("reseeding"), world)
@@ -221,9 +249,13 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     ema = {k: v.clone() for k, v in ck["average"].items()} if ck and ck.get("average") else None
     final_model = None  # the rig kept after the events after training, where they changed it
     final_from = "events after training"  # what made it (the motion relabelling's rig needs grouping.KEPT_SETTINGS)
+    after = []  # history records of the rig kept, after training
 
     if is_main:
-        (out_dir / "config.json").write_text(json.dumps({**asdict(cfg), "world_size": world}, indent=2, default=str))
+        # how the training data frames its characters: a picture's character is framed the same way (images.frame)
+        framing = images.framing_of(data.test["bind"]) if in_ch == 4 else None
+        (out_dir / "config.json").write_text(json.dumps({**asdict(cfg), "world_size": world, "framing": framing}, indent=2,
+                                                        default=str))
         steps_log = out_dir / "steps.jsonl"
         if steps_log.exists():  # drop steps after the checkpoint we resume from
             kept_lines = [ln for ln in steps_log.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
@@ -231,8 +263,6 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         elif step:
             steps_log.touch()
 
-    spe = data.steps_per_epoch
-    total = cfg.epochs * spe if cfg.max_steps is None else min(cfg.epochs * spe, cfg.max_steps)
     test_stack = stack_of(data.test).to(device)
     test_segments = None  # the test set's superpixels (Network A's pooling), found at the first evaluation
 
@@ -244,20 +274,26 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         avg.load_state_dict({**rig.state_dict(), **ema})
         return avg
 
-    def save(step_now):
+    def training_state(step_now) -> dict:
+        """What a resume continues from: the networks, Adam, the RNGs, the re-seeding and the average after `step_now`
+        steps, the history so far, the seconds trained, and the progress of the last step (under this budget)."""
+        return {"model": rig.state_dict(), "optimizer": opt.state_dict(),
+                "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+                "step": step_now, "history": history, "reseeding": reseeder.state_dict(), "average": ema,
+                "epoch_losses": list(epoch_losses), "seconds": seconds_before + time.perf_counter() - t_start,
+                "seconds_last": last_seconds, "crossed": dict(crossed)}
+
+    def save(step_now, path=ckpt_path, state=None, **end):
+        """A checkpoint: the training state (`state`, else now's) and the rig kept; `end`: what a finished run adds."""
         if not is_main:
             return
-        state = rig.state_dict()
+        state = state or training_state(step_now)
         kept = (final_model, final_from) if final_model is not None else \
-            ({**state, **ema}, "moving average") if ema is not None else (state, "last step")
-        runs.atomic_save({
-            "model": state, "optimizer": opt.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-            "step": step_now, "history": history, "config": asdict(cfg), "in_channels": in_ch,
-            "reseeding": reseeder.state_dict(), "average": ema,
-            "kept": {"state": kept[0], "from": kept[1],
-                     **({"settings": dict(grouping.KEPT_SETTINGS)} if kept[1] == "motion relabelling" else {})},
-        }, ckpt_path)
+            ({**state["model"], **ema}, "moving average") if ema is not None else (state["model"], "last step")
+        runs.atomic_save({**state, "config": asdict(cfg), "in_channels": in_ch, "finished": False, **end,
+                          "kept": {"state": kept[0], "from": kept[1],
+                                   **({"settings": dict(grouping.KEPT_SETTINGS)} if kept[1] == "motion relabelling" else {})}},
+                         path)
 
     def evaluated(final, band: bool = False):
         """The held-out figures of the rig `final` (in eval mode; `band`: with the band's re-cut): test loss, collapse
@@ -279,18 +315,17 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
 
     def write_history():
         with open(out_dir / "history.jsonl", "w") as f:
-            f.writelines(json.dumps(h) + "\n" for h in history)
+            f.writelines(json.dumps(h) + "\n" for h in history + after)
 
     def locked_parameters(epoch):
         """Staggered training (§3.4.2): what is frozen in this epoch."""
         lock_b, lock_mask = epoch < cfg.lock_b_epochs, epoch < cfg.lock_mask_epochs
         return [*(rig.net_b.parameters() if lock_b else []), *(rig.net_a.mask_parameters() if lock_mask else [])]
 
-    def run_progress():
-        """How far the run is, by steps or by the time budget, whichever is further (the schedules use it)."""
-        progress = step / total
+    def run_progress(seconds):
+        """`progress_at` this step, begun after `seconds` of training (the ranks agree on it)."""
+        progress = progress_at(step, seconds)
         if cfg.max_minutes is not None:
-            progress = max(progress, (seconds_before + time.perf_counter() - t_start) / (60 * cfg.max_minutes))
             if distributed:  # the ranks' clocks differ: all follow the furthest, or one re-seeds (a collective) while another does not
                 shared = torch.tensor([progress], dtype=torch.float64, device=device)
                 dist.all_reduce(shared, op=dist.ReduceOp.MAX)
@@ -298,19 +333,26 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         return progress
 
     t_start = time.perf_counter()
-    seconds_before = history[-1]["seconds"] if history else 0.0
     reserve = event_reserve(cfg)
     # a time budget far below the epoch budget: count steps without a misleading total, show the time left
     time_bound = cfg.max_minutes is not None and cfg.max_steps is None and total > 100_000
     bar = tqdm(total=None if time_bound else total, initial=step, desc="train", unit="step",
                disable=quiet or not is_main, dynamic_ncols=True)
-    stopped, epoch_losses, last_good, last_plot = "done", [], step, -math.inf
+    stopped, last_good, last_plot, trained = "done", step, -math.inf, False
+    no_time = cfg.max_minutes is not None and seconds_before >= 60 * cfg.max_minutes - reserve  # a resumed run with none left
+    if no_time:
+        stopped = f"max_minutes={cfg.max_minutes} reached"
     # the next batch is made on a thread (the stream's superpixels too: one character's file needs them once, NetworkA keeps them)
     fetch = Prefetch(data, 0.0 if cfg.data else cfg.a_segments, ahead=cfg.prefetch)
-    while step < total:
+    while step < total and not no_time:
         epoch = step // spe
         locked = locked_parameters(epoch)
-        progress = run_progress()
+        seconds = seconds_before + time.perf_counter() - t_start
+        progress = run_progress(seconds)
+        switching = [p for p in points if p not in crossed and p <= progress]
+        if switching:  # a schedule switches at this step: a resume under a larger budget may continue from before it
+            save(step, path=ckpt_path.with_name(f"branch-{step:07d}.pt"))
+            crossed.update({p: (step, last_seconds, seconds) for p in switching})
         # data → Network A, Network B, the renderer (Procedure A) → L2 → backward → Adam
         batch = fetch.get(step, progress)
         stack = stack_of(batch).to(device)  # (B, n+1, C, S, S)
@@ -329,7 +371,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         for p in locked:  # staggered training (§3.4.2): frozen parts get no update
             p.grad = None
         opt.step()
-        step += 1
+        step, trained, last_seconds = step + 1, True, seconds
         # the channel moves: dead channels re-seeded as splits, splits on trial judged (reseeding)
         terms.update(reseeder.after_step(step, progress, train_out, stack))
         if cfg.ema and reseeder.done(progress):  # the average starts when re-seeding has ended
@@ -350,7 +392,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if cfg.max_minutes is not None:
             post["left"] = time.strftime("%M:%S", time.gmtime(max(0.0, 60 * cfg.max_minutes - elapsed)))
         bar.set_postfix(post)
-        out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes - reserve
+        out_of_time = cfg.max_minutes is not None and seconds_before + elapsed > 60 * cfg.max_minutes - reserve
         if distributed and cfg.max_minutes is not None:  # every rank stops at the same step
             flag = torch.tensor([float(out_of_time)], device=device)
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
@@ -380,8 +422,23 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     if step >= total and cfg.max_steps is not None and total == cfg.max_steps:
         stopped = f"max_steps={cfg.max_steps} reached"
 
+    end_state = copy.deepcopy(training_state(step))  # what a resume continues from: the state before the events
     # the events after training on the rig kept, on batches the run has not drawn (the stream's next ones)
     kept, t_events, events = averaged(), time.perf_counter(), {}
+    if ck is not None and ck.get("finished") and not trained:  # resumed with no more to train: keep what its end made
+        if ck["kept"].get("settings"):
+            grouping.use_kept_settings(kept)
+        kept.load_state_dict(ck["kept"]["state"])
+        if ck["kept"]["from"] in ("motion relabelling", "events after training"):
+            final_model, final_from = ck["kept"]["state"], ck["kept"]["from"]
+        after, stopped = list(ck.get("after", [])), ck.get("stopped", stopped)
+        if not quiet and is_main:
+            print(f"{out_dir}: the run already reached this budget ({stopped}); a larger --max-steps or --max-minutes trains on",
+                  flush=True)
+        save(step, state=end_state, finished=True, after=after, stopped=stopped)
+        if is_main:
+            write_history()
+        return {"history": history + after, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": kept}
     say = None if quiet or not is_main else (lambda text: print(text, flush=True))  # the events' progress (~10-30 s, no bar)
 
     def first_ranks(result):
@@ -417,11 +474,11 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             final_model, final_from = kept.state_dict(), "motion relabelling"
     if final_model is not None or cfg.a_band:  # the figures of the rig kept, where they are not the last ones evaluated
         rec, _ = evaluated(kept.eval(), band=True)
-        history.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, **events,
-                        **({"band": cfg.a_band} if cfg.a_band else {}), "seconds": round(seconds_before + time.perf_counter() - t_start, 2)})
+        after.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, **events,
+                      **({"band": cfg.a_band} if cfg.a_band else {}), "seconds": round(seconds_before + time.perf_counter() - t_start, 2)})
         if is_main:
             write_history()
-    save(step)
+    save(step, state=end_state, finished=True, after=after, stopped=stopped)
     if distributed:
         dist.barrier()
-    return {"history": history, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": kept}
+    return {"history": history + after, "run_dir": str(out_dir), "step": step, "stopped": stopped, "rig": kept}

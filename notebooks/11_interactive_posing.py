@@ -90,11 +90,13 @@ w.reset()
 # %%
 if (RUN / "checkpoints" / "last.pt").exists() and runs.load_run(RUN)[1].size == S:
     model, _ = runs.load_run(RUN)
+    model_dir = RUN
     print("using", RUN)
 else:
+    model_dir = viz.fig_dir() / "11_run"
     res = training.train(recipes.TrainConfig(recipe=recipes.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
-                                              snapshot=False), viz.fig_dir() / "11_run", quiet=True, resume=False) \
-        if not (viz.fig_dir() / "11_run" / "checkpoints" / "last.pt").exists() else {"rig": runs.load_run(viz.fig_dir() / "11_run")[0]}
+                                              snapshot=False), model_dir, quiet=True, resume=False) \
+        if not (model_dir / "checkpoints" / "last.pt").exists() else {"rig": runs.load_run(model_dir)[0]}
     model = res["rig"].eval()
 gen_w = metrics.learned_weights(model, d["bind"])[0]
 gen = rigging.Rig.from_weights(d["bind"][0], gen_w)
@@ -130,9 +132,12 @@ except Exception as e:  # noqa: BLE001 - optional material
 if sprite is None:
     print("arcade is not installed: `pip install --no-deps arcade` to pose a real sprite here")
 else:
-    from deeprig_lite.cli import _read_image
+    from deeprig_lite import images
 
-    bind = _read_image(sprite, S)[0]
+    # the reader of `weights --image`: the sprite framed as the run's training characters were
+    framed = images.frame(images.read(sprite), S, runs.framing(model_dir, runs.read_config(model_dir)))
+    print(framed.describe())
+    bind = framed.bind[0]
     sw = metrics.learned_weights(model, bind[None])[0]
     ws = widgets.pose_widget({"generated": rigging.Rig.from_weights(bind, sw)}, scale=SCALE)
     display(ws.widget)

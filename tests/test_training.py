@@ -287,14 +287,15 @@ def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_se
     loaded, _ = runs.load_run(tmp_path / "run")
     for n, v in loaded.state_dict().items():
         assert torch.equal(v, res["rig"].state_dict()[n]), n
-    # resumed for two more steps: the average goes on from the one saved
-    raw.clear()
+    # resumed to 12 steps: re-seeding now ends at step 6, so the run goes on from the state before step 5 (where the
+    # 10-step budget ended it, `branch-0000005.pt`) and is the straight 12-step run, its average included
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["branch-0000005.pt", "last.pt"]
+    monkeypatch.setattr(procedure, "training_loss", loss)
     again = training.train(recipes.TrainConfig(epochs=12, **base), tmp_path / "run", resume=True, quiet=True)
-    raw[0:0] = [None] * 10  # the spy's records: raw[10] and raw[11], the parameters after steps 10 and 11
-    raw.append(torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["model"])
-    want = average(11, 12, want)
-    for n in names:
-        torch.testing.assert_close(again["rig"].state_dict()[n], want[n])
+    straight = training.train(recipes.TrainConfig(epochs=12, **base), tmp_path / "straight", quiet=True)
+    for n, v in straight["rig"].state_dict().items():
+        assert torch.equal(again["rig"].state_dict()[n], v), n
+    assert losses(tmp_path / "run") == losses(tmp_path / "straight")
     assert recipes.TrainConfig(recipe="parts").resolved().ema == 0.98 and recipes.TrainConfig(recipe="parts", data="x.npz").resolved().ema == 0
     with pytest.raises(ValueError, match="ema"):
         recipes.TrainConfig(ema=1.0).resolved()
