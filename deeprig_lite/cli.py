@@ -8,6 +8,7 @@ Subcommands:
   weights         attachment weights of a trained run for a dataset file or one image
   evaluate        part metrics, baselines and rig error of a trained run on a file with ground truth
   animate         rig one image from its generated weights and animate it
+  export          a character's rig as glTF 2.0 (.glb/.gltf) or a Spine 4.x skeleton (.json + .atlas + .png)
   notebook NAME   execute one of the teaching notebooks at full size and keep its figures
 """
 
@@ -255,6 +256,25 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from . import export, images
+
+    out = Path(args.out)
+    if out.suffix.lower() not in export.FORMATS:
+        raise UserError(f"unknown format {out.suffix or '(no extension)'!r}: give a .glb, .gltf or .json file")
+    if args.fps <= 0:
+        raise UserError(f"--fps must be positive, got {args.fps}")
+    _load_run(args.run)  # a missing or broken run: its one-line reason
+    try:
+        ex = export.build(args.run, args.image, animation=args.animation, fps=args.fps, detail=args.mesh_detail)
+        written = export.write(ex, out)
+    except (export.ExportError, images.ImageError) as e:
+        raise UserError(str(e)) from e
+    print(f"wrote {', '.join(map(str, written))}: {len(ex.vertices)} vertices, {len(ex.triangles)} triangles, {ex.m} bones, "
+          f"{len(ex.angles)} frames at {ex.fps:g} fps")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -368,6 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--scale", type=int, default=3, help="pixel upscaling of the frames")
     an.add_argument("--dissected", action="store_true", help="also draw each channel's layer (Appendix A-4)")
     an.set_defaults(func=_cmd_animate)
+
+    x = sub.add_parser("export", help="a character's rig as glTF 2.0 or Spine 4.x JSON")
+    x.add_argument("--run", required=True)
+    x.add_argument("--image", required=True, help="the character's picture (as weights --image reads it)")
+    x.add_argument("--out", required=True, help="FILE.glb, FILE.gltf (texture embedded) or FILE.json (Spine; .atlas and .png beside it)")
+    x.add_argument("--animation", default="demo", help="demo (each joint's swing) or a poses JSON file: {\"degrees\": [[m angles], ...]}")
+    x.add_argument("--fps", type=float, default=24.0)
+    x.add_argument("--mesh-detail", type=float, help="mesh spacing in the picture's pixels (default: its longer side / 24)")
+    x.set_defaults(func=_cmd_export)
 
     d = sub.add_parser("demo", help="train, evaluate on held-out characters, write figures + animation")
     d.add_argument("--out", default="runs/demo")
