@@ -23,5 +23,7 @@ dependencies:
       - ruff>=0.1
       - nbclient>=0.8
       - ipykernel>=6.0
+      - pygltflib>=1.16
+      - playwright>=1.40  # drives Debian's chromium (apt-get install chromium) for tests/test_export.py
       - pybullet>=3.2  # the mocap extra: DeepMimic's motion-capture clips
       - -e .[dev]

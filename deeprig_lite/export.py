@@ -55,6 +55,8 @@ class Export:
     angles: np.ndarray  # (F, m) local angles per frame, radians, ours (clockwise on screen)
     fps: float = 24.0
     names: list = field(default_factory=list)
+    model_weights: torch.Tensor | None = None  # (m, S, S) the rig's weights in the model's frame ...
+    square: tuple = ()  # ... and the square of the picture it shows, (top, left, side): see images.Framed
 
     @property
     def m(self) -> int:
@@ -170,7 +172,8 @@ def build(run_dir, image, animation: str = "demo", fps: float = 24.0, detail: fl
     else:
         angles = read_poses(animation, m)
     names = [f"bone{j:02d}" for j in range(m)]
-    return Export(picture, vertices, triangles, hull, vw, character.skeleton.parents.copy(), joints, angles, fps, names)
+    return Export(picture, vertices, triangles, hull, vw, character.skeleton.parents.copy(), joints, angles, fps, names,
+                  character.weights, (framed.top, framed.left, framed.side))
 
 
 def read_poses(path, m: int) -> np.ndarray:
@@ -207,6 +210,79 @@ def project_lbs(ex: Export, angles: np.ndarray, weights: np.ndarray | None = Non
     w = ex.weights if weights is None else weights
     moved = np.einsum("fmij,vj->fvmi", T[..., :2], ex.vertices) + T[:, None, :, :, 2]  # (F, V, m, 2)
     return np.einsum("vm,fvmi->fvi", w, moved)
+
+
+def project_render(ex: Export, angles: np.ndarray) -> torch.Tensor:
+    """The picture posed by our image LBS (`skinning.render_skinned`, each pixel moved by the rig's weights there):
+    `(F, 4, H, W)` premultiplied, for angles `(F, m)` — what the project draws, beside which a reader's render is
+    judged."""
+    from . import images, skinning
+
+    H, W = ex.picture.shape
+    top, left, side = ex.square
+    framed = images.Framed(torch.zeros(1, 4, *ex.model_weights.shape[-2:]), top, left, side, ex.picture)
+    w = torch.cat([framed.weights_rows(ex.model_weights, r, min(H, r + images.STRIP)) for r in range(0, H, images.STRIP)], 1)
+    a = torch.as_tensor(ex.picture.alpha.astype(np.float32) / ex.picture.peak)  # (H, W)
+    rgb = torch.as_tensor(ex.picture.rgb.astype(np.float32) / ex.picture.peak).permute(2, 0, 1)  # (3, H, W)
+    bind = torch.cat([rgb * a, a[None]])[None]  # (1, 4, H, W)
+    T = torch.as_tensor(world_transforms(ex, np.atleast_2d(angles)), dtype=torch.float32)  # (F, m, 2, 3) edge coordinates
+    T = torch.cat([T[..., :2], T[..., 2:] + (T[..., :2] @ torch.full((2, 1), 0.5)) - 0.5], -1)  # ... pixel centres at integers
+    return skinning.render_skinned(bind, w[None], T[None])[0]
+
+
+def mesh_render(ex: Export, angles: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The exported mesh drawn by us: its vertices posed by `project_lbs` (default with the 4 weights glTF keeps), each
+    pixel centre inside a triangle coloured by the picture at the interpolated UV (bilinear, straight alpha, as a GPU
+    samples a texture), triangles blended over white in index order (as three.js draws them) -> `(F, H, W, 3)`."""
+    H, W = ex.picture.shape
+    if weights is None:
+        j, w = top_k(ex.weights)
+        weights = np.zeros_like(ex.weights)
+        np.put_along_axis(weights, j, w, 1)
+    tex = np.concatenate([ex.picture.rgb, ex.picture.alpha[..., None]], -1).astype(np.float64) / ex.picture.peak  # (H, W, 4)
+    uv = ex.vertices / [W, H]
+    frames = []
+    for posed in project_lbs(ex, np.atleast_2d(angles), weights):  # (V, 2)
+        img = np.ones((H, W, 3))
+        for tri in ex.triangles:
+            p = posed[tri]  # (3, 2)
+            x0, y0 = np.floor(p.min(0)).astype(int)
+            x1, y1 = np.ceil(p.max(0)).astype(int)
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            ys, xs = np.mgrid[y0:y1, x0:x1]
+            c = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], 1)  # pixel centres
+            M = np.array([p[1] - p[0], p[2] - p[0]]).T  # (2, 2)
+            if abs(np.linalg.det(M)) < 1e-9:
+                continue
+            b12 = np.linalg.solve(M, (c - p[0]).T).T  # (K, 2)
+            bary = np.concatenate([1 - b12.sum(1, keepdims=True), b12], 1)  # (K, 3)
+            on = (bary >= -1e-9).all(1)
+            if not on.any():
+                continue
+            t = bary[on] @ uv[tri] * [W, H] - 0.5  # texel index coordinates
+            i0 = np.clip(np.floor(t).astype(int), 0, [W - 1, H - 1])
+            i1 = np.minimum(i0 + 1, [W - 1, H - 1])
+            f = np.clip(t - i0, 0, 1)
+            sample = (tex[i0[:, 1], i0[:, 0]] * ((1 - f[:, 0]) * (1 - f[:, 1]))[:, None]
+                      + tex[i0[:, 1], i1[:, 0]] * (f[:, 0] * (1 - f[:, 1]))[:, None]
+                      + tex[i1[:, 1], i0[:, 0]] * ((1 - f[:, 0]) * f[:, 1])[:, None]
+                      + tex[i1[:, 1], i1[:, 0]] * (f[:, 0] * f[:, 1])[:, None])  # (K, 4) straight RGBA
+            yy, xx = ys.ravel()[on], xs.ravel()[on]
+            a = sample[:, 3:]
+            img[yy, xx] = sample[:, :3] * a + img[yy, xx] * (1 - a)
+        frames.append(img)
+    return np.stack(frames).astype(np.float32)
+
+
+def psnr_on_character(a: np.ndarray, b: np.ndarray) -> list:
+    """PSNR (dB) of renders over white `(F, H, W, 3)`, frame by frame, on the pixels that either draws (not white)."""
+    out = []
+    for x, y in zip(a, b):
+        drawn = (x < 0.99).any(-1) | (y < 0.99).any(-1)  # (H, W)
+        out.append(float(10 * np.log10(1 / max(np.mean((x[drawn] - y[drawn]) ** 2), 1e-12))))
+    return out
 
 
 def top_k(weights: np.ndarray, k: int = TOP_K) -> tuple:
@@ -321,6 +397,18 @@ def gltf_document(ex: Export, embed_uri: bool) -> tuple:
     return doc, binary
 
 
+def flipped_v(doc: dict, binary: bytes) -> bytes:
+    """The binary buffer with every TEXCOORD_0's v replaced by 1 - v: the mistake a validator cannot see (teaching and
+    tests only)."""
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    out = bytearray(binary)
+    uv = np.frombuffer(binary, np.float32, acc["count"] * 2, view["byteOffset"]).reshape(-1, 2).copy()
+    uv[:, 1] = 1 - uv[:, 1]
+    out[view["byteOffset"]:view["byteOffset"] + uv.nbytes] = uv.tobytes()
+    return bytes(out)
+
+
 def glb_bytes(doc: dict, binary: bytes) -> bytes:
     """A binary glTF: header, the JSON chunk (padded with spaces), the BIN chunk (padded with zeros)."""
     js = json.dumps(doc, separators=(",", ":")).encode()
@@ -420,3 +508,69 @@ def write(ex: Export, out) -> list:
     _atomic_write(atlas, atlas_text(out.stem, png.name, W, H).encode())
     _atomic_write(out, json.dumps(spine_document(ex, out.stem), indent=1).encode())
     return [out, atlas, png]
+
+
+# --------------------------------------------------------------------------------------------------
+# a browser's render
+
+
+def find_chromium() -> str | None:
+    """Debian's chromium (playwright's own browser download is out of reach here), or None."""
+    import shutil
+
+    return next((p for p in (shutil.which("chromium"), shutil.which("chromium-browser"), "/usr/bin/chromium") if p and Path(p).exists()),
+                None)
+
+
+class _Quiet(__import__("http.server").server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):  # the page's requests are not the user's business
+        pass
+
+
+def browser_frames(glb, times, site, size: tuple, units: float = UNITS, chromium: str | None = None) -> np.ndarray:
+    """The exported `glb` of a picture of `size` (W, H) rendered by three.js in headless Chromium at each of `times`
+    (seconds): `(F, H, W, 3)` floats over white. `site` is a folder holding `viewer.html` and `node_modules/three`
+    (tests/js); it is served over local HTTP, with the file beside it, by a server thread that ends with the call."""
+    import functools
+    import http.server
+    import io
+    import shutil
+    import tempfile
+    import threading
+
+    from PIL import Image
+    from playwright.sync_api import sync_playwright
+
+    chromium = chromium or find_chromium()
+    if chromium is None:
+        raise ExportError("no chromium found (apt-get install chromium)")
+    W, H = size
+    site = Path(site)
+    shots = []
+    with tempfile.TemporaryDirectory() as root:
+        root = Path(root)
+        (root / "node_modules").symlink_to(site.resolve() / "node_modules")
+        shutil.copy(site / "viewer.html", root / "viewer.html")
+        shutil.copy(glb, root / "rig.glb")
+        handler = functools.partial(_Quiet, directory=str(root))
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        def shoot():
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=chromium, args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+                page = browser.new_page(viewport={"width": W, "height": H})
+                page.goto(f"http://127.0.0.1:{server.server_port}/viewer.html?w={W}&h={H}&units={units}")
+                page.wait_for_function("window.ready === true", timeout=30_000)
+                for t in times:
+                    page.evaluate(f"window.pose({float(t)})")
+                    shots.append(np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"), np.float32) / 255)
+                browser.close()
+
+        try:  # on a thread of its own: playwright's sync API refuses a thread with an event loop (a notebook's)
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(1) as pool:
+                pool.submit(shoot).result()
+        finally:
+            server.shutdown()
+    return np.stack(shots)

@@ -9,8 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
-from helpers import ROOT, SMALL
+from helpers import ROOT, SMALL, straight_rgba
 from PIL import Image
 
 from deeprig_lite import characters, cli, export, recipes, training
@@ -19,12 +18,6 @@ JS = ROOT / "tests" / "js"
 HAVE_JS = shutil.which("node") is not None and (JS / "node_modules" / "three").is_dir() and (JS / "node_modules" / "gltf-validator").is_dir()
 needs_js = pytest.mark.skipif(not HAVE_JS and not os.environ.get("CI"),
                               reason="node and tests/js/node_modules (cd tests/js && npm ci) are not here; CI installs them")
-
-
-def straight_rgba(bind: torch.Tensor) -> np.ndarray:
-    a = bind[3:].clamp(min=1e-6)
-    rgb = torch.where(bind[3:] > 0, bind[:3] / a, torch.zeros_like(bind[:3]))
-    return (torch.cat([rgb, bind[3:]]).clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
 
 
 @pytest.fixture(scope="module")
@@ -239,3 +232,30 @@ def test_export_on_the_command_line_and_its_bad_input(run, picture, tmp_path, ca
         assert not (tmp_path / out).exists() and not list(tmp_path.glob("*.tmp*"))
     code = cli.main(["export", "--run", str(run), "--image", str(picture), "--out", str(tmp_path / "y.glb"), "--animation", str(tmp_path / "bad.json")])
     assert code == 2 and "needs frames of 6 finite angles" in capsys.readouterr().err and not (tmp_path / "y.glb").exists()
+
+
+def _have_browser() -> bool:
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        return False
+    return HAVE_JS and export.find_chromium() is not None
+
+
+@pytest.mark.skipif(not _have_browser() and not os.environ.get("CI"),
+                    reason="chromium, playwright and tests/js/node_modules are not here; CI installs them")
+def test_a_browser_draws_the_exported_rig_as_the_project_does(run, picture, tmp_path):
+    # three.js in headless Chromium against our own drawing of the same mesh (`export.mesh_render`): the bind pose and two
+    # animated frames; a file with V flipped, which the validator passes, falls far below
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps({"degrees": [[0.0] * 6, [25.0, -20, 30, -25, 20, 35], [-30.0, 25, -20, 30, -35, 20]]}))
+    ex = export.build(run, picture, animation=str(poses), fps=1)
+    glb = export.write(ex, tmp_path / "rig.glb")[0]
+    H, W = ex.picture.shape
+    doc, binary = export.gltf_document(ex, embed_uri=False)
+    (tmp_path / "flipped.glb").write_bytes(export.glb_bytes(doc, export.flipped_v(doc, binary)))  # valid, and wrong
+    shots, flipped = (export.browser_frames(path, [0, 1, 2], JS, (W, H)) for path in (glb, tmp_path / "flipped.glb"))
+    ours = export.mesh_render(ex, ex.angles)  # (3, H, W, 3) over white
+    right, wrong = export.psnr_on_character(shots, ours), export.psnr_on_character(flipped, ours)
+    assert min(right) > 30 and max(wrong) < min(right) - 10, (right, wrong)
+    assert np.mean((shots[1] - shots[0]) ** 2) > 10 * np.mean((shots[1] - ours[1]) ** 2)  # the pose moved the drawing

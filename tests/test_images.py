@@ -7,17 +7,10 @@ import zlib
 import numpy as np
 import pytest
 import torch
-from helpers import SMALL
+from helpers import SMALL, straight_rgba
 from PIL import Image
 
 from deeprig_lite import characters, cli, images, recipes, runs, training
-
-
-def straight_rgba(bind: torch.Tensor) -> np.ndarray:
-    """Premultiplied `(4, S, S)` -> straight RGBA uint8 `(S, S, 4)`, as a picture file holds it."""
-    a = bind[3:].clamp(min=1e-6)
-    rgb = torch.where(bind[3:] > 0, bind[:3] / a, torch.zeros_like(bind[:3]))
-    return (torch.cat([rgb, bind[3:]]).clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
 
 
 def png16(path, rgba16: np.ndarray) -> None:

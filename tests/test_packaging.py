@@ -71,7 +71,7 @@ def test_cli_help_and_unknown_notebook():
     assert out.returncode == 2 and "no notebook matching '99'" in out.stderr and "Traceback" not in out.stderr
 
 
-@pytest.mark.parametrize("mod", ["config", "transforms", "skeleton", "skinning", "examples", "viz", "cli", "images", "runs"])
+@pytest.mark.parametrize("mod", ["config", "transforms", "skeleton", "skinning", "examples", "viz", "cli", "images", "runs", "export"])
 def test_every_module_opens_with_a_docstring(mod):
     import importlib
 

@@ -15,7 +15,10 @@ let mesh = null;
 gltf.scene.traverse((o) => { if (o.isSkinnedMesh) mesh = o; });
 if (!mesh) throw new Error("no skinned mesh in " + path);
 const mixer = new THREE.AnimationMixer(gltf.scene);
-mixer.clipAction(gltf.animations[0]).play();
+const action = mixer.clipAction(gltf.animations[0]);
+action.setLoop(THREE.LoopOnce, 1);
+action.clampWhenFinished = true; // the clip's last key at its end time, not the first again
+action.play();
 const position = mesh.geometry.attributes.position;
 const frames = [];
 for (const t of times.map(Number)) {
