@@ -27,13 +27,14 @@
 
 # %%
 import json
+import shutil
 from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
 
-from deeprig_lite import characters, metrics, recipes, runs, training, viz
+from deeprig_lite import characters, metrics, recipes, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -63,8 +64,6 @@ for name, kw in {"fixed": dict(data=str(data_file)), "stream": dict(steps_per_ep
     cfg = recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=100_000, max_minutes=MINUTES, seed=SEED, **kw)
     run_dir = OUT / name
     if run_dir.exists():
-        import shutil
-
         shutil.rmtree(run_dir)
     trained[name] = training.train(cfg, run_dir, quiet=True)
     h = trained[name]["history"][-1]
@@ -114,8 +113,9 @@ plt.show()
 # weights — resuming from a checkpoint reproduces an uninterrupted run exactly.
 
 # %%
+shutil.rmtree(OUT / "one_epoch", ignore_errors=True)  # never an earlier execution's (another size or budget)
 one = training.train(recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=1, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED),
-                     OUT / "one_epoch", quiet=True) if not (OUT / "one_epoch").exists() else {"rig": runs.load_run(OUT / "one_epoch")[0]}
+                     OUT / "one_epoch", quiet=True)
 held = characters.generate(4, characters.CharacterConfig(size=S), seed=4242)
 w1 = metrics.learned_weights(one["rig"], held["bind"])
 wn = metrics.learned_weights(trained["stream"]["rig"], held["bind"])

@@ -41,7 +41,7 @@ from deeprig_lite.config import SMOKE
 
 # %%
 S = 32 if SMOKE else 64  # image side
-RUN = Path("runs/demo/run")  # a trained run to evaluate (the demo's); trained here if missing
+RUN = Path(deeprig_lite.__file__).resolve().parent.parent / "runs" / "demo" / "run"  # the demo's run (from the repository's root); trained here if missing
 TRAIN_MINUTES = 0.15 if SMOKE else 5.0  # budget when a run has to be trained here
 HELD_OUT = 4 if SMOKE else 16  # held-out characters
 POSES = 2 if SMOKE else 10  # novel poses for the rig error (RigNet protocol: 10)

@@ -29,6 +29,7 @@
 
 # %%
 import json
+import math
 from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
@@ -80,8 +81,9 @@ import run_ablations  # noqa: E402
 run_ablations.main(["--which", "pose", "--minutes", str(LIVE_MINUTES), "--size", "32", "--held-out", "4", "--out", str(LIVE_OUT)])
 live = json.loads((LIVE_OUT / "pose_variance.json").read_text())
 assert set(live["variants"]) == {"low", "moderate", "high"}
-for r in live["variants"].values():
-    assert 0.0 <= r["part_miou"] <= 1.0 and r["steps"] > 0
+for name, r in live["variants"].items():  # each variant trained on the poses it names, and its figures measured
+    assert (r["alpha"], r["coupling"]) == tuple(run_ablations.POSE_VARIANTS[name].values()) and r["steps"] > 0, name
+    assert math.isfinite(r["recon_mse"]) and r["recon_mse"] > 0 and r["channels_carrying_mass"] >= 1, name
 
 # %% [markdown]
 # ## Summary

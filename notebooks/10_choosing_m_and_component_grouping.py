@@ -96,7 +96,8 @@ import run_ablations  # noqa: E402
 run_ablations.main(["--which", "m", "--ms", *map(str, LIVE_MS), "--minutes", str(LIVE_MINUTES), "--size", "32", "--held-out", "4",
                     "--out", str(LIVE_OUT)])
 live = json.loads((LIVE_OUT / "choosing_m.json").read_text())
-assert live["chosen_m"] in LIVE_MS
+# the m the script reports is its rule applied to the losses it recorded (not merely one of the m it tried)
+assert live["chosen_m"] == run_ablations.choose_m(LIVE_MS, [live["variants"][f"m={m}"]["recon_mse"] for m in LIVE_MS])
 assert run_ablations.choose_m([5, 10, 15, 20], [1.0, 0.5, 0.3, 0.29]) == 15  # the rule on a clear elbow
 
 # %% [markdown]

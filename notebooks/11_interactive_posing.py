@@ -42,7 +42,7 @@ from deeprig_lite.config import SMOKE
 
 # %%
 S = 64  # image side
-RUN = Path("runs/demo/run")  # the demo's trained model, used when present
+RUN = Path(deeprig_lite.__file__).resolve().parent.parent / "runs" / "demo" / "run"  # the demo's model (from the repository's root), used when present
 TRAIN_MINUTES = 0.1 if SMOKE else 3.0  # otherwise a small model is trained here
 SCALE = 4  # display magnification
 
@@ -93,10 +93,11 @@ if (RUN / "checkpoints" / "last.pt").exists() and runs.load_run(RUN)[1].size == 
     model_dir = RUN
     print("using", RUN)
 else:
-    model_dir = viz.fig_dir() / "11_run"
-    res = training.train(recipes.TrainConfig(recipe=recipes.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
-                                              snapshot=False), model_dir, quiet=True, resume=False) \
-        if not (model_dir / "checkpoints" / "last.pt").exists() else {"rig": runs.load_run(model_dir)[0]}
+    model_dir = viz.fig_dir() / ("11_run_smoke" if SMOKE else "11_run")  # a smoke-size run is never reused at full size
+    reuse = (model_dir / "checkpoints" / "last.pt").exists() and runs.read_config(model_dir).size == S
+    res = {"rig": runs.load_run(model_dir)[0]} if reuse else \
+        training.train(recipes.TrainConfig(recipe=recipes.DEFAULT_RECIPE, size=S, epochs=100_000, max_minutes=TRAIN_MINUTES,
+                                           snapshot=False), model_dir, quiet=True, resume=False)
     model = res["rig"].eval()
 gen_w = metrics.learned_weights(model, d["bind"])[0]
 gen = rigging.Rig.from_weights(d["bind"][0], gen_w)

@@ -52,7 +52,7 @@ def test_regularizers_are_zero_exactly_when_the_text_says():
     # equivariance: zero for weights that move with the image (a constant), non-zero for a network
     # that pins its weights to the canvas
     _, t_eq, _ = procedure.training_loss(a, b, s, "equivariance", generator=torch.Generator().manual_seed(0))
-    assert t_eq["reg"] >= 0
+    assert t_eq["reg"] > 0  # a random Network A's weights do not move with the image (its coordinate channels pin them)
 
     class Pinned(torch.nn.Module):
         def forward(self, x):

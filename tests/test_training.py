@@ -329,3 +329,17 @@ def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_wi
     assert bench.parse_overrides(["reseed.every=0", "composite=sum"]) == {"reseed": {"every": 0}, "composite": "sum"}
     with pytest.raises(SystemExit, match="--set takes FIELD=VALUE"):
         bench.parse_overrides(["no_such_field=1"])
+
+
+def test_training_learns_a_tiny_fixed_problem(tmp_path):
+    # one 32² character's poses, 300 steps of the parts recipe for files: the reconstruction loss falls several-fold and the
+    # channels come to isolate parts (measured: loss 0.046 -> 0.012, part mIoU 0.02 -> 0.28 with m = 8 of 15 parts)
+    data = tmp_path / "one.npz"
+    characters.make_dataset_a(data, 40, characters.CharacterConfig(size=32, n=4), quiet=True, same_character=True, seed=5)
+    res = training.train(recipes.TrainConfig(data=str(data), m=8, max_steps=300, epochs=10_000, snapshot=False, test_fraction=0.2,
+                                             events=dict(motion=0)), tmp_path / "run", quiet=True)
+    steps = [e["loss"] for e in losses(tmp_path / "run")]
+    epochs = [r for r in res["history"] if "train_loss" in r]
+    assert sum(steps[-10:]) / 10 < steps[0] / 2.5
+    assert epochs[-1]["test_loss"] < epochs[0]["test_loss"] / 2
+    assert epochs[-1]["part_miou"] > max(0.15, 5 * epochs[0]["part_miou"])
