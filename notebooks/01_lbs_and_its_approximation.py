@@ -31,6 +31,7 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
+from scipy.ndimage import binary_erosion
 
 from deeprig_lite import characters, examples, procedure, skeleton, skinning, transforms, viz
 from deeprig_lite.config import SMOKE
@@ -122,10 +123,29 @@ fig.colorbar(im, ax=axs[:, 3], shrink=0.6)
 viz.savefig(fig, "01_exact_vs_eq32")
 plt.show()
 
+# %%
+# check the library against what this section teaches: at the identity pose both renderers give the bind image back;
+# with one-hot weights Eq. 3.2 is the cut-out warp (it agrees with exact LBS but on the seams), with soft weights it is not
+ident = transforms.identity(1, 1, weights.shape[1])  # (1, 1, m, 2, 3)
+torch.testing.assert_close(skinning.render_lbs(bind, weights, ident)[:, 0], bind, atol=1e-4, rtol=0)
+torch.testing.assert_close(skinning.render_eq32(bind, weights, ident)[:, 0], bind, atol=1e-4, rtol=0)
+rigid = torch.zeros_like(hard_w)
+rigid[:, 1] = 1  # the whole limb on one joint: Eq. 3.2 is then one cut-out warp, and so is exact LBS
+shift = transforms.rigid(torch.zeros(3), torch.full((3,), 3.0), torch.full((3,), 2.0))[None, None]  # 3 px right, 2 down
+torch.testing.assert_close(skinning.render_eq32(hard_bind, rigid, transforms.invert(shift)), skinning.render_lbs(hard_bind, rigid, shift),
+                           atol=1e-5, rtol=0)  # a whole-pixel move: the same image
+e_r, a_r = skinning.render_lbs(hard_bind, rigid, T)[0, 0], skinning.render_eq32(hard_bind, rigid, tinv)[0, 0]
+core = torch.as_tensor(binary_erosion(((e_r[3] > 0.99) & (a_r[3] > 0.99)).numpy()))  # inside, away from the outline
+print(f"one rigid part, rotated: mean |exact - Eq.3.2| inside the character {(e_r - a_r).abs().amax(0)[core].mean():.4f}")
+assert (e_r - a_r).abs().amax(0)[core].mean() < 0.01
+
 # %% [markdown]
-# With hard (one-hot) weights the two agree except on a thin line at each seam; with soft
-# weights Eq. 3.2 shows the "ghosting" of two overlapping copies of the seam. That is the
-# approximation the thesis's networks are trained through.
+# With one rigid part the two renderers agree inside the character (the check above; on the anti-aliased outline a
+# splat and a resample differ by up to a pixel's coverage). With hard (one-hot) weights on several parts they also
+# differ at the seams, where Eq. 3.2's rigid pieces open a gap or overlap while exact LBS bridges the seam like a mesh;
+# with soft weights Eq. 3.2 cross-fades two copies of a soft seam ("ghosting"). Measured over the silhouette the two
+# cost about the same (the mean differences printed above: 0.095 hard, 0.089 soft at 128²). That is the approximation
+# the thesis's networks are trained through.
 #
 # The thesis text reads Eq. 3.2 with the weight at the *output* pixel, $A[T_j^{-1} v] \cdot w_{ij}$,
 # while its Fig. 3-11 masks first and then warps (weights move with their part). The library

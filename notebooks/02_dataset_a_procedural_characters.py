@@ -122,6 +122,10 @@ fg = data["target_parts"] >= 0
 agree = (lab_recon == data["target_parts"])[fg].float().mean()
 print(f"ground truth through exact LBS: PSNR {psnr(recon):.1f} dB; through Eq. 3.2: {psnr(recon32):.1f} dB; "
       f"label agreement on the character {agree:.3f}")
+# check: the ground-truth transforms carry each bind part onto its target part, and the idealised weights are a partition
+# of unity (the generator and the skinning agree)
+assert agree > 0.9 and psnr(recon) > 20, (agree, psnr(recon))
+torch.testing.assert_close(ideal.sum(1), torch.ones_like(ideal[:, 0]), atol=1e-5, rtol=0)
 fig, axs = viz.image_grid([data["targets"][i, 0], recon[i, 0], recon32[i, 0], (recon[i, 0] - data["targets"][i, 0]).abs()[:3] * 3],
                           ["target 1", "LBS(bind, ideal, T)", "Eq. 3.2(bind, ideal, T⁻¹)", "|LBS - target| x3"], size=2.4)
 plt.show()

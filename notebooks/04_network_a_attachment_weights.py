@@ -74,6 +74,9 @@ with torch.no_grad():
     ws, wm = sig(bind), net(bind)
 err = lambda w: (w.sum(1) - 1).abs()
 print(f"untrained: mean |Σ_j w_j − 1| sigmoid {err(ws).mean():.3f} (max {err(ws).max():.3f}); softmax {err(wm).mean():.2e}")
+# check: the library's Network A (softmax) gives a partition of unity of the bind image's size; the thesis's sigmoid does not
+assert wm.shape == (1, M, S, S) and err(wm).max() < 1e-5 and (wm >= 0).all()
+assert err(ws).mean() > 0.1
 
 # %% [markdown]
 # ## 3. The weights-texture fraction (§3.4.1), measured

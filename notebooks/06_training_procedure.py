@@ -33,8 +33,9 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
+import torch
 
-from deeprig_lite import characters, metrics, recipes, training, viz
+from deeprig_lite import characters, metrics, procedure, recipes, runs, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -86,6 +87,18 @@ for ax, name in zip(axs, trained):
     ax.set_title(f"{name}: loss per epoch"); ax.set_xlabel("epoch"); ax.set_ylabel("L2"); ax.legend()
 viz.savefig(fig, "06_loss_curves")
 plt.show()
+# check: the loss of the last steps is below the first steps' (training learns), and the history's last test loss is the
+# held-out L2 of the rig the run keeps, computed again here through Procedure A (the record is the library's own figure)
+for name in trained:
+    steps = [json.loads(line)["loss"] for line in (OUT / name / "steps.jsonl").read_text().splitlines()]
+    k = max(1, min(10, len(steps) // 4))
+    assert sum(steps[-k:]) / k < sum(steps[:k]) / k, name
+    test = training.Batches(runs.read_config(OUT / name)).test  # the run's own held-out set, made again
+    stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
+    with torch.no_grad():
+        again = procedure.l2(trained[name]["rig"].eval().procedure(stack).output, stack[:, 1:]).item()
+    last = [h for h in trained[name]["history"] if "test_loss" in h][-1]["test_loss"]
+    assert abs(again - last) < 1e-5 * max(1.0, last), (name, again, last)
 for name in trained:
     hist = trained[name]["history"]
     gap = [h["test_loss"] - h["train_loss"] for h in hist]
