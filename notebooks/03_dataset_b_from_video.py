@@ -91,6 +91,8 @@ print(f"keying quality on our green-screen clip: alpha IoU {alpha_iou(alpha, tru
 frames_g, masks_g, _ = green_screen_clip(seed=1)
 alpha_g = video.chroma_key(frames_g)[1]
 print(f"a character wearing green stripes: alpha IoU {alpha_iou(alpha_g, masks_g):.3f} (its legs are keyed out with the screen)")
+# check: the key finds the subject through the video codec, and the green stripes cost what the text says they do
+assert alpha_iou(alpha, true_masks) > 0.9 and alpha_iou(alpha_g, masks_g) < alpha_iou(alpha, true_masks)
 fig, axs = viz.image_grid([decoded[0], alpha[0], rgba[0].transpose(2, 0, 1) / 255.0],
                           ["decoded frame", "alpha", "keyed (RGBA)"], size=2.6)
 viz.savefig(fig, "03_keying")
@@ -165,6 +167,11 @@ out = video.make_dataset_b(clip, batches, WORK / "dataset_b.npz", size=S, n=N, s
 arr = dataset.load(out)
 print("Dataset B file:", {k: v.shape for k, v in arr.items() if k != "meta"}, "\nmeta:", {k: arr["meta"][k] for k in ("generator", "batches", "crop_box")})
 samples = dataset.to_tensors(arr)
+# check Algorithm 2: every sample's bind image is the neutral frame and its targets come from the batch's window
+rows = video.algorithm2(FRAMES, batches, n=N, seed=0)  # (samples, n + 1) frame indices
+(nf, pre, suf, _), = batches
+assert (rows[:, 0] == nf).all() and rows[:, 1:].min() >= nf - pre and rows[:, 1:].max() <= nf + suf
+torch.testing.assert_close(samples["bind"], samples["bind"][:1].expand_as(samples["bind"]))  # one neutral frame
 fig, axs = viz.image_grid([samples["bind"][0]] + [samples["targets"][0, k] for k in range(N)], ["bind"] + [f"target {k + 1}" for k in range(N)],
                           size=1.8, suptitle="a Dataset B sample (cf. Fig. 3-5)")
 viz.savefig(fig, "03_sample")
