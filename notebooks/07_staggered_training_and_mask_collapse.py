@@ -124,6 +124,25 @@ for name, r in runs_b.items():
     h = r["history"][-1]
     print(f"{name:>18}: part mIoU {h['part_miou']:.3f}, grouped {h['grouped_channels']:.1f}, largest channel {h['collapse']:.2f}, test loss {h['test_loss']:.5f}")
 
+# %%
+# check the library's staggered training: a run that stops when its lock ends has Network B exactly as it was made (the
+# same seed builds the same networks), while Network A has trained
+from deeprig_lite.model import RigModel  # noqa: E402
+from deeprig_lite.runs import read_config  # noqa: E402
+
+lock_dir = OUT / "b_lock_only"
+shutil.rmtree(lock_dir, ignore_errors=True)
+locked = training.train(recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=LOCK_EPOCHS, steps_per_epoch=STEPS_PER_EPOCH, seed=SEED,
+                                            background=BACKGROUND, snapshot=False, lock_b_epochs=LOCK_EPOCHS), lock_dir, quiet=True)
+torch.manual_seed(SEED)
+fresh = RigModel(read_config(lock_dir), in_channels=4)
+trained_state = torch.load(lock_dir / "checkpoints" / "last.pt", weights_only=False)["model"]
+for k, v in fresh.state_dict().items():
+    if k.startswith("net_b."):
+        assert torch.equal(trained_state[k], v), k
+assert any(not torch.equal(trained_state[k], v) for k, v in fresh.state_dict().items() if k.startswith("net_a."))
+print(f"after {locked['step']} locked steps: Network B as made, Network A trained")
+
 # %% [markdown]
 # ## 4. Dead channels, and re-seeding them
 #
