@@ -5,7 +5,10 @@
 A training step = Procedure A (both networks + the Eq. 3.2 renderer), the L2 loss, backward and
 an Adam update, for both Network B designs (`regress`, the thesis's; `keypoints`, the default recipe's).
 Network A inference is one RGBA character, no grad, beside bone heat's solve for the same character.
-Ends with one JSON line holding `step_ms_64`, `step_ms_128`, `network_a_infer_ms_128`.
+Then the default rig (the `parts` recipe) as a user gets it: its weights of one new character (superpixels and band
+included, cold) at 64² and 128², and a training step at 64² with the batch's superpixels timed apart.
+Ends with one JSON line holding `step_ms_64`, `step_ms_128`, `network_a_infer_ms_128`, `rig_infer_ms_64`,
+`rig_infer_ms_128`, `step_ms_64_parts`.
 """
 
 import argparse
@@ -74,6 +77,40 @@ def main(argv=None):
               f"-> Network A {heat / infer:.1f}x faster")
         result[f"network_a_infer_ms_{S}"] = round(infer, 2)
         result[f"bone_heat_ms_{S}"] = round(heat, 2)
+    # the default rig (the `parts` recipe: superpixel pooling and the band's re-cut) as `deeprig-lite weights` runs it, cold:
+    # each call a character it has not seen, so its superpixels are found in the call
+    from deeprig_lite import metrics, networks as nets, recipes
+    from deeprig_lite.model import RigModel
+
+    for S in (64, 128):
+        cfg = recipes.TrainConfig(size=S, m=m, n=n).resolved()
+        rig = RigModel(cfg).eval()
+        pool = iter(characters.generate(5 * args.repeats + 2, characters.CharacterConfig(size=S), seed=1)["bind"])
+        with torch.inference_mode():
+            cold = median_ms(lambda: metrics.learned_weights(rig, next(pool)[None]), 5 * args.repeats, warmup=2)
+        print(f"S={S:4d}: the default rig's weights of one new character (superpixels and band included) {cold:.2f} ms")
+        result[f"rig_infer_ms_{S}"] = round(cold, 2)
+    # a training step of the default rig at 64² as the trainer takes it: the batch's superpixels are found on the prefetch
+    # thread (timed apart), the step pools over them, renders with the normalised composite, backward, Adam
+    cfg = recipes.TrainConfig(size=64, m=m, n=n, batch_size=B).resolved()
+    rig = RigModel(cfg).to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
+    batch = characters.generate(B, characters.CharacterConfig(size=64, n=n), seed=2)
+    stack = torch.cat([batch["bind"][:, None], batch["targets"]], 1)
+    segments_ms = median_ms(lambda: nets.bind_segments(batch["bind"], cfg.a_segments), args.repeats, warmup=1)
+    segments = nets.bind_segments(batch["bind"], cfg.a_segments)
+    rig.net_a.use_segments(stack[:, 0], segments)
+
+    def parts_step():
+        opt.zero_grad(set_to_none=True)
+        loss, _, _ = rig(stack, regularizer=cfg.regularizer, generator=torch.Generator().manual_seed(0))
+        loss.backward()
+        opt.step()
+
+    step_parts = median_ms(parts_step, args.repeats)
+    print(f"S=  64: a training step of the default rig {step_parts:.1f} ms ({1e3 / step_parts:.1f} steps/s); the batch's "
+          f"superpixels {segments_ms:.1f} ms on the prefetch thread")
+    result.update(step_ms_64_parts=round(step_parts, 2), batch_superpixels_ms_64=round(segments_ms, 2))
     print(json.dumps(result))
 
 
