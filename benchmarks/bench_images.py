@@ -17,10 +17,9 @@ import time
 from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
-import numpy as np
 from PIL import Image
 
-from deeprig_lite import characters, recipes, training
+from deeprig_lite import characters, images, recipes, training
 
 # the process's own peak (VmHWM: ru_maxrss would carry this parent's peak across fork and exec)
 PEAK = "print('PEAK', next(ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM')))"
@@ -46,9 +45,7 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix="bench_images_"))
     run = tmp / "run"
     training.train(recipes.TrainConfig(max_steps=2, m=args.m, snapshot=False, test_samples=4, steps_per_epoch=2), run, quiet=True)
-    bind = characters.generate(1, characters.CharacterConfig(size=64), seed=3)["bind"][0]  # (4, 64, 64) premultiplied
-    a = bind[3:].clamp(min=1e-6)
-    rgba = (np.concatenate([(bind[:3] / a).clamp(0, 1).numpy(), bind[3:].numpy()]).transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    rgba = images.straight_rgba(characters.generate(1, characters.CharacterConfig(size=64), seed=3)["bind"][0])  # (64, 64, 4)
     base, base_s = peak_mb(LOAD_ONLY, [str(run)])
     print(f"loading the run alone: peak {base:.0f} MB, {base_s:.1f} s")
     result = {"load_only_peak_mb": round(base)}

@@ -30,13 +30,6 @@ CASES = {"as in training": (1, None, None, (0, 0), False),
          "3x JPEG on white": (3, 300, 260, (40, 40), True)}
 
 
-def straight(bind: torch.Tensor) -> np.ndarray:
-    """Premultiplied `(4, S, S)` -> straight RGBA uint8 `(S, S, 4)`."""
-    a = bind[3:].clamp(min=1e-6)
-    rgb = torch.where(bind[3:] > 0, bind[:3] / a, torch.zeros_like(bind[:3]))
-    return (torch.cat([rgb, bind[3:]]).clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-
-
 def draw(rgba: np.ndarray, parts: np.ndarray, case) -> tuple:
     """`(file bytes, parts (H, W))` of a character on its canvas."""
     scale, W, H, (x, y), jpeg = case
@@ -100,7 +93,7 @@ def main(argv=None):
     sample = characters.generate(args.characters, characters.CharacterConfig(size=S, paint=args.paint), seed=args.seed)
     scores = {name: {"before": [], "now": []} for name in CASES}
     for i in range(args.characters):
-        rgba, parts = straight(sample["bind"][i]), sample["parts"][i].numpy()
+        rgba, parts = images.straight_rgba(sample["bind"][i]), sample["parts"][i].numpy()
         for name, case in CASES.items():
             data, truth = draw(rgba, parts, case)
             truth = torch.as_tensor(truth)

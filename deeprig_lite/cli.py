@@ -185,7 +185,7 @@ def _cmd_train(args) -> int:
 def _cmd_weights(args) -> int:
     import numpy as np
 
-    from . import dataset, images, metrics
+    from . import dataset, images, metrics, runs
 
     rig, cfg = _load_run(args.run)
     if bool(args.data) == bool(args.image):
@@ -198,9 +198,8 @@ def _cmd_weights(args) -> int:
         arrays = _load_data(args.data)
         _check_size(cfg, arrays["bind"].shape[1], args.data)
         w = metrics.learned_weights(rig, dataset.from_uint8(arrays["bind"]))
-        tmp = out.with_name(out.stem + f".tmp{os.getpid()}.npz")
-        np.savez_compressed(tmp, weights=w.numpy().astype(np.float32))
-        os.replace(tmp, out)
+        with runs.atomic_path(out) as tmp, open(tmp, "wb") as f:
+            np.savez_compressed(f, weights=w.numpy().astype(np.float32))
         print(f"wrote {out}: weights {tuple(w.shape)} (partition of unity, max |sum - 1| = {(w.sum(1) - 1).abs().max():.1e})")
         return 0
     framed = _read_character(args.image, args.run, cfg, rig)
@@ -257,18 +256,16 @@ def _cmd_animate(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    from . import export, images
+    from . import export, images, runs
 
     out = Path(args.out)
-    if out.suffix.lower() not in export.FORMATS:
-        raise UserError(f"unknown format {out.suffix or '(no extension)'!r}: give a .glb, .gltf or .json file")
-    if args.fps <= 0:
-        raise UserError(f"--fps must be positive, got {args.fps}")
-    _load_run(args.run)  # a missing or broken run: its one-line reason
     try:
+        export.check_format(out)
+        if args.fps <= 0:
+            raise export.ExportError(f"--fps must be positive, got {args.fps}")
         ex = export.build(args.run, args.image, animation=args.animation, fps=args.fps, detail=args.mesh_detail)
         written = export.write(ex, out)
-    except (export.ExportError, images.ImageError) as e:
+    except (export.ExportError, images.ImageError, FileNotFoundError, runs.TrainingError) as e:
         raise UserError(str(e)) from e
     print(f"wrote {', '.join(map(str, written))}: {len(ex.vertices)} vertices, {len(ex.triangles)} triangles, {ex.m} bones, "
           f"{len(ex.angles)} frames at {ex.fps:g} fps")

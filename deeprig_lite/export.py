@@ -20,15 +20,14 @@ reference the readers' poses are checked against, `tests/test_export.py`).
 """
 
 import base64
+import http.server
 import json
-import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 UNITS = 0.01  # glTF units per picture pixel
 TOP_K = 4  # glTF: influences per vertex (JOINTS_0 / WEIGHTS_0)
@@ -45,7 +44,7 @@ class ExportError(ValueError):
 class Export:
     """What both writers take. Positions in the picture's pixels (x right, y down, edges at 0 and W, H)."""
 
-    picture: "object"  # images.Picture
+    framed: "object"  # images.Framed: the picture and the square of it the rig saw
     vertices: np.ndarray  # (V, 2)
     triangles: np.ndarray  # (T, 3) int, counter-clockwise once y points up
     hull: int  # the first `hull` vertices are the largest outline, in order
@@ -55,8 +54,11 @@ class Export:
     angles: np.ndarray  # (F, m) local angles per frame, radians, ours (clockwise on screen)
     fps: float = 24.0
     names: list = field(default_factory=list)
-    model_weights: torch.Tensor | None = None  # (m, S, S) the rig's weights in the model's frame ...
-    square: tuple = ()  # ... and the square of the picture it shows, (top, left, side): see images.Framed
+    model_weights: torch.Tensor | None = None  # (m, S, S) the rig's weights in the model's frame
+
+    @property
+    def picture(self):
+        return self.framed.picture
 
     @property
     def m(self) -> int:
@@ -151,20 +153,15 @@ def build(run_dir, image, animation: str = "demo", fps: float = 24.0, detail: fl
     framed = images.frame(images.read(image), cfg.size, runs.framing(run_dir, cfg))
     w = metrics.learned_weights(rig, framed.bind)[0]  # (m, S, S)
     character = rigging.Rig.from_weights(framed.bind[0], w)  # parents before children, weights moved as the rig moves them
-    S, scale = framed.S, framed.side / framed.S
     picture = framed.picture
     H, W = picture.shape
     detail = float(detail or max(4.0, round(max(H, W) / 24)))
     if detail <= 0:
         raise ExportError(f"--mesh-detail must be positive, got {detail}")
     vertices, triangles, hull = mesh(picture.alpha, picture.peak, detail)
-    # the weights at the vertices: model pixel coordinates (centres at integers) -> grid_sample's (-1, 1)
-    model = (vertices - [framed.left, framed.top]) / scale - 0.5  # (V, 2)
-    grid = torch.as_tensor((2 * model + 1) / S - 1, dtype=torch.float32)[None, None]  # (1, 1, V, 2)
-    vw = F.grid_sample(character.weights[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
-    vw = vw[0, :, 0].T.numpy().astype(np.float64)  # (V, m)
+    vw = framed.weights_at(character.weights, vertices)  # (V, m)
     vw = vw / vw.sum(1, keepdims=True)
-    joints = (character.skeleton.joints.astype(np.float64) + 0.5) * scale + [framed.left, framed.top]  # (m, 2) picture
+    joints = framed.to_picture(character.skeleton.joints)  # (m, 2)
     m = character.skeleton.P
     if animation == "demo":
         frames = max(2, int(round(seconds * fps)))
@@ -172,8 +169,8 @@ def build(run_dir, image, animation: str = "demo", fps: float = 24.0, detail: fl
     else:
         angles = read_poses(animation, m)
     names = [f"bone{j:02d}" for j in range(m)]
-    return Export(picture, vertices, triangles, hull, vw, character.skeleton.parents.copy(), joints, angles, fps, names,
-                  character.weights, (framed.top, framed.left, framed.side))
+    return Export(framed, vertices, triangles, hull, vw, character.skeleton.parents.copy(), joints, angles, fps, names,
+                  character.weights)
 
 
 def read_poses(path, m: int) -> np.ndarray:
@@ -219,9 +216,7 @@ def project_render(ex: Export, angles: np.ndarray) -> torch.Tensor:
     from . import images, skinning
 
     H, W = ex.picture.shape
-    top, left, side = ex.square
-    framed = images.Framed(torch.zeros(1, 4, *ex.model_weights.shape[-2:]), top, left, side, ex.picture)
-    w = torch.cat([framed.weights_rows(ex.model_weights, r, min(H, r + images.STRIP)) for r in range(0, H, images.STRIP)], 1)
+    w = torch.cat([ex.framed.weights_rows(ex.model_weights, r, min(H, r + images.STRIP)) for r in range(0, H, images.STRIP)], 1)
     a = torch.as_tensor(ex.picture.alpha.astype(np.float32) / ex.picture.peak)  # (H, W)
     rgb = torch.as_tensor(ex.picture.rgb.astype(np.float32) / ex.picture.peak).permute(2, 0, 1)  # (3, H, W)
     bind = torch.cat([rgb * a, a[None]])[None]  # (1, 4, H, W)
@@ -235,10 +230,7 @@ def mesh_render(ex: Export, angles: np.ndarray, weights: np.ndarray | None = Non
     pixel centre inside a triangle coloured by the picture at the interpolated UV (bilinear, straight alpha, as a GPU
     samples a texture), triangles blended over white in index order (as three.js draws them) -> `(F, H, W, 3)`."""
     H, W = ex.picture.shape
-    if weights is None:
-        j, w = top_k(ex.weights)
-        weights = np.zeros_like(ex.weights)
-        np.put_along_axis(weights, j, w, 1)
+    weights = kept_weights(ex.weights, ".glb") if weights is None else weights
     tex = np.concatenate([ex.picture.rgb, ex.picture.alpha[..., None]], -1).astype(np.float64) / ex.picture.peak  # (H, W, 4)
     uv = ex.vertices / [W, H]
     frames = []
@@ -291,6 +283,20 @@ def top_k(weights: np.ndarray, k: int = TOP_K) -> tuple:
     w = np.take_along_axis(weights, idx, 1)
     w = w / w.sum(1, keepdims=True)
     return idx, w
+
+
+def kept_weights(weights: np.ndarray, suffix: str) -> np.ndarray:
+    """The weights `(V, m)` as the format of `suffix` keeps them, as a dense `(V, m)`: glTF (`.glb`, `.gltf`) the 4
+    largest per vertex, Spine (`.json`) those of at least `SPINE_MIN_WEIGHT` (the largest where none is); renormalised."""
+    if suffix in (".glb", ".gltf"):
+        idx, w = top_k(weights)
+        out = np.zeros_like(weights)
+        np.put_along_axis(out, idx, w, 1)
+        return out
+    out = np.where(weights >= SPINE_MIN_WEIGHT, weights, 0.0)
+    none = out.sum(1) == 0
+    out[none, weights[none].argmax(1)] = weights[none].max(1)
+    return out / out.sum(1, keepdims=True)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -447,13 +453,10 @@ def spine_document(ex: Export, stem: str) -> dict:
                       "y": round(float(t[1]), 3)})
     verts = to_spine(ex, ex.vertices)  # (V, 2)
     flat = []
-    for v, w in zip(verts, ex.weights):
-        keep = np.flatnonzero(w >= SPINE_MIN_WEIGHT)
-        if keep.size == 0:
-            keep = np.array([int(np.argmax(w))])
-        ww = w[keep] / w[keep].sum()
+    for v, w in zip(verts, kept_weights(ex.weights, ".json")):
+        keep = np.flatnonzero(w)
         flat.append(len(keep))
-        for j, wj in zip(keep, ww):
+        for j, wj in zip(keep, w[keep]):
             local = v - pivots[j]  # the bone's setup pose: unrotated, at its pivot
             flat.extend([int(j) + 1, round(float(local[0]), 3), round(float(local[1]), 3), round(float(wj), 5)])
     uvs = (ex.vertices / [W, H]).reshape(-1)
@@ -482,21 +485,25 @@ def atlas_text(stem: str, png_name: str, W: int, H: int) -> str:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
+    from .runs import atomic_path
+
+    with atomic_path(path) as tmp:
         tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+
+def check_format(out) -> str:
+    """The format `out`'s extension names (one of `FORMATS`), or an `ExportError`."""
+    suffix = Path(out).suffix.lower()
+    if suffix not in FORMATS:
+        raise ExportError(f"unknown format {Path(out).suffix or '(no extension)'!r}: give a .glb, .gltf or .json file")
+    return suffix
 
 
 def write(ex: Export, out) -> list:
     """Write `ex` in the format `out`'s extension names; returns the files written. Each file goes through a temporary
     file and a rename; for Spine the image and atlas are written before the skeleton that names them."""
     out = Path(out)
-    suffix = out.suffix.lower()
-    if suffix not in FORMATS:
-        raise ExportError(f"unknown format {out.suffix or '(no extension)'!r}: give a .glb, .gltf or .json file")
+    suffix = check_format(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if suffix in (".glb", ".gltf"):
         doc, binary = gltf_document(ex, embed_uri=suffix == ".gltf")
@@ -522,7 +529,7 @@ def find_chromium() -> str | None:
                 None)
 
 
-class _Quiet(__import__("http.server").server.SimpleHTTPRequestHandler):
+class _Quiet(http.server.SimpleHTTPRequestHandler):
     def log_message(self, *args):  # the page's requests are not the user's business
         pass
 
@@ -532,7 +539,6 @@ def browser_frames(glb, times, site, size: tuple, units: float = UNITS, chromium
     (seconds): `(F, H, W, 3)` floats over white. `site` is a folder holding `viewer.html` and `node_modules/three`
     (tests/js); it is served over local HTTP, with the file beside it, by a server thread that ends with the call."""
     import functools
-    import http.server
     import io
     import shutil
     import tempfile

@@ -14,13 +14,13 @@ draws them at the picture's size.
 """
 
 import io
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 STRIP = 64  # rows of the picture handled at once (the weights: m × STRIP × W floats)
 PLAIN_SPREAD = 24.0  # a border whose colours lie within this distance (of 255, RGB) of their median in 95 % of its pixels is plain
@@ -58,25 +58,22 @@ def _pil_array(im) -> tuple:
     return np.asarray(im.convert("RGBA" if has_alpha else "RGB")), 255
 
 
-def _array(path: Path) -> tuple:
-    """The file's pixels `(H, W, C)` and their full scale; a clear error for what is not an image."""
-    if path.suffix.lower() in (".tif", ".tiff"):
+def _array(source) -> tuple:
+    """The pixels `(H, W, C)` of a file (a path) or of its bytes, and their full scale (255 or 65535)."""
+    if not isinstance(source, (bytes, bytearray)) and Path(source).suffix.lower() in (".tif", ".tiff"):
         import tifffile
 
-        a = np.asarray(tifffile.imread(path))
+        a = np.asarray(tifffile.imread(source))
         if a.ndim == 3 and a.shape[0] in (1, 2, 3, 4) and a.shape[-1] not in (1, 2, 3, 4):
             a = np.moveaxis(a, 0, -1)  # planar TIFF
-        if a.dtype == np.uint8:
-            return (a if a.ndim == 3 else a[..., None]), 255
-        if a.dtype == np.uint16:
-            return (a if a.ndim == 3 else a[..., None]), 65535
         if a.dtype.kind == "f":
             a = (np.clip(a, 0, 1) * 65535).round().astype(np.uint16)
-            return (a if a.ndim == 3 else a[..., None]), 65535
-        raise ImageError(f"{path}: TIFF pixels of type {a.dtype} are not supported (8- or 16-bit, or float in [0, 1])")
+        if a.dtype not in (np.uint8, np.uint16):
+            raise ImageError(f"{source}: TIFF pixels of type {a.dtype} are not supported (8- or 16-bit, or float in [0, 1])")
+        return (a if a.ndim == 3 else a[..., None]), 255 if a.dtype == np.uint8 else 65535
     from PIL import Image
 
-    with Image.open(path) as im:
+    with Image.open(io.BytesIO(source) if isinstance(source, (bytes, bytearray)) else source) as im:
         im.load()
         return _pil_array(im)
 
@@ -94,14 +91,7 @@ def read(source) -> Picture:
         if path.stat().st_size == 0:
             raise ImageError(f"{path} is empty (0 bytes)")
     try:
-        if isinstance(source, (bytes, bytearray)):
-            from PIL import Image
-
-            with Image.open(io.BytesIO(source)) as im:
-                im.load()
-                a, peak = _pil_array(im)
-        else:
-            a, peak = _array(Path(source))
+        a, peak = _array(source)
     except ImageError:
         raise
     except Exception as e:  # PIL's UnidentifiedImageError, truncated files, ...
@@ -157,6 +147,13 @@ def key_background(rgb: np.ndarray, peak: int = 255) -> tuple:
 # framing
 
 
+def straight_rgba(bind: torch.Tensor) -> np.ndarray:
+    """A premultiplied character `(4, S, S)` -> straight RGBA uint8 `(S, S, 4)`, as a picture file holds it."""
+    a = bind[3:].clamp(min=1e-6)
+    rgb = torch.where(bind[3:] > 0, bind[:3] / a, torch.zeros_like(bind[:3]))
+    return (torch.cat([rgb, bind[3:]]).clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+
 def framing_of(bind: torch.Tensor) -> dict:
     """How a set of bind images `(N, 4, S, S)` frames its characters: the median height of the box of their opaque pixels
     (alpha ≥ 0.5) and the median centre of those boxes, as fractions of S."""
@@ -197,6 +194,21 @@ class Framed:
         H, W = self.picture.shape
         return (f"the model saw the character at {self.S}x{self.S}: the {self.side:.0f}-pixel square at (x {self.left:.0f}, "
                 f"y {self.top:.0f}) of the {W}x{H} image, scaled by {self.S / self.side:.3g}")
+
+    def to_model(self, points) -> np.ndarray:
+        """Picture points `(..., 2)` (x, y; the picture's edges at 0 and W, H) -> the model's pixel coordinates (pixel
+        centres at integers, as `transforms` has them)."""
+        return (np.asarray(points, np.float64) - [self.left, self.top]) * (self.S / self.side) - 0.5
+
+    def to_picture(self, points) -> np.ndarray:
+        """The model's pixel coordinates `(..., 2)` -> picture points (the inverse of `to_model`)."""
+        return (np.asarray(points, np.float64) + 0.5) * (self.side / self.S) + [self.left, self.top]
+
+    def weights_at(self, weights: torch.Tensor, points) -> np.ndarray:
+        """The weights `(m, S, S)` of the model's frame at picture points `(V, 2)`, bilinear: `(V, m)`."""
+        grid = torch.as_tensor((2 * self.to_model(points) + 1) / self.S - 1, dtype=torch.float32)[None, None]  # (1, 1, V, 2)
+        w = F.grid_sample(weights[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
+        return w[0, :, 0].T.numpy().astype(np.float64)
 
     def _taps(self, pixels: np.ndarray, start: float) -> tuple:
         """Picture pixel indices along one axis -> bilinear taps into the model frame: `(i0, i1, frac)`."""
@@ -277,24 +289,21 @@ def write_weights(path, framed: Framed, weights: torch.Tensor) -> tuple:
     renamed. Returns the shape of `weights`."""
     from numpy.lib import format as npy
 
-    path = Path(path)
+    from .runs import atomic_path
+
     H, W = framed.picture.shape
     m = weights.shape[0]
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
-            with zf.open("weights.npy", "w", force_zip64=True) as f:
-                npy.write_array_header_2_0(f, {"descr": "<f4", "fortran_order": False, "shape": (1, m, H, W)})
-                for j in range(m):
-                    for r in range(0, H, STRIP):
-                        f.write(framed.weights_rows(weights[j:j + 1], r, min(H, r + STRIP)).numpy().astype("<f4").tobytes())
-            for name, arr in (("model_weights", weights[None].numpy().astype(np.float32)),
-                              ("square", np.array([framed.top, framed.left, framed.side], np.float64))):
-                with zf.open(name + ".npy", "w") as f:
-                    npy.write_array(f, arr)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1,
+                                                   allowZip64=True) as zf:
+        with zf.open("weights.npy", "w", force_zip64=True) as f:
+            npy.write_array_header_2_0(f, {"descr": "<f4", "fortran_order": False, "shape": (1, m, H, W)})
+            for j in range(m):
+                for r in range(0, H, STRIP):
+                    f.write(framed.weights_rows(weights[j:j + 1], r, min(H, r + STRIP)).numpy().astype("<f4").tobytes())
+        for name, arr in (("model_weights", weights[None].numpy().astype(np.float32)),
+                          ("square", np.array([framed.top, framed.left, framed.side], np.float64))):
+            with zf.open(name + ".npy", "w") as f:
+                npy.write_array(f, arr)
     return (1, m, H, W)
 
 
@@ -302,9 +311,9 @@ def write_colours(path, framed: Framed, weights: torch.Tensor) -> None:
     """A PNG of the weights at the picture's size (`viz.colorize_weights`, transparent outside the character)."""
     from PIL import Image
 
+    from .runs import atomic_path
     from .viz import colorize_weights
 
-    path = Path(path)
     H, W = framed.picture.shape
     img = np.zeros((H, W, 4), np.uint8)
     for r in range(0, H, STRIP):
@@ -312,9 +321,5 @@ def write_colours(path, framed: Framed, weights: torch.Tensor) -> None:
         rgb = colorize_weights(framed.weights_rows(weights, r, r1))
         img[r:r1, :, :3] = (rgb * 255 + 0.5).astype(np.uint8)
         img[r:r1, :, 3] = (framed.picture.alpha[r:r1].astype(np.float32) * (255.0 / framed.picture.peak) + 0.5).astype(np.uint8)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         Image.fromarray(img, "RGBA").save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

@@ -14,6 +14,7 @@ state at each step where a schedule switched (`recipes.TrainConfig.schedule_poin
 budget may have to continue from (`resume_point`).
 """
 
+import contextlib
 import json
 import os
 from dataclasses import replace
@@ -31,11 +32,23 @@ class TrainingError(RuntimeError):
     """A run that cannot go on (non-finite loss, bad checkpoint): the message says why and where."""
 
 
-def atomic_save(obj, path: Path) -> None:
-    """torch.save to `path` through a temporary file and a rename: a run killed while saving keeps its last checkpoint."""
+@contextlib.contextmanager
+def atomic_path(path):
+    """A temporary path beside `path` to write to; renamed onto `path` when the block ends, removed if it fails: a file
+    is whole or absent (a run killed while saving keeps its last checkpoint; a command that fails leaves nothing)."""
+    path = Path(path)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save to `path` through `atomic_path`."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _read(path) -> dict:
@@ -68,18 +81,16 @@ def load_checkpoint(path, cfg: TrainConfig | None = None) -> dict:
     return ck
 
 
-def resume_point(folder, cfg: TrainConfig, total: int, progress_at, points) -> dict | None:
-    """The checkpoint a run resumed under `cfg`'s budget continues from. Of `last.pt` and the branch checkpoints (saved
-    where the old budget's schedules switched: `branch-STEP.pt`), the latest whose steps the new budget would have
-    taken alike: at most `total` steps, each schedule point in `points` that the old run passed passed at the same step
-    under the new budget (`progress_at(step, seconds)`), and none passed that the old run had not. None: no state
-    qualifies; start again."""
-    best = None
-    for path in [Path(folder) / "last.pt", *sorted(Path(folder).glob("branch-*.pt"))]:
-        ck = load_checkpoint(path, cfg)
-        if ck["step"] <= total and _same_steps(ck, progress_at, points) and (best is None or ck["step"] > best["step"]):
-            best = ck
-    return best
+def resume_point(folder, cfg: TrainConfig, total: int, progress_at, points) -> tuple:
+    """`(checkpoint, newest step)`: the checkpoint a run resumed under `cfg`'s budget continues from, and the step of
+    `last.pt`. Of `last.pt` and the branch checkpoints (saved where the old budget's schedules switched:
+    `branch-STEP.pt`), the latest whose steps the new budget would have taken alike: at most `total` steps, each
+    schedule point in `points` that the old run passed passed at the same step under the new budget
+    (`progress_at(step, seconds)`), and none passed that the old run had not. The checkpoint is None where no state
+    qualifies: start again."""
+    candidates = [load_checkpoint(path, cfg) for path in [Path(folder) / "last.pt", *sorted(Path(folder).glob("branch-*.pt"))]]
+    fit = [ck for ck in candidates if ck["step"] <= total and _same_steps(ck, progress_at, points)]
+    return max(fit, key=lambda ck: ck["step"], default=None), candidates[0]["step"]
 
 
 def _same_steps(ck: dict, progress_at, points) -> bool:
@@ -94,11 +105,6 @@ def _same_steps(ck: dict, progress_at, points) -> bool:
         elif progress_at(k - 1, ck["seconds_last"]) >= p:
             return False
     return True
-
-
-def read_step(path) -> int:
-    """The step a checkpoint was saved at."""
-    return _read(path)["step"]
 
 
 def drop_branches_after(folder, step: int) -> None:

@@ -220,10 +220,11 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     # state the new budget's schedules would have reached alike (runs.resume_point), else from the start
     torch.manual_seed(cfg.seed)
     in_ch = data.test["bind"].shape[1]
-    ck = runs.resume_point(ckpt_path.parent, cfg, total, progress_at, points) if resume and ckpt_path.exists() else None
+    ck, newest = runs.resume_point(ckpt_path.parent, cfg, total, progress_at, points) if resume and ckpt_path.exists() \
+        else (None, 0)
     if resume and ckpt_path.exists() and is_main:
         runs.drop_branches_after(ckpt_path.parent, ck["step"] if ck else 0)
-        if not quiet and (ck is None or ck["step"] < runs.read_step(ckpt_path)):
+        if not quiet and (ck is None or ck["step"] < newest):
             print(f"resuming from step {ck['step'] if ck else 0}: the new budget's schedules part from the old one's there", flush=True)
     rig = RigModel(cfg, in_channels=in_ch).to(device)
     if device.type == "cpu":  # oneDNN's convolutions run faster with channels-last weights (a 32² step 94-99 ms vs 106-117 ms)

@@ -35,10 +35,9 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import matplotlib.pyplot as plt
 import numpy as np
-import torch
 from PIL import Image
 
-from deeprig_lite import characters, export, recipes, runs, training, viz
+from deeprig_lite import characters, export, images, recipes, runs, training, viz
 from deeprig_lite.config import SMOKE
 
 # %% [markdown]
@@ -64,8 +63,7 @@ else:
 print("the rig:", run_dir)
 
 held = characters.generate(1, characters.CharacterConfig(size=S), seed=20_261_218)["bind"][0]  # (4, S, S) premultiplied
-a = held[3:].clamp(min=1e-6)
-rgba = (torch.cat([(held[:3] / a).clamp(0, 1), held[3:]]).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+rgba = images.straight_rgba(held)  # (S, S, 4) as a picture file holds it
 canvas = Image.new("RGBA", (4 * S + 90, 4 * S + 20), (0, 0, 0, 0))
 canvas.paste(Image.fromarray(rgba).resize((4 * S, 4 * S), Image.NEAREST), (70, 10))
 PICTURE = OUT / "character.png"
@@ -115,9 +113,7 @@ assert covered[inside].mean() > 0.97 and covered[~inside].mean() < 0.01
 # against the 4 kept, over the demo animation.
 
 # %%
-j4, w4 = export.top_k(ex.weights)
-full4 = np.zeros_like(ex.weights)
-np.put_along_axis(full4, j4, w4, 1)
+full4 = export.kept_weights(ex.weights, ".glb")  # the 4 largest per vertex, as a dense (V, m)
 all_w = export.project_lbs(ex, ex.angles)
 kept = export.project_lbs(ex, ex.angles, weights=full4)
 print(f"influences per vertex with weight > 0.01: mean {(ex.weights > 0.01).sum(1).mean():.1f}, max {(ex.weights > 0.01).sum(1).max()}")

@@ -114,10 +114,7 @@ def _gltf_pose(path: Path, frame: int) -> np.ndarray:
 
 
 def _top4(ex) -> np.ndarray:
-    j, w = export.top_k(ex.weights)
-    full = np.zeros_like(ex.weights)
-    np.put_along_axis(full, j, w, 1)
-    return full
+    return export.kept_weights(ex.weights, ".glb")
 
 
 @pytest.mark.parametrize("suffix", [".glb", ".gltf"])
@@ -199,8 +196,7 @@ def test_spine_has_the_4x_structure_and_our_reader_poses_it_as_we_do(built, tmp_
     page = atlas.read_text().splitlines()
     assert page[0] == png.name and Image.open(png).size == built.picture.shape[::-1] and att["path"] in page
     # the reader poses the skeleton as our LBS poses the mesh with the weights Spine keeps
-    kept = np.where(built.weights >= export.SPINE_MIN_WEIGHT, built.weights, 0)
-    kept /= kept.sum(1, keepdims=True)
+    kept = export.kept_weights(built.weights, ".json")
     for frame in (0, 9):
         ours = export.to_spine(built, export.project_lbs(built, built.angles[frame], weights=kept)[0])
         np.testing.assert_allclose(_spine_pose(doc, frame), ours, atol=0.05)
