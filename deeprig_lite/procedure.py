@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from . import skinning, transforms
 
 REGULARIZERS = ("none", "thesis", "identity", "equivariance")
+_phase = torch.profiler.record_function  # names the parts of Procedure A for torch.profiler (benchmarks/profile_step.py)
 
 
 @dataclass
@@ -68,7 +69,8 @@ def channel_centres(weights: torch.Tensor) -> torch.Tensor:
 
 
 def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, steps: int,
-                      lr: float = 0.02, composite: str = "sum", free: torch.Tensor | None = None) -> torch.Tensor:
+                      lr: float = 0.02, composite: str = "sum", free: torch.Tensor | None = None,
+                      rest: torch.Tensor | None = None) -> torch.Tensor:
     """Analysis by synthesis: correct Network B's inverse transforms per sample by
     `steps` Adam steps on the reconstruction error, the weights held fixed.
 
@@ -78,7 +80,10 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     targets `(B, n, C, S, S)` -> `(B, n, m, 2, 3)`: the correction carries no gradient, `tinv`'s
     own gradient passes through (the loss at the refined transforms trains both networks). bind and
     weights may have a batch of 1, shared by all B samples (`skinning.render_eq32`).
-    free `(B, m)` bool: only these joints are corrected (None: all). `reseeding.split_gains` ranks splits with it."""
+    free `(B, m)` bool: only these joints are corrected (None: all). `reseeding.split_gains` ranks splits with it.
+    rest `(B, n, C, S, S)`: the moved layers of joints held fixed that `weights` and `tinv` leave out, as Eq. 3.2's sum
+    (`compose_layers` adds them before the composite): the same refinement as with those joints given and not free,
+    without rendering them at every step."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     if steps == 0:
@@ -99,12 +104,22 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     opt = torch.optim.Adam([delta], lr=lr)
     with torch.enable_grad():
         for _ in range(steps):
-            out = skinning.render_eq32(bind.detach(), w, transforms.compose(correction(delta), t0), check=False, composite=composite)
+            out = compose_layers(bind.detach(), w, transforms.compose(correction(delta), t0), composite, rest)
             err = (out - targets).square().sum() / B  # a sum, so that Adam's epsilon stays far below the gradients
             opt.zero_grad()
             err.backward()
             opt.step()
     return transforms.compose(correction(delta.detach()), tinv)
+
+
+def compose_layers(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, composite: str = "sum",
+                   rest: torch.Tensor | None = None) -> torch.Tensor:
+    """`skinning.render_eq32` of `weights`' layers with `rest (B, n, C, S, S)` (other layers' moved sum, Eq. 3.2's) added
+    before the composite: the render of all the layers together. `rest` None: the plain render."""
+    if rest is None:
+        return skinning.render_eq32(bind, weights, tinv, check=False, composite=composite)
+    out = skinning.render_eq32(bind, weights, tinv, check=False) + rest  # (B, n, C, S, S) Eq. 3.2's sum of all layers
+    return out / out[:, :, 3:4].clamp_min(1.0) if composite == "normalized" else out
 
 
 def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "stacked",
@@ -117,18 +132,21 @@ def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = 
     bind = stack[:, 0]  # (B, C, S, S)
     B = bind.shape[0]
     shared = hints is None and B > 1 and torch.equal(bind, bind[:1].expand_as(bind))
-    if shared:
-        # one character's bind image in every sample (the per-character regime): Network A runs once, and the
-        # renderer masks and samples its layers once (skinning.render_eq32 with a batch of 1); the expanded
-        # weights carry the same values and the same gradient (the sum over the batch) as B runs would
-        a = net_a(bind[:1])
-    else:
-        a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
+    with _phase("network A"):
+        if shared:
+            # one character's bind image in every sample (the per-character regime): Network A runs once, and the
+            # renderer masks and samples its layers once (skinning.render_eq32 with a batch of 1); the expanded
+            # weights carry the same values and the same gradient (the sum over the batch) as B runs would
+            a = net_a(bind[:1])
+        else:
+            a = net_a(bind, hints) if hints is not None else net_a(bind)  # Network A: the attachment weights
     w, mask = a if isinstance(a, tuple) else (a, None)
-    tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
+    with _phase("network B"):
+        tinv = net_b(stack)  # Network B: (B, n, m, 2, 3)
     src = bind[:1] if shared else bind  # (B or 1, C, S, S): the renderer takes one character's bind image once
     if mask is None:
-        output = skinning.render_eq32(src, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
+        with _phase("renderer"):
+            output = skinning.render_eq32(src, w, tinv, layout=layout, check=False, composite=composite)  # Eq. 3.2
     else:
         layer = torch.cat([src[:, :3] * mask, mask], 1)  # the character: colour and coverage
         moved = skinning.render_eq32(layer, w, tinv, layout=layout, check=False, composite=composite)  # (B, n, 4, S, S)
@@ -212,5 +230,5 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "refine_transforms", "channel_centres", "labels", "hard_weights", "bind_foreground",
-           "straight_colours", "l2", "random_small_motion", "warp_image", "ProcedureOutput", "REGULARIZERS"]
+__all__ = ["procedure_a", "training_loss", "refine_transforms", "compose_layers", "channel_centres", "labels", "hard_weights",
+           "bind_foreground", "straight_colours", "l2", "random_small_motion", "warp_image", "ProcedureOutput", "REGULARIZERS"]

@@ -129,8 +129,13 @@ def _base_grid(H: int, W: int, dtype: torch.dtype, device: torch.device) -> torc
 def sampling_grid(theta: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """`F.affine_grid(theta, (N, ·, H, W), align_corners=False)` as one matrix product with a cached base
     grid: normalised `theta (N, 2, 3)` -> `(N, H, W, 2)`. (affine_grid builds its base grid anew at every
-    call: with its batched products, ~17 % of a 64² training step, results/rig_quality.md round 13.)"""
-    return torch.matmul(_base_grid(H, W, theta.dtype, theta.device), theta.transpose(1, 2)).view(-1, H, W, 2)
+    call: with its batched products, ~17 % of a 64² training step, results/rig_quality.md round 13.) One
+    `(2N, 3) @ (3, H·W)` product, not N batched `(H·W, 3) @ (3, 2)` ones: forward and backward 9.8 against
+    16.4 ms at N = 480, 64² (the stacked renderer's grid of a batch of 8), 1.6 against 3.5 ms at 32²
+    (benchmarks/bench_skinning.py)."""
+    N = theta.shape[0]
+    grid = torch.mm(theta.reshape(N * 2, 3), _base_grid(H, W, theta.dtype, theta.device).T)  # (2N, H·W)
+    return grid.view(N, 2, H * W).transpose(1, 2).contiguous().view(N, H, W, 2)
 
 
 def render_eq32(

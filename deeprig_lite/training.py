@@ -47,6 +47,7 @@ from .model import RigModel
 from .runs import TrainingError
 
 FINAL_EVAL_SECONDS = 10.0  # a time budget ends training this much earlier for the kept rig's closing evaluation and checkpoint
+phase = torch.profiler.record_function  # names a part of the step for torch.profiler (benchmarks/profile_step.py); ~1 µs
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot costs ~0.5 s
 
 
@@ -355,28 +356,33 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             save(step, path=ckpt_path.with_name(f"branch-{step:07d}.pt"))
             crossed.update({p: (step, last_seconds, seconds) for p in switching})
         # data → Network A, Network B, the renderer (Procedure A) → L2 → backward → Adam
-        batch = fetch.get(step, progress)
-        stack = stack_of(batch).to(device)  # (B, n+1, C, S, S)
+        with phase("batch"):
+            batch = fetch.get(step, progress)
+            stack = stack_of(batch).to(device)  # (B, n+1, C, S, S)
         if "segments" in batch:
             rig.net_a.use_segments(stack[:, 0], batch["segments"])
         model.train()
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        loss, terms, train_out = model(stack, regularizer=cfg.regularizer, generator=g)
+        with phase("forward"):
+            loss, terms, train_out = model(stack, regularizer=cfg.regularizer, generator=g)
         if not torch.isfinite(loss):
             bar.close()
             fetch.close()
             raise TrainingError(f"non-finite loss ({loss.item()}) at step {step + 1}; the last good checkpoint "
                                 f"(step {last_good}) is kept in {ckpt_path}")
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        with phase("backward"):
+            loss.backward()
         for p in locked:  # staggered training (§3.4.2): frozen parts get no update
             p.grad = None
-        opt.step()
+        with phase("adam"):
+            opt.step()
         step, trained, last_seconds = step + 1, True, seconds
         # the channel moves: dead channels re-seeded as splits, splits on trial judged (reseeding)
-        terms.update(reseeder.after_step(step, progress, train_out, stack))
+        with phase("reseeding"):
+            terms.update(reseeder.after_step(step, progress, train_out, stack))
         if cfg.ema and reseeder.done(progress):  # the average starts when re-seeding has ended
-            with torch.no_grad():
+            with torch.no_grad(), phase("average"):
                 if ema is None:
                     ema = {name: p.detach().clone() for name, p in rig.named_parameters()}
                 else:
@@ -400,20 +406,25 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             out_of_time = bool(flag.item())
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         if end_of_epoch:
-            rec, out = evaluated(averaged().eval())  # what the run would keep if it stopped now
-            history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)), **rec,
-                            "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[-1]["lr"]})
-            epoch_losses = []
-            if is_main:
-                write_history()
-                if time.perf_counter() - last_plot >= PLOT_EVERY_S or out_of_time or step >= total:
-                    viz.plot_history(history, out_dir / "loss.png")
-                    last_plot = time.perf_counter()
-                if cfg.snapshot:
-                    viz.save_snapshot(test_stack.cpu(), procedure.ProcedureOutput(out.output.cpu(), out.weights.cpu(), out.tinv.cpu()),
-                                      out_dir / "snapshots" / f"epoch_{epoch + 1:04d}.png", f"epoch {epoch + 1}, step {step}")
+            with phase("epoch end"):
+                rec, out = evaluated(averaged().eval())  # what the run would keep if it stopped now
+                history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)), **rec,
+                                "seconds": round(seconds_before + elapsed, 2), "lr": opt.param_groups[-1]["lr"]})
+                epoch_losses = []
+                if is_main:
+                    write_history()
+                    # the figures, at most every PLOT_EVERY_S and at the run's end (a snapshot costs ~0.5 s: 6 % of a
+                    # stream run drawn at every epoch's end, benchmarks/profile_step.py)
+                    if time.perf_counter() - last_plot >= PLOT_EVERY_S or out_of_time or step >= total:
+                        viz.plot_history(history, out_dir / "loss.png")
+                        if cfg.snapshot:
+                            viz.save_snapshot(test_stack.cpu(), procedure.ProcedureOutput(out.output.cpu(), out.weights.cpu(),
+                                                                                          out.tinv.cpu()),
+                                              out_dir / "snapshots" / f"epoch_{epoch + 1:04d}.png", f"epoch {epoch + 1}, step {step}")
+                        last_plot = time.perf_counter()
         if end_of_epoch or step % cfg.checkpoint_every == 0:
-            save(step)
+            with phase("checkpoint"):
+                save(step)
             last_good = step
         if out_of_time:
             stopped = f"max_minutes={cfg.max_minutes} reached"

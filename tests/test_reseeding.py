@@ -401,3 +401,39 @@ def test_a_split_on_trial_survives_a_resume(tmp_path):
     whole, broken = (torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=False)["model"] for name in ("whole", "broken"))
     for k in whole:
         torch.testing.assert_close(broken[k], whole[k], rtol=0, atol=0, msg=k)
+
+
+def test_split_gains_equal_the_gains_with_every_channel_rendered_at_every_step():
+    """split_gains refines each candidate's own channel over the other channels' moved layers (`rest`): in float64 it must
+    equal the move as defined — every channel rendered, only the candidate's joints free (`refine_transforms(free=...)`)."""
+    from deeprig_lite import skinning
+
+    S, b, steps, lr = 16, 2, 3, 0.01
+    torch.manual_seed(0)
+    d = characters.generate(b, characters.CharacterConfig(size=S, n=2), seed=9)
+    stack = torch.cat([d["bind"][:, None], d["targets"]], 1).double()
+    m = 5
+    w = torch.softmax(3 * torch.randn(b, m, S, S, dtype=torch.float64), 1)
+    tinv = (torch.eye(3, dtype=torch.float64)[:2] + 0.5 * torch.randn(b, 2, m, 2, 3, dtype=torch.float64)).contiguous()
+    out = procedure.ProcedureOutput(None, w, tinv, None)
+    fast = reseeding.split_gains(out, stack, steps=steps, lr=lr, samples=b, composite="normalized")
+    bind, targets = stack[:, 0].repeat(m, 1, 1, 1), stack[:, 1:].repeat(m, 1, 1, 1, 1)
+    fg = procedure.bind_foreground(stack)
+
+    def error(weights, t, free):
+        t = procedure.refine_transforms(bind, weights, t, targets, steps, lr, "normalized", free=free)
+        return (skinning.render_eq32(bind, weights, t, composite="normalized") - targets).square().sum((1, 2, 3, 4))
+
+    alone = torch.eye(m, dtype=torch.bool).repeat_interleave(b, 0)  # (m·b, m)
+    one = error(w.repeat(m, 1, 1, 1), tinv.repeat(m, 1, 1, 1, 1), alone)
+    split_w, split_t = [], []
+    for j in range(m):
+        far = (reseeding.split_targets(w, fg, [(m, j)])[0] == m).double()  # (b, S, S)
+        near = w.clone()
+        near[:, j] *= 1 - far
+        split_w.append(torch.cat([near, (w[:, j] * far)[:, None]], 1))
+        split_t.append(torch.cat([tinv, tinv[:, :, j:j + 1]], 2))
+    two = error(torch.cat(split_w), torch.cat(split_t), torch.cat([alone, torch.ones(m * b, 1, dtype=torch.bool)], 1))
+    slow = (one - two).view(m, b).sum(1)
+    assert slow.abs().max() > 1e-3  # the gains are not all zero
+    torch.testing.assert_close(fast, slow, rtol=1e-9, atol=1e-9)

@@ -3,7 +3,7 @@ import json
 import pytest
 import torch
 
-from deeprig_lite import characters, metrics, recipes, runs, training
+from deeprig_lite import characters, metrics, recipes, refinement, runs, training
 
 from helpers import SMALL
 
@@ -32,11 +32,22 @@ def test_fixed_dataset_split_and_load_run(tmp_path):
     assert c.size == 16 and c.n == 2 and not rig.training and c.reseed.source == "blame"  # (the recipe's on a file)
 
 
-def test_a_checkpoint_names_the_one_model_a_run_keeps(tmp_path):
+def _one_split(rig, cfg, batch_stack, first, time_left=None, say=None) -> dict:
+    """A stand-in for `refinement.after_training` whose split always happens (whether a real split is kept depends on the
+    draw of a tiny run): channel 3 restarts as a copy of channel 0 in Network A's output layer."""
+    with torch.no_grad():
+        rig.net_a.weights_out.weight[3] = rig.net_a.weights_out.weight[0] + 0.1
+        rig.net_a.weights_out.bias[3] = rig.net_a.weights_out.bias[0]
+    return {"final_splits": [(3, 0)], "final_recuts": [], "final_rounds": 1}
+
+
+def test_a_checkpoint_names_the_one_model_a_run_keeps(tmp_path, monkeypatch):
     held = characters.generate(3, characters.CharacterConfig(size=16, n=2), seed=4)
     cases = {"last step": dict(ema=0.0), "moving average": dict(ema=0.9, reseed=dict(every=0)),
              "events after training": dict(ema=0.9, reseed=dict(every=0), events=dict(splits=3, recuts=0))}
     for want, change in cases.items():
+        if want == "events after training":
+            monkeypatch.setattr(refinement, "after_training", _one_split)
         res = training.train(recipes.TrainConfig(epochs=2, **{**SMALL, **change}), tmp_path / want, quiet=True)
         ck = torch.load(tmp_path / want / "checkpoints" / "last.pt", weights_only=False)
         state, source = runs.kept(ck)

@@ -37,16 +37,18 @@ def test_run_directory_contents_and_history(tmp_path):
         training.train(cfg, run, quiet=True)
 
 
-def test_the_loss_plot_is_drawn_at_most_every_plot_every_s_and_at_the_end(tmp_path, monkeypatch):
+def test_the_loss_plot_and_snapshots_are_drawn_at_most_every_plot_every_s_and_at_the_end(tmp_path, monkeypatch):
     drawn = []
     monkeypatch.setattr(viz, "plot_history", lambda history, path: drawn.append(len(history)))
     monkeypatch.setattr(training, "PLOT_EVERY_S", 1e9)
-    training.train(recipes.TrainConfig(epochs=3, **SMALL), tmp_path / "slow", quiet=True)
+    training.train(recipes.TrainConfig(epochs=3, **{**SMALL, "snapshot": True}), tmp_path / "slow", quiet=True)
     assert drawn == [1, 3]  # the first epoch, then the run's end
+    assert sorted(p.name for p in (tmp_path / "slow" / "snapshots").iterdir()) == ["epoch_0001.png", "epoch_0003.png"]
     drawn.clear()
     monkeypatch.setattr(training, "PLOT_EVERY_S", 0.0)
-    training.train(recipes.TrainConfig(epochs=3, **SMALL), tmp_path / "every", quiet=True)
+    training.train(recipes.TrainConfig(epochs=3, **{**SMALL, "snapshot": True}), tmp_path / "every", quiet=True)
     assert drawn == [1, 2, 3]
+    assert len(list((tmp_path / "every" / "snapshots").iterdir())) == 3
 
 
 def test_the_test_sets_superpixels_are_found_once_per_run(tmp_path, monkeypatch):
