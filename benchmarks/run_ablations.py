@@ -53,7 +53,8 @@ def train_and_measure(out_dir: Path, m: int, size: int, minutes: float, alpha: f
             "part_miou": ev["part_miou"], "grouped_channels": ev["grouped_channels"], "split_parts": ev["split_parts"],
             "disconnected_channels": ev["disconnected_channels"], "unused_channels": ev["unused_channels"],
             "channels_carrying_mass": share["channels_2pct"], "largest_share": share["collapse"], "recon_mse": rec["mse"],
-            "recon_psnr": rec["psnr"], "recon_ssim": rec["ssim"], "_weights": out.weights[:4], "_bind": held["bind"][:4]}
+            "recon_psnr": rec["psnr"], "recon_ssim": rec["ssim"], "_weights": out.weights[:4], "_bind": held["bind"][:4],
+            "_parts": held["parts"][:4]}
 
 
 def weights_figure(rows: dict, path: Path, title: str):
@@ -64,7 +65,8 @@ def weights_figure(rows: dict, path: Path, title: str):
     for c, name in enumerate(names):
         w, b = rows[name]["_weights"], rows[name]["_bind"]
         for r in range(3):
-            viz.show(axs[r, c], viz.colorize_weights(w[r], b[r, 3]), name if r == 0 else None)
+            colours = viz.matched_palette(w[r], rows[name]["_parts"][r])[0]  # channels as their matched parts (grey: none)
+            viz.show(axs[r, c], viz.colorize_weights(w[r], b[r, 3], colours), name if r == 0 else None)
         axs[2, c].set_xlabel(f"mIoU {rows[name]['part_miou']:.2f}")
     fig.suptitle(title)
     fig.tight_layout()

@@ -19,17 +19,16 @@ SUMMARY_KEYS = ("part_miou", "grouped_channels", "split_parts", "psnr", "ssim", 
 
 
 def weights_figure(sample: dict, weights: torch.Tensor, path: Path, k: int = 4):
-    """bind | colourised generated weights | ground-truth parts, for k characters."""
+    """bind | generated weights, each channel coloured as the part it is matched to (grey: unmatched) | ground-truth parts
+    in the same colours, for k characters (`viz.weights_and_parts`)."""
     import matplotlib.pyplot as plt
 
     k = min(k, len(weights))
-    fig, axs = plt.subplots(k, 3, figsize=(6.6, 2.2 * k), squeeze=False)
+    fig, axs = plt.subplots(k, 3, figsize=(6.6, 2.2 * k + 0.2), squeeze=False)
     for i in range(k):
-        alpha = sample["bind"][i, 3]
         viz.show(axs[i, 0], sample["bind"][i], "bind" if i == 0 else None)
-        viz.show(axs[i, 1], viz.colorize_weights(weights[i], alpha), "generated weights" if i == 0 else None)
-        viz.show(axs[i, 2], viz.colorize_weights(characters.idealised_weights(sample["parts"][i:i + 1])[0], alpha),
-                 "ground-truth parts" if i == 0 else None)
+        viz.weights_and_parts(axs[i, 1], axs[i, 2], weights[i], sample["parts"][i], sample["bind"][i, 3],
+                              titles=("generated weights", "ground-truth parts") if i == 0 else ("", None))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -12,11 +12,49 @@ import numpy as np
 import torch
 
 _CMAP = plt.get_cmap("tab20")
+# one saturated colour per Dataset A part (`characters.PART_NAMES`' order), neighbours far apart in hue: pelvis, chest,
+# head; left upper arm, forearm, hand; right ...; left thigh, shin, foot; right ... (Kelly's colours of maximum contrast,
+# then a few of Glasbey's)
+PART_COLOURS = np.array([
+    [0.53, 0.34, 0.57], [0.95, 0.76, 0.00], [0.91, 0.56, 0.67],
+    [0.00, 0.40, 0.65], [0.95, 0.52, 0.00], [0.55, 0.71, 0.00],
+    [0.75, 0.00, 0.20], [0.00, 0.53, 0.34], [0.63, 0.79, 0.95],
+    [0.00, 0.75, 0.80], [0.10, 0.15, 0.45], [0.53, 0.18, 0.09],
+    [0.97, 0.58, 0.47], [0.38, 0.31, 0.59], [0.30, 0.55, 0.95],
+], dtype=np.float32)
+UNMATCHED = np.array([0.62, 0.62, 0.62], dtype=np.float32)  # channels matched to no part: greys around this
 
 
 def palette(m: int) -> np.ndarray:
     """`(m, 3)` distinct colours for weight channels (tab20, cycled)."""
     return np.array([_CMAP(j % 20)[:3] for j in range(m)], dtype=np.float32)
+
+
+def part_palette(P: int) -> np.ndarray:
+    """`(P, 3)` colours for ground-truth parts: `PART_COLOURS`, then tab20 beyond them."""
+    return np.concatenate([PART_COLOURS, palette(max(0, P - len(PART_COLOURS))).reshape(-1, 3)])[:P]
+
+
+def matched_palette(weights, parts) -> tuple:
+    """Colours for the channels of one character's weights `(m, H, W)` that has ground-truth `parts (H, W)` (-1 background):
+    each channel the colour of the part it is matched to (`metrics.match_channels`, Hungarian on IoU; `part_palette`), a
+    channel matched to none, or to a part it does not cover, a grey of its own. Returns `((m, 3) colours, unmatched channel
+    indices)`: draw the ground truth with `part_palette` beside it and the two read alike."""
+    from . import metrics
+
+    w, par = torch.as_tensor(_np(weights)), torch.as_tensor(_np(parts)).long()
+    m = w.shape[0]
+    P = max(int(par.max()) + 1, 1)
+    match = metrics.match_channels(w, par, P)
+    colours = np.zeros((m, 3), dtype=np.float32)
+    owned = {c: p for p, c in match["assignment"].items() if match["iou"][c, p] > 0}
+    pal = part_palette(P)
+    unmatched = [c for c in range(m) if c not in owned]
+    for c, p in owned.items():
+        colours[c] = pal[p]
+    for k, c in enumerate(unmatched):  # greys from light to dark, so that two unmatched channels still differ
+        colours[c] = UNMATCHED * (1.25 - 0.5 * k / max(1, len(unmatched) - 1)) if len(unmatched) > 1 else UNMATCHED
+    return colours.clip(0, 1), unmatched
 
 
 def _np(x) -> np.ndarray:
@@ -44,17 +82,43 @@ def to_display(img, background=None) -> np.ndarray:
     return np.moveaxis(np.concatenate([straight, alpha]), 0, -1)
 
 
-def colorize_weights(weights, alpha=None) -> np.ndarray:
-    """Weights `(m, H, W)` -> `(H, W, 3)`: each pixel the weight-blended channel colours; outside the
-    character (`alpha (H, W)` given) white."""
+def colorize_weights(weights, alpha=None, colours=None) -> np.ndarray:
+    """Weights `(m, H, W)` -> `(H, W, 3)`: each pixel the weight-blended channel colours (`colours (m, 3)`, default
+    `palette`; `matched_palette` colours them as the ground-truth parts they are matched to); outside the character
+    (`alpha (H, W)` given) white."""
     w = _np(weights)
     if w.ndim != 3:
         raise ValueError(f"weights must be (m, H, W), got {w.shape}")
-    rgb = np.einsum("mhw,mc->hwc", w, palette(w.shape[0]))
+    colours = palette(w.shape[0]) if colours is None else np.asarray(colours, dtype=np.float32)
+    if colours.shape != (w.shape[0], 3):
+        raise ValueError(f"colours must be (m={w.shape[0]}, 3), got {colours.shape}")
+    rgb = np.einsum("mhw,mc->hwc", w, colours)
     if alpha is not None:
         a = _np(alpha)[..., None]
         rgb = rgb * a + (1 - a)
     return rgb.clip(0, 1)
+
+
+def colorize_parts(parts, alpha=None) -> np.ndarray:
+    """Ground-truth part labels `(H, W)` (-1 background) -> `(H, W, 3)` in `part_palette`: the idealised weights
+    (`characters.idealised_weights`, each background pixel its nearest part, which the soft edge shows) colourised; outside
+    the character (`alpha` given) white."""
+    from .characters import idealised_weights
+
+    par = torch.as_tensor(_np(parts)).long()
+    ideal = idealised_weights(par[None], num_parts=max(int(par.max()) + 1, 1))[0]  # (P, H, W)
+    return colorize_weights(ideal, alpha, part_palette(ideal.shape[0]))
+
+
+def weights_and_parts(ax_weights, ax_parts, weights, parts, alpha=None, titles=("weights", "ground-truth parts")) -> list:
+    """Draw one character's weights `(m, H, W)` coloured as the parts they are matched to (`matched_palette`) and its
+    ground-truth `parts (H, W)` in the same colours (`colorize_parts`); the weights' title counts the unmatched (grey)
+    channels. Returns those channels."""
+    colours, unmatched = matched_palette(weights, parts)
+    note = f" ({len(unmatched)} grey: unmatched)" if unmatched else ""
+    show(ax_weights, colorize_weights(weights, alpha, colours), (titles[0] or "") + note or None)
+    show(ax_parts, colorize_parts(parts, alpha), titles[1])
+    return unmatched
 
 
 def show(ax, img, title: str | None = None, **kw):

@@ -99,7 +99,9 @@ plt.show()
 
 # %%
 ideal = characters.idealised_weights(data["parts"])  # (N, P, S, S)
-fig, axs = viz.image_grid([data["bind"][i], viz.colorize_weights(ideal[i], data["bind"][i, 3]), viz.colorize_weights(ideal[i])],
+parts_colours = viz.part_palette(characters.P)  # one saturated colour per part, as every figure with ground truth draws them
+fig, axs = viz.image_grid([data["bind"][i], viz.colorize_weights(ideal[i], data["bind"][i, 3], parts_colours),
+                           viz.colorize_weights(ideal[i], colours=parts_colours)],
                           ["bind", "idealised weights", "… over the whole canvas"], size=2.4)
 plt.show()
 

@@ -151,7 +151,8 @@ with torch.no_grad():
     w = nets[0.75](held["bind"][:1])[0]
 fig, axs = plt.subplots(2, 9, figsize=(13, 3.4))
 viz.show(axs[0, 0], held["bind"][0], "bind")
-viz.show(axs[1, 0], viz.colorize_weights(w, held["bind"][0, 3]), "colourised")
+viz.show(axs[1, 0], viz.colorize_weights(w, held["bind"][0, 3], viz.matched_palette(w, held["parts"][0])[0]),
+         "colourised (as matched parts)")
 for j in range(M):
     ax = axs.flat[j + 2 + (j >= 7)]
     ax.imshow(w[j], cmap="magma", vmin=0, vmax=1); ax.set_axis_off(); ax.set_title(characters.PART_NAMES[j], fontsize=7)

@@ -107,8 +107,10 @@ for name in trained:
 # %% [markdown]
 # ## 3. Output images per epoch (Fig. 4-1)
 #
-# After every epoch the trainer runs Procedure A on a held-out sample and saves bind, targets,
-# output stack and colourised weights to `snapshots/`.
+# At an epoch's end the trainer runs Procedure A on a held-out sample and saves bind, targets,
+# output stack and colourised weights to `snapshots/` — after the first epoch, then at most every
+# `training.PLOT_EVERY_S` seconds (as it redraws `loss.png`; a snapshot costs about half a second),
+# and at the run's end.
 
 # %%
 snaps = sorted((OUT / "stream" / "snapshots").glob("epoch_*.png"))
@@ -132,10 +134,12 @@ one = training.train(recipes.TrainConfig(recipe="thesis", size=S, m=M, epochs=1,
 held = characters.generate(4, characters.CharacterConfig(size=S), seed=4242)
 w1 = metrics.learned_weights(one["rig"], held["bind"])
 wn = metrics.learned_weights(trained["stream"]["rig"], held["bind"])
-fig, axs = plt.subplots(2, 4, figsize=(8, 4.2))
-for i in range(4):
-    viz.show(axs[0, i], viz.colorize_weights(w1[i] ** 0.5, held["bind"][i, 3]), "after 1 epoch (exposure up)" if i == 0 else None)
-    viz.show(axs[1, i], viz.colorize_weights(wn[i], held["bind"][i, 3]), "after training" if i == 0 else None)
+fig, axs = plt.subplots(3, 4, figsize=(8, 6.4))
+for i in range(4):  # each channel coloured as the part it is matched to, grey where it is matched to none
+    viz.show(axs[0, i], viz.colorize_weights(w1[i] ** 0.5, held["bind"][i, 3], viz.matched_palette(w1[i], held["parts"][i])[0]),
+             "after 1 epoch (exposure up)" if i == 0 else None)
+    viz.weights_and_parts(axs[1, i], axs[2, i], wn[i], held["parts"][i], held["bind"][i, 3],
+                          titles=("after training", "ground-truth parts") if i == 0 else (None, None))
 viz.savefig(fig, "06_weights_epochs")
 plt.show()
 for label, w in (("after 1 epoch", w1), ("after training", wn)):

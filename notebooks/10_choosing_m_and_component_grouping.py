@@ -142,8 +142,9 @@ agree = float((labels[fg] == one["parts"][0][fg]).float().mean())
 print(f"{len(targets) * 4} poses: {agree:.0%} of the pixels take their own part's channel")
 assert agree > 0.6  # inside a region of one colour every transform that stays inside it ties: the edges decide
 fig, axs = viz.image_grid([viz.to_display(bind[0]),
-                           viz.colorize_weights(characters.idealised_weights(one["parts"][:1])[0], bind[0, 3]),
-                           viz.colorize_weights(procedure.one_hot(labels[None], 15)[0], bind[0, 3]),
+                           viz.colorize_parts(one["parts"][0], bind[0, 3]),
+                           viz.colorize_weights(procedure.one_hot(labels[None], 15)[0], bind[0, 3],
+                                                viz.matched_palette(procedure.one_hot(labels[None], 15)[0], one["parts"][0])[0]),
                            v.max(0).values.numpy()],
                           ["bind (one colour)", "true parts", "labels from the votes", "the winner's vote share"], size=2.6)
 plt.show()

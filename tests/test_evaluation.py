@@ -175,3 +175,25 @@ def test_rig_from_weights_poses_and_animations_decode(tmp_path, sample):
         assert back.shape[0] == 6, (suffix, back.shape)
     dis = rig.render_dissected(walk[:2])
     assert dis.shape == (2, 15, 4, 64, 64)
+
+
+def test_figures_colour_each_channel_as_its_matched_part_and_mark_the_unmatched_grey(sample):
+    from deeprig_lite import viz
+
+    parts = sample["parts"][0]
+    ideal = ch.idealised_weights(sample["parts"][:1])[0]  # (15, S, S)
+    perm = torch.randperm(15, generator=torch.Generator().manual_seed(0))
+    w = torch.cat([ideal[perm], torch.zeros(2, *ideal.shape[1:])])  # channels permuted, and two empty ones: m = 17
+    colours, unmatched = viz.matched_palette(w, parts)
+    pal = viz.part_palette(15)
+    assert colours.shape == (17, 3) and unmatched == [15, 16]
+    np.testing.assert_array_equal(colours[:15], pal[perm.numpy()])  # channel c holds part perm[c]: its colour
+    assert np.ptp(colours[15:], axis=1).max() < 1e-6 and not np.allclose(colours[15], colours[16])  # greys, two of them
+    # the weights drawn in matched colours and the ground truth drawn in the part palette are the same picture
+    alpha = sample["bind"][0, 3]
+    np.testing.assert_allclose(viz.colorize_weights(w, alpha, colours), viz.colorize_parts(parts, alpha), atol=1e-5)
+    # adjacent parts are far apart in colour (the chest and the upper arms, a forearm and its hand)
+    adjacent = [(j, int(p)) for j, p in enumerate(ch.PARENTS) if p >= 0]
+    assert min(np.linalg.norm(pal[a] - pal[b]) for a, b in adjacent) > 0.4
+    with pytest.raises(ValueError, match="colours must be"):
+        viz.colorize_weights(w, alpha, colours[:3])
