@@ -24,6 +24,7 @@ dependencies:
       - nbclient>=0.8
       - ipykernel>=6.0
       - pygltflib>=1.16
-      - playwright>=1.40  # drives Debian's chromium (apt-get install chromium) for tests/test_export.py
+      - playwright>=1.40  # drives Debian's chromium (apt-get install chromium) for tests/test_export.py and tests/test_browser.py
+      - voila>=0.5  # serves the posing notebook to that browser (tests/test_browser.py)
       - pybullet>=3.2  # the mocap extra: DeepMimic's motion-capture clips
       - -e .[dev]
