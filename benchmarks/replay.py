@@ -1,12 +1,15 @@
 """Replay of the shipped `parts` recipe: fixed-step runs whose weights must not change when the code is
 restructured (issue: one module, one job).
 
-    python benchmarks/replay.py --compare results/replay/ba7c9b3.npz   # run, print the largest differences (exit 1 if any)
-    python benchmarks/replay.py --save FILE.npz                         # record a new reference (and FILE.json, its log)
+    git stash; python benchmarks/replay.py --save /tmp/before.npz; git stash pop   # the reference, on the code before a change
+    python benchmarks/replay.py --compare /tmp/before.npz    # after it: print the largest differences (exit 1 if any)
 
-`results/replay/ba7c9b3.npz` was recorded on commit ba7c9b3, before the restructure into recipes / model / reseeding /
-refinement / runs; the restructured code reproduces it bit for bit on the 2-core development machine (results/rig_quality.md,
-round 24). A change meant to keep the recipe's behaviour keeps that; one that changes it records a new reference.
+A change meant to keep the recipe's behaviour bit for bit (a restructure) must pass the comparison against a reference
+recorded on the commit before it, on the same machine. The restructure into recipes / model / reseeding / refinement / runs
+did (results/rig_quality.md, round 24; the log of its reference, recorded on ba7c9b3, is in git history at
+results/replay/ba7c9b3.json up to commit 04a6fc6). Changes since then changed the bits on purpose (the motion event; the faster step of 62c9150 rounds
+differently), so no reference is kept in the repository: one lasts only until the next change of the recipe's arithmetic.
+A new reference's weights replay bit for bit (checked on 04a6fc6: `--save` then `--compare`, "bit-identical").
 
 Two runs, fixed seeds, a step budget (so a run is bit-reproducible): the stream of Dataset A characters at 64²
 for 200 steps (re-seeding events at steps 50, 100 and 150, split trials from step 100, the moving average from
@@ -28,7 +31,7 @@ import numpy as np
 from deeprig_lite import characters, metrics, recipes, runs, training
 
 
-TIMES = ("seconds", "split_seconds", "events_seconds")  # wall times: left out of the comparison
+TIMES = ("seconds", "split_seconds", "events_seconds", "motion_seconds")  # wall times: left out of the comparison
 RETIRED = ("param/net_a.active",)  # recorded before the restructure: a buffer Network A no longer has (all true)
 
 

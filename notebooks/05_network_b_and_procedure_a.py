@@ -160,8 +160,11 @@ fig, axs = viz.image_grid([stack[0, 0], procedure.warp_image(stack[:, 0], T_smal
 plt.show()
 
 # %% [markdown]
-# Which reading helps training is measured in notebook 06 / `results/rig_quality.md`, and the
-# default of the training recipe follows that measurement.
+# Which reading helps training was measured in `results/rig_quality.md` (round 27b, commit 04a6fc6:
+# the `parts` recipe streaming for 3 minutes, two seeds, 64 held-out characters, at equal time): held-out
+# part mIoU 0.845 / 0.725 with no regulariser, 0.713 / 0.624 with (a) identity (a second Procedure A
+# a step: a third fewer steps), 0.830 / 0.725 with (b) equivariance (a fifth fewer). Neither pays for
+# its cost, so both recipes train with `regularizer="none"`.
 #
 # ## Summary
 # - Network B turns the whole stack into n·m triples θ, Δx, Δy, and those into T⁻¹ by

@@ -171,22 +171,36 @@ for name, wv in (("learned", learned), ("bone heat", bh)):
               f"(idealised {ev['ideal_psnr']:.2f})")
 
 # %% [markdown]
-# Speed: Network A's inference against bone heat's solve, per character (the goal: Network A at
-# least 100× faster).
+# Speed: the rig's weights of a character against bone heat's solve, per character (the goal: Network A at
+# least 100× faster). Timed fairly: the rig as `deeprig-lite weights` runs it, on characters it has not seen (their
+# superpixels found in the call, the band re-cut included), each once; bone heat warmed up by one untimed solve, then the
+# median of three.
 
 # %%
-one = sample["bind"][:1]
 rig_model.eval()
+times = []
 with torch.inference_mode():
-    rig_model.net_a(one)
+    metrics.learned_weights(rig_model, sample["bind"][-1:])  # the first call's one-off costs (not a character timed)
+    for k in range(len(sample["bind"]) - 1):  # each a new character: its superpixels are not cached
+        t0 = time.perf_counter()
+        metrics.learned_weights(rig_model, sample["bind"][k:k + 1])
+        times.append(time.perf_counter() - t0)
+t_net = sorted(times)[len(times) // 2]
+
+
+def bone_heat():
+    return baselines.baseline_weights("bone_heat", sample["joints"][0], sample["parents"], sample["parts"][0], sample["bind"][0, 3])
+
+
+bone_heat()
+heat_times = []
+for _ in range(3):
     t0 = time.perf_counter()
-    for _ in range(10):
-        rig_model.net_a(one)
-    t_net = (time.perf_counter() - t0) / 10
-t0 = time.perf_counter()
-baselines.baseline_weights("bone_heat", sample["joints"][0], sample["parents"], sample["parts"][0], sample["bind"][0, 3])
-t_bh = time.perf_counter() - t0
-print(f"{S}²: Network A {1e3 * t_net:.2f} ms, bone heat {1e3 * t_bh:.2f} ms per character -> {t_bh / t_net:.1f}x")
+    bone_heat()
+    heat_times.append(time.perf_counter() - t0)
+t_bh = sorted(heat_times)[1]
+print(f"{S}²: the rig's weights {1e3 * t_net:.2f} ms (median of {len(times)} new characters), bone heat {1e3 * t_bh:.2f} ms "
+      f"per character -> {t_bh / t_net:.1f}x")
 
 # %% [markdown]
 # ## 4. Snapping the weights to superpixels (our addition; `results/rig_quality.md`, round 8)
@@ -306,8 +320,9 @@ plt.show()
 #   weights there are barely trained, and on the per-character regime's rig of round 20 this took the
 #   rig PSNR from 1.3 dB below the idealised weights' to 0.4 dB below.
 # - The table compares the learned weights with the classical baselines that are *given* the true
-#   skeleton; Network A needs no skeleton, and the timing cell above says how much faster than bone
-#   heat's sparse solve it runs here (the goal was 100×; on this CPU it is a few times).
+#   skeleton; Network A needs no skeleton. The goal of 100× bone heat's speed is not met: the timing cell
+#   above prints the ratio for the default rig, whose superpixels and band re-cut cost more than Network A
+#   itself (`benchmarks/bench_networks.py`: Network A alone 3.6 ms, the rig 17.8 ms, bone heat 7.6 ms at 64²).
 # - Averaging Network A's logits over the bind image's superpixels takes the pixel-by-pixel hedging
 #   out of the weights: applied to three streaming runs trained without it (round 8), it raised
 #   held-out part mIoU by 0.07 on each; trained with it, the recipe's weights isolate the parts better still.
