@@ -144,19 +144,17 @@ assert any(not torch.equal(trained_state[k], v) for k, v in fresh.state_dict().i
 print(f"after {locked['step']} locked steps: Network B as made, Network A trained")
 
 # %% [markdown]
-# ## 4. Dead channels, and re-seeding them
+# ## 4. Dead channels, and re-seeding them: one worked example
 #
 # Softmax channels compete for pixels. A channel that loses all of them gets no gradient from the
 # reconstruction (nothing it moves is visible), so it stays dead, and the parts it could have held
 # stay grouped with their neighbours. `reseed.every` restarts dead channels every so many steps as
-# a noisy copy of the channel whose pixels fit worst (`reseeding.channel_fit` blames each channel for
-# the reconstruction error its moved layer covers): the two copies share that channel's pixels, and
-# the noise lets each drift to the pixels its transform fits — the "split" move of k-means (which
-# channel to copy, and how the copy starts, are refined below). The recipe calls a channel dead
-# when it wins (argmax) less than 1 % of the character's pixels (`reseeding.channel_shares`): with Network A's
-# weights pooled over superpixels, a channel can keep a soft share of a large superpixel without
-# winning any of it (results/rig_quality.md, round 8). Two runs of the `parts` recipe (keypoint
-# Network B), without and with it:
+# a noisy copy of a live channel — the "split" move of k-means. The recipe calls a channel dead when
+# it wins (argmax) less than 1 % of the character's pixels (`reseeding.channel_shares`): with Network
+# A's logits pooled over superpixels a channel can keep a soft share of a large superpixel without
+# winning any of it. Every number below is computed here; what each step buys at full size, and the
+# round of `results/rig_quality.md` that measured it, is that file's summary page. Two runs of the
+# `parts` recipe, without and with re-seeding:
 
 # %%
 RESEED = 3 if SMOKE else 50  # steps between re-seedings
@@ -171,7 +169,7 @@ def run_parts(name, **kw):
     return training.train(cfg, d, quiet=True)
 
 
-# (trial=0: the figures quoted below were measured before the recipe judged its splits; see the end of this section)
+# (trial=0: the split trials are shown on their own below)
 runs_r = {"no re-seeding": run_parts("parts_plain", reseed=recipes.Reseeding(every=0)),
           f"re-seed every {RESEED} steps": run_parts("parts_reseed", reseed=recipes.Reseeding(every=RESEED, trial=0))}
 held = characters.generate(16, characters.CharacterConfig(size=S), seed=4242)
@@ -189,15 +187,13 @@ viz.savefig(fig, "07_reseeding")
 plt.show()
 
 # %% [markdown]
-# A copy that shares its source's pixels can lose all of them again before the next re-seeding: in
-# the 10-minute streaming runs of round 8 one or two channels were dead at *every* re-seeding event,
-# and the three channels it left spare were the same on every character (shin + foot twice,
-# forearm + hand). `reseed.teach` gives the copy its own half from the start: the source's region
-# is cut across its principal axis at its centroid (`reseeding.split_targets`: the half farther from
-# the character's centre, a limb's distal end, goes to the copy), and a few Adam steps train the
-# copy's row of Network A's output layer alone towards it (`reseeding.teach_split`), so no other
-# channel's row changes (the copy can still rise above them outside its source's region: the cell
-# counts those pixels). On the trained rig above, with its smallest channel taken as dead:
+# A copy that shares its source's pixels can lose all of them again before the next re-seeding.
+# `reseed.teach` gives the copy its own half from the start: the source's region is cut across its
+# principal axis at its centroid (`reseeding.split_targets`: the half farther from the character's
+# centre, a limb's distal end, goes to the copy), and a few Adam steps train the copy's row of Network
+# A's output layer alone towards it (`reseeding.teach_split`), so no other channel's row changes (the
+# copy can still rise above them outside its source's region: the cell counts those pixels). On the
+# trained rig above, with its smallest channel taken as dead, untaught and taught:
 
 # %%
 import copy
@@ -227,29 +223,17 @@ for teach in (0, 10):
           f"{float((lab[others] != out.weights.argmax(1)[others]).float().mean()):.3f}")
 
 # %% [markdown]
-# Untaught, the two copies do not split the region: one of them takes all of it (in our full-size run
-# of this notebook the copy of the pelvis channel took 1.00 of both halves; taught, 0.87 of its own
-# and 0.30 of the source's, and 10.6 % of the other pixels against 6.4 % untaught; in the run before
-# the recipe kept the average of the weights, the copy of a forearm + hand channel took 0.98 of its
-# own half and 0.06 of the other), and the other is dead again at the next count. On round 8's streaming rig at 64² the copy took 0.87 of its half and 0.05 of the other,
-# on 32 other characters 3.5 % of the pixels, and no other pixel changed; through the whole of Network
-# A (as the option first did) 10 steps re-labelled 67 % of the other channels' pixels — a fresh Adam
-# moves every parameter by about its learning rate per step. In 10-minute streaming runs the taught
-# copies lived (17–33 re-seeding events instead of 53–64), yet part mIoU and grouping came out the
-# same as without teaching (round 9 of the results): the spare channels went to a second chest or
-# upper-arm channel instead of the fused foot or hand — the channels to split were chosen by the
-# error they are blamed for (below).
-
-# %% [markdown]
-# Which channel to split? The blamed error favours large channels (a chest carries more error than a
-# hand because it covers more pixels), so the copies went to a second chest channel. Split-and-merge
-# EM ranks split candidates by how much the split would gain (Ueda et al. 2000): `reseeding.split_gains`
-# cuts each channel as `split_targets` would, gives its far half a transform of its own, refines the
-# two transforms per sample through the renderer for a few steps (`procedure.refine_transforms`
-# with `free` joints) and compares the error with the channel refined alone. A channel that holds a
-# shin and its foot gains; one whose pixels all move alike gains nothing, however large it is
-# (`reseed.source="gain"`). What the two rankings pick on the rig above, with the true parts each
-# channel holds most of:
+# Untaught, one of the two copies usually takes the whole region and the other is dead again at the next
+# count; taught, each starts on its half (the lines above say what happened on this run).
+#
+# Which channel to split? The blamed error (`reseeding.channel_fit`: the reconstruction error each
+# channel's moved layer covers) favours large channels: a chest carries more error than a hand because
+# it covers more pixels. Split-and-merge EM ranks split candidates by how much the split would gain
+# (Ueda et al. 2000): `reseeding.split_gains` cuts each channel as `split_targets` would, gives its far
+# half a transform of its own, refines the two transforms per sample through the renderer for a few
+# steps (`procedure.refine_transforms`) and compares the error with the channel refined alone. A
+# channel that holds a shin and its foot gains; one whose pixels all move alike gains nothing, however
+# large it is. What the two rankings pick on the rig above, with the true parts each channel holds most of:
 
 # %%
 parts = held["parts"][:8]
@@ -267,40 +251,18 @@ for name, score in (("blamed error", blame), ("split gain", gain)):
     print(f"{name:>12}: " + ", ".join(f"{j} ({holds(j)}, {float(score[j]):.3g})" for j in alive[:4]))
 
 # %% [markdown]
-# In our full-size run the blamed error puts the pelvis first (40.1), then the fused right upper arm +
-# forearm (35.4), the chest and the head (26.2, 25.5); the gain puts that fused channel first (8.8),
-# then the left hand (5.9) and the other fused upper arm + forearm (4.79), the pelvis far behind
-# (3.44). (Before the recipe kept the average of the weights, both put a fused forearm + hand first,
-# and the blamed error the chest, the pelvis and the head next.) On round 8's
-# 64² streaming rig the two channels with the largest gain were forearm + hand and shin + foot on
-# each of three batches of fresh characters; by blame, a large part was first or second on five of
-# six batches (round 10 of the results). In
-# 10-minute streaming runs, ranking the splits by gain and teaching the copy its half raised part
-# mIoU on five of seven paired seeds (mean 0.696 vs 0.653) and the grouped channels from 3.45 to
-# 2.85 per character (round 10 of the results), so
-# the `parts` recipe does both in the stream (`reseed.source="gain"`, `reseed.teach` 10); on one
-# character's poses, where every re-seeding event is at full size, the gains cost too many steps and
-# the recipe keeps the blamed error there.
+# The `parts` recipe ranks its splits by gain and teaches the copy in the stream (`reseed.source="gain"`,
+# `reseed.teach` 10); on one character's poses, where every event is at full size and the gains would
+# cost steps, it ranks by blamed error.
 
 # %% [markdown]
-# A taught copy still moves like its source, so the pair is a near tie: within a few dozen steps one
-# of the two often takes the whole region back, and the event has relabelled a region instead of
-# adding a part. Split-and-merge EM keeps a move only if it pays; `reseed.trial` makes each event's
-# splits a trial. Half an interval later (`reseed.trial` 0.5 of `reseed.every`), every copy and its
-# source must still win `reseed.share` of the pixels, or the networks and the optimiser go back to
-# the state before the event and the failed sources are not split again until a split is kept. In
-# step-budgeted streaming runs at 64² (round 15 of the results), trials over the second half of the
-# run raised held-out part mIoU / grouping from 0.630 / 3.80 to 0.710 / 2.52 (seed 0) and from
-# 0.786 / 1.72 to 0.834 / 1.28 (seed 1); on two more seeds by +0.017 and −0.015 of mIoU (a modest gain
-# on average: 0.647 → 0.679, grouping 3.45 → 2.97). The same trials from the first step did worse (0.583 / 4.45,
-# 0.704 / 2.88): early on most splits fail, and undoing them leaves channels dead while the parts are
-# found. So the `parts` recipe judges its splits from half the run on (`reseed.trial_from` 0.5). An
-# event with two splits, one failing, was undone whole; the recipe now puts back only the failed
-# pair's channels (`reseeding.restore_channels`) and keeps the other split
-# (round 16: seed 0 0.710 / 2.52 → 0.774 / 1.97, seed 2 0.630 / 3.72 → 0.754 / 2.20; seeds 1 and 3
-# never had such an event). Those gains are within a run's own spread, though: round 17 trained the same
-# recipe with two threads instead of one, which changes nothing but the order of the sums, and seeds 0 and
-# 1 moved by −0.07 and −0.05 of mIoU. The verdicts are in `steps.jsonl`:
+# A taught copy still moves like its source, so the pair is a near tie: one of the two often takes the
+# whole region back within a few dozen steps. Split-and-merge EM keeps a move only if it pays;
+# `reseed.trial` makes each event's splits a trial: half an interval later every copy and its source
+# must still win `reseed.share` of the pixels, or the failed pair's channels (and the optimiser's state
+# for them) go back to before the event (`reseeding.restore_channels`) and its source is not split again
+# until a split is kept. Early in a run most splits fail, so the recipe judges them from half the run on
+# (`reseed.trial_from` 0.5). The verdicts are in `steps.jsonl`:
 
 # %%
 r = run_parts("parts_trial", reseed=recipes.Reseeding(every=RESEED))  # the recipe's split trials
@@ -315,15 +277,13 @@ print(f"{len(trials)} events judged, {sum(t['split_trial']['kept'] for t in tria
       f"grouped {ev['grouped_channels']:.1f}")
 
 # %% [markdown]
-# The gains rank poorly on the rigs a run ends with: on nine final 64² rigs, the channel they put
-# first held two parts on 2 of the 9 (round 17 of the results); a foot or a hand often comes first,
-# because refining its transform fits Network B's error there. The bind image says more. A channel
-# that holds a shin and its foot holds two colours, one on each side of the boundary between them;
-# a part, or one of two channels sharing a part, holds one (with its texture). `refinement.colour_cuts`
-# cuts each channel's region across its principal axis at 17 fractions, keeps the cut whose two sides
-# differ most in colour (Otsu's between-class variance, n₁n₂/n² · |μ₁ − μ₂|²) and returns that
-# contrast and each character's cut. A bottom-up cue like the superpixels: it needs parts to differ
-# in colour. On the rig above:
+# After training, the bind image says more than the gains. A channel that holds a shin and its foot
+# holds two colours, one on each side of the boundary between them; a part, or one of two channels
+# sharing a part, holds one. `refinement.colour_cuts` cuts each channel's region across its principal
+# axis at 17 fractions, keeps the cut whose two sides differ most in colour (Otsu's between-class
+# variance, n₁n₂/n² · |μ₁ − μ₂|²) and returns that contrast and each character's cut. Like the
+# superpixels it needs parts that differ in colour (issue 36 measures what that costs on clothed and
+# one-colour characters). On the rig above:
 
 # %%
 contrast, cut_at = refinement.colour_cuts(stack[:, 0], out.weights)  # (m,), (8, m)
@@ -332,18 +292,11 @@ print("colour contrast: " + ", ".join(f"{j} ({holds(j)}, {float(contrast[j]):.3g
                                       for j in alive[:4]))
 
 # %% [markdown]
-# On eight finished 64² rigs (round 18) the colour contrast put a channel with two parts first on every rig that
-# had one (7 of 7), and the channels with two parts filled its first places (five of five on the worst
-# rig). The recipe uses it after training (`events.splits` 3, the stream only): on 64 characters the
-# run never trained on, a dead channel is re-seeded as an exact copy of the channel with the largest
-# contrast — Network B moves the copy as its source —, and only the copy's row of Network A's output
-# layer is taught the far side of each character's cut, on every pixel of the character, the rest to keep
-# its labels (taught on its source's pixels alone, a copy can rise above other channels elsewhere: round 23
-# of the results saw one take 35 % of the pixels; `teach_on="source"` is that variant); an event whose copy or source is left with
-# less than 1 % of the pixels is undone. No training follows, so the reconstruction stays about what it
-# was. On the finished 64² rigs of eight step-budgeted runs it raised held-out part mIoU on the five
-# that had a dead channel (+0.05 to +0.12; grouping 1.97 → 1.03, 2.53 → 1.55, 1.88 → 1.36, 3.06 → 1.38,
-# 4.36 → 3.48) and left the other three as they were (round 18 of the results). On the trial run above:
+# The recipe uses it after training (`events.splits` 3, the stream only): on fresh characters a dead
+# channel is re-seeded as a copy of the channel with the largest contrast, and only the copy's row of
+# Network A's output layer is taught the far side of each character's cut, on every pixel of the
+# character; an event whose copy or source is left with less than 1 % of the pixels is undone. No
+# training follows. On the trial run above:
 
 # %%
 rig_split = copy.deepcopy(r["rig"])
@@ -356,22 +309,13 @@ print("splits made (copy, source):", made or "none (no channel was dead)")
 
 # %% [markdown]
 # A split gives a spare channel to a channel that holds two parts; it cannot mend a boundary that fell
-# inside a part. On the benchmark's rigs most of the grouping left is of that kind (round 19 of the
-# results): every part has a channel of its own, but the foot's channel also holds the lower third of
-# the shin, so it covers ≥ 30 % of two parts. `refinement.recut_candidates` gives the union of two
-# neighbouring channels the cut `colour_cuts` finds for it, each side to the channel that holds more of
-# it on that character, and ranks the pairs by how much more of one colour each channel is after the
-# re-cut (the two classes' colour spread, after over before). The recipe re-cuts after its splits
-# (`events.recuts` 12, the stream only): up to twelve times the best pair below 0.9 whose re-cut moves at
-# least 2 % of its pixels is re-cut by teaching the two channels' rows of Network A's output layer the
-# new labels on every pixel of the character (on the pair's pixels only, the two grew into other
-# channels' parts: −0.02 of mIoU on the first rig tried). An event is undone if the layer cannot draw the
-# new boundary (Network A's argmax agrees with it on less than 2 % more of the pair's pixels than before)
-# or a channel is left with less than 1 % of the pixels. A re-cut can leave a third channel dead, so the
-# final splits run once more after the re-cuts. On nine finished 64² rigs, after their final splits,
-# held-out part mIoU went from 0.717 to 0.798 and grouping from 2.44 to 1.40 (`results/rig_quality.md`,
-# round 19, which also has the variants). At this notebook's 32² a shin is a dozen pixels and the cuts are
-# coarser. On the rig above:
+# inside a part (the foot's channel also holding the lower third of the shin).
+# `refinement.recut_candidates` gives the union of two neighbouring channels the cut `colour_cuts` finds
+# for it, each side to the channel that holds more of it, and ranks the pairs by how much more of one
+# colour each channel is after the re-cut. The recipe re-cuts after its splits (`events.recuts` 12):
+# the two channels' rows are taught the new labels on every pixel of the character; an event is undone
+# if the layer cannot draw the new boundary or a channel is left with less than 1 % of the pixels; the
+# splits run once more after the re-cuts. On the rig above:
 
 # %%
 rig_recut = copy.deepcopy(rig_split)
@@ -383,14 +327,10 @@ for name, rr in (("after final_splits", rig_split), ("after final_recuts", rig_r
 print("pairs re-cut:", recut or "none", "| then split (copy, source):", again or "none")
 
 # %% [markdown]
-# Some rigs end with no dead channel but with a weak one: two channels share a thigh, or one holds
-# scattered bits of several parts, with 1–3 % of the pixels, while two others each hold a shin and its
-# foot. With `dead_share` (the recipe's `events.weak_share`, 3 %, the stream only) the final splits
-# re-seed such a channel too, but keep the event only if the labels inside the character get more of
-# one colour each (the within-class colour spread over all channels falls): re-seeding a hand's own
-# channel would fuse the hand into the forearm and raise it. On four finished 64² rigs this took two
-# from 0.68 / 2.62 and 0.68 / 2.84 to 0.85 / 0.86 and 0.83 / 0.98 and left the other two as they were
-# (round 20 of the results). On the rig above:
+# Some rigs end with no dead channel but a weak one (1–3 % of the pixels: two channels sharing a thigh,
+# or scattered bits of several parts). With `dead_share` (the recipe's `events.weak_share`, 3 %) the
+# final splits re-seed such a channel too, and keep the event only if the labels inside the character
+# get more of one colour each (re-seeding a hand's own channel would fuse the hand into the forearm):
 
 # %%
 rig_weak = copy.deepcopy(rig_recut)
@@ -401,18 +341,11 @@ print(f"weak channels re-seeded (copy, source): {weak or 'none'}; held-out part 
 
 # %% [markdown]
 # A rig can also end with every channel above 3 % and still two parts in one channel: then two other
-# channels share one part (a thigh), and their union is of one colour. With `merge_ratio` (the recipe's
-# `events.merge_ratio`, 1.5, the stream only) an event with no dead or weak channel frees the smaller of
-# the two neighbouring channels whose union is the most of one colour, where the most two-coloured
-# channel's best cut is at least 1.5 times as unlike in colour as that union, and keeps the event under the
-# same colour-spread test. On round 21's three finished benchmark rigs the ratio was 2.08 on the one with
-# a shared thigh and a fused shin + foot (0.763 → 0.849 part mIoU on other held-out characters) and
-# 0.57 and 0.65 on the two without. The trainer runs all these events (splits, re-cuts, splits) in up to
-# five rounds (`refinement.ROUNDS`), each on fresh characters (`refinement.BATCHES` batches), while a
-# round changes the rig and the time budget has room: a round's re-cuts try each pair once, and new characters
-# and a changed rig give new candidates (a second round raised six of seven finished benchmark rigs). On a
-# finished benchmark rig with one channel over the pelvis, the chest and both upper arms, the first round on 64
-# characters took held-out part mIoU from 0.644 to 0.904 (round 23 of the results). On the rig above:
+# channels share one part, and their union is of one colour. With `merge_ratio` (the recipe's 1.5) an
+# event with no dead or weak channel frees the smaller of the two neighbouring channels whose union is
+# the most of one colour, where the most two-coloured channel's best cut is at least 1.5 times as unlike
+# in colour, and keeps it under the same test. The trainer runs all these events in up to five rounds
+# (`refinement.ROUNDS`), each on fresh characters, while a round changes the rig and the budget has room:
 
 # %%
 rig_merge = copy.deepcopy(rig_weak)
@@ -422,13 +355,9 @@ print(f"channels freed and re-seeded (copy, source): {freed or 'none'}; held-out
       f"grouped {ev['grouped_channels']:.2f}")
 
 # %% [markdown]
-# In the 10-minute benchmark at 64² (`results/rig_quality.md`) re-seeding raised the held-out part
-# mIoU from 0.33 to 0.43 (one character's poses: 0.38 to 0.51) and left no channel unused; it is
-# part of the default `parts` recipe. The recipe now also averages overlapping moved layers instead
-# of adding them (notebook 01, section 2), which raised the benchmark's figures to 0.44 and 0.59,
-# and, for images larger than 32², lets Network B read them pooled to 32² and trains at 32² for the
-# first half of the run: more steps in the same time (round 5 of the results; at this notebook's
-# 32² neither changes anything).
+# Each move above printed what it did to this rig's held-out part mIoU and grouping. At this notebook's
+# size and budget a move often finds nothing to do; at full size each is one row of the summary page of
+# `results/rig_quality.md`, with its measured gain and the round that measured it.
 #
 # ## Summary
 # - The collapse metric turns Fig. 3-15 into a number that is logged every epoch.

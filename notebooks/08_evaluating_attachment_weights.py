@@ -322,7 +322,8 @@ plt.show()
 # - The table compares the learned weights with the classical baselines that are *given* the true
 #   skeleton; Network A needs no skeleton. The goal of 100× bone heat's speed is not met: the timing cell
 #   above prints the ratio for the default rig, whose superpixels and band re-cut cost more than Network A
-#   itself (`benchmarks/bench_networks.py`: Network A alone 3.6 ms, the rig 17.8 ms, bone heat 7.6 ms at 64²).
+#   itself (`benchmarks/bench_networks.py` at commit 62c9150: Network A alone 3.6 ms, the rig 17.8 ms, bone heat
+#   7.6 ms at 64²).
 # - Averaging Network A's logits over the bind image's superpixels takes the pixel-by-pixel hedging
 #   out of the weights: applied to three streaming runs trained without it (round 8), it raised
 #   held-out part mIoU by 0.07 on each; trained with it, the recipe's weights isolate the parts better still.
