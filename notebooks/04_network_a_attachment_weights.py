@@ -188,10 +188,10 @@ plt.show()
 # - Network A maps a bind image to m channels through a weights texture of fraction·S pixels.
 # - A softmax makes the weights a partition of unity to rounding error; the thesis's sigmoid does
 #   not, before or after training (numbers above).
-# - The weights-texture fraction: on the development machine at full size (300 fitting steps, 64²)
-#   the held-out part IoU was 0.69 / 0.71 / 0.66 / 0.70 for fractions 0.25 / 0.5 / 0.75 / 1.0 — no
-#   consistent trend, so within this budget the thesis's 0.75 is not special and its claim about
-#   boundary sharpness is not visible; the table above is the measurement of your run.
+# - The weights-texture fraction: the table above is the measurement of this run (held-out part IoU
+#   per fraction after the same fitting steps). Read it against the thesis's claim that 0.75 draws the
+#   sharpest boundaries: a difference smaller than the spread between fractions next to each other is
+#   no trend.
 # - The mask head is a separate sigmoid channel.
 #
 # ## Exercises

@@ -248,7 +248,7 @@ plt.show()
 #
 # The superpixels decide where two channels meet, and Felzenszwalb's segmentation merges the antialiased
 # pixels along a boundary into one side or the other. On good streaming rigs 6-7 % of the character's
-# pixels were wrong, and 86-91 % of those touched a part boundary (round 21). An antialiased pixel is a
+# pixels were wrong, and 86-91 % of those touched a part boundary (round 21, commit 8f86605). An antialiased pixel is a
 # blend of its two parts' colours, nearer in colour to the part that covers more of it — the part it is
 # labelled with. `refinement.band_recut` gives each *band* pixel (one whose 3x3 neighbourhood holds another
 # channel) to the neighbouring channel with the nearest-coloured pixel inside it (not in the band) within a
@@ -317,20 +317,20 @@ plt.show()
 # - Algorithm 3 as printed returns sums of indices, not positions; divided by the channel's mass it
 #   gives centroids, which are not pivots.
 # - A rig moves the soft edge's pixels with the weights of the opaque pixels beside them: Network A's
-#   weights there are barely trained, and on the per-character regime's rig of round 20 this took the
-#   rig PSNR from 1.3 dB below the idealised weights' to 0.4 dB below.
+#   weights there are barely trained, and on the per-character regime's rig of round 20 (`results/rig_quality.md`,
+#   commit 7cebed5) this took the rig PSNR from 1.3 dB below the idealised weights' to 0.4 dB below.
 # - The table compares the learned weights with the classical baselines that are *given* the true
 #   skeleton; Network A needs no skeleton. The goal of 100× bone heat's speed is not met: the timing cell
 #   above prints the ratio for the default rig, whose superpixels and band re-cut cost more than Network A
 #   itself (`benchmarks/bench_networks.py` at commit 62c9150: Network A alone 3.6 ms, the rig 17.8 ms, bone heat
 #   7.6 ms at 64²).
 # - Averaging Network A's logits over the bind image's superpixels takes the pixel-by-pixel hedging
-#   out of the weights: applied to three streaming runs trained without it (round 8), it raised
+#   out of the weights: applied to three streaming runs trained without it (round 8, commit 10ea063), it raised
 #   held-out part mIoU by 0.07 on each; trained with it, the recipe's weights isolate the parts better still.
 # - The superpixels still put the antialiased pixels along a boundary on one side or the other. Giving
 #   each boundary pixel to the neighbouring channel nearest in colour (the rig's eval mode) raised the
 #   held-out mIoU of eight 10-minute streaming rigs by 0.03-0.06 (0.85-0.88 -> 0.89-0.93 where every part
-#   had a channel) and a per-character rig's from 0.907 to 0.971 (round 22); the rig PSNR moved by a few
+#   had a channel) and a per-character rig's from 0.907 to 0.971 (round 22, commit ce94389); the rig PSNR moved by a few
 #   hundredths of a dB.
 #
 # ## Exercises

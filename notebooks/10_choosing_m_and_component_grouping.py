@@ -152,7 +152,7 @@ plt.show()
 # %% [markdown]
 # With a trained rig, the transforms are its channels', not the parts': `grouping.relabel` alternates the votes with
 # refitting each channel's transforms to the new labels (an EM of motion layers), and a per-character run keeps the result
-# only where it reconstructs poses it was not made on better (`grouping.after_training`; results/rig_quality.md, round 25:
+# only where it reconstructs poses it was not made on better (`grouping.after_training`; results/rig_quality.md, round 25, commit 853802a:
 # true transforms label a character's parts at 0.83–0.90 on every paint, a trained rig's at 0.39–0.58).
 
 # %% [markdown]
