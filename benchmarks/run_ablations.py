@@ -33,11 +33,17 @@ POSE_VARIANTS = {"low": dict(alpha=35.0, coupling=1.0), "moderate": dict(alpha=3
 
 def train_and_measure(out_dir: Path, m: int, size: int, minutes: float, alpha: float, coupling: float, seed: int, held_out: int,
                       recipe: str) -> dict:
+    cfg = recipes.TrainConfig(recipe=recipe, size=size, m=m, alpha=alpha, coupling=coupling, epochs=1_000_000,
+                              max_minutes=minutes, seed=seed, snapshot=False)
+    return measure(cfg, out_dir, held_out)
+
+
+def measure(cfg: recipes.TrainConfig, out_dir: Path, held_out: int) -> dict:
+    """Train `cfg` (streaming) into `out_dir`, then measure its rig on `held_out` characters the stream never draws."""
     import shutil
 
     shutil.rmtree(out_dir, ignore_errors=True)
-    cfg = recipes.TrainConfig(recipe=recipe, size=size, m=m, alpha=alpha, coupling=coupling, epochs=1_000_000,
-                               max_minutes=minutes, seed=seed, snapshot=False)
+    size, m, alpha, coupling, seed = cfg.size, cfg.m, cfg.alpha, cfg.coupling, cfg.seed
     t0 = time.perf_counter()
     r = training.train(cfg, out_dir, quiet=True)
     secs = time.perf_counter() - t0
@@ -86,7 +92,8 @@ def choose_m(ms, losses, elbow: float = 0.05) -> int:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--which", nargs="+", default=["pose", "m"], choices=["pose", "m"])
+    ap.add_argument("--which", nargs="+", default=["pose", "m"], choices=["pose", "m", "ladder"],
+                    help="ladder: the thesis recipe, then each of our additions in turn (recipes.LADDER), at one budget")
     ap.add_argument("--minutes", type=float, default=0.1 if SMOKE else 4.0, help="training budget of every run")
     ap.add_argument("--size", type=int, default=32 if SMOKE else 64)
     ap.add_argument("--ms", type=int, nargs="+", default=[5, 10, 15] if SMOKE else [5, 10, 13, 15, 20])
@@ -145,7 +152,28 @@ def main(argv=None):
         fig.savefig(out / "choosing_m_loss.png", dpi=100)
         plt.close(fig)
         print(f"rule chooses m = {chosen} (true m* = 15); channels carrying mass at m = {args.ms[-1]}: {carrying[args.ms[-1]]:.1f}")
+    if "ladder" in args.which:
+        import subprocess
+
+        rows = {}
+        for name, cfg in recipes.ladder(size=args.size, m=15, epochs=1_000_000, max_minutes=args.minutes, seed=args.seed,
+                                        snapshot=False):
+            rows[name] = measure(cfg, out / "runs" / f"ladder_{len(rows)}", args.held_out)
+            r = rows[name]
+            print(f"{name:46s}: {r['steps']:5d} steps, mIoU {r['part_miou']:.3f}, grouped {r['grouped_channels']:.2f}, "
+                  f"recon PSNR {r['recon_psnr']:.2f} dB", flush=True)
+        weights_figure(rows, out / "thesis_to_parts_weights.png", f"from the thesis's recipe to ours, {args.minutes:g} min each")
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip() or None
+        res = {"command": command, "commit": commit, "minutes_per_run": args.minutes, "size": args.size, "seed": args.seed,
+               "held_out": args.held_out, "threads": torch.get_num_threads(), "wall_minutes": round((time.perf_counter() - t_all) / 60, 1),
+               "rungs": [name for name, _ in recipes.LADDER],
+               "variants": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in rows.items()}}
+        (out / "thesis_to_parts.json").write_text(json.dumps(res, indent=2))
+        summary["ladder"] = res
     wall = time.perf_counter() - t_all
+    if not {"pose", "m"} & set(args.which):
+        print(json.dumps({"wall_minutes": round(wall / 60, 1)}))
+        return
     (out / "README.md").write_text(f"Produced by `{command}` in {wall / 60:.1f} min on this machine "
                                    f"({torch.get_num_threads()} threads); see pose_variance.json and choosing_m.json.\n")
     print(json.dumps({"wall_minutes": round(wall / 60, 1), **{k: v.get("chosen_m", None) for k, v in summary.items()}}))

@@ -69,6 +69,35 @@ FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
                            events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=4))}
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
+# from the thesis's recipe to ours, one addition at a time (each row keeps the ones before it): the rungs notebook 06 and
+# `benchmarks/run_ablations.py --which ladder` train at one budget; the last rung is the `parts` recipe on the stream
+LADDER = [
+    ("thesis", {}),
+    ("+ keypoint Network B", dict(b_design="keypoints", b_read_size=32, lr=1e-3)),
+    ("+ normalized composite", dict(composite="normalized")),
+    ("+ superpixel pooling", dict(a_segments=5.0)),
+    ("+ 32² curriculum", dict(small_size=32, small_until=0.5)),
+    ("+ re-seeding (taught splits by gain, trials)", dict(reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5,
+                                                                       trial_from=0.5))),
+    ("+ weight averaging", dict(ema=0.98)),
+    ("+ events after training, band re-cut", dict(events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5), a_band=4)),
+]
+
+
+def ladder(**common) -> list:
+    """`LADDER` as `(name, TrainConfig)` pairs, resolved: the thesis recipe with each rung's additions and all those before
+    it, every one with the `common` fields (size, budget, seed, ...). The last is the `parts` recipe (checked)."""
+    out, acc = [], {}
+    for name, add in LADDER:
+        for k, v in add.items():
+            acc[k] = {**acc.get(k, {}), **v} if isinstance(v, dict) else v
+        top = {k: v for k, v in acc.items() if k not in ("reseed", "events")}
+        groups = {"reseed": Reseeding(**acc.get("reseed", {})), "events": Events(**acc.get("events", {}))}
+        out.append((name, TrainConfig(recipe="thesis", **common, **top, **groups).resolved()))
+    parts = TrainConfig(recipe="parts", **common).resolved()
+    if replace(out[-1][1], recipe="parts") != parts:
+        raise AssertionError("the ladder's last rung is not the parts recipe")
+    return out
 
 
 @dataclass
