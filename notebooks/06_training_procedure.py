@@ -161,6 +161,62 @@ print("run directory:", sorted(p.name for p in Path(trained["stream"]["run_dir"]
 # Training on Dataset B (real footage, Fig. 4-3/4-4/4-7) uses the same trainer with a Dataset B
 # file: `deeprig-lite train --data dataset_b.npz --out runs/b --m 10` (notebook 03 makes the file).
 #
+# ## 6. The thesis's recipe, then ours, one addition at a time
+#
+# `recipes.LADDER` climbs from the `thesis` recipe to `parts` (our default) one addition at a time, each rung keeping
+# the ones before it: the keypoint Network B, the normalized composite, superpixel pooling, the 32² curriculum,
+# re-seeding, the moving average of the weights, the events after training with the band's re-cut. The last rung is the
+# `parts` recipe (`recipes.ladder` checks). Every rung trains on the same stream for the same time and is measured on
+# the same held-out characters; the weights are coloured as the parts they are matched to (grey: none).
+
+# %%
+LADDER_MINUTES = 0.05 if SMOKE else 1.5
+ladder_held = characters.generate(8 if SMOKE else 32, characters.CharacterConfig(size=S), seed=515_151)
+climb = {}
+for k, (name, cfg) in enumerate(recipes.ladder(size=S, m=M, epochs=1_000_000, max_minutes=LADDER_MINUTES, seed=SEED, snapshot=False)):
+    shutil.rmtree(OUT / f"ladder_{k}", ignore_errors=True)
+    r = training.train(cfg, OUT / f"ladder_{k}", quiet=True)
+    with torch.no_grad():
+        out = r["rig"].eval().procedure(training.stack_of(ladder_held))
+    ev = metrics.evaluate_weights(out.weights, ladder_held, poses=0)
+    climb[name] = dict(steps=r["step"], part_miou=ev["part_miou"], grouped=ev["grouped_channels"],
+                       psnr=metrics.reconstruction(out.output, ladder_held["targets"])["psnr"], weights=out.weights[0])
+print(f"{LADDER_MINUTES:g} min each, {S}², {len(ladder_held['bind'])} held-out characters")
+print(f"{'rung':46s} {'steps':>6s} {'part mIoU':>9s} {'grouped':>8s} {'recon PSNR':>10s}")
+for name, c in climb.items():
+    print(f"{name:46s} {c['steps']:6d} {c['part_miou']:9.3f} {c['grouped']:8.2f} {c['psnr']:9.2f} dB")
+fig, axs = plt.subplots(1, len(climb) + 1, figsize=(1.9 * (len(climb) + 1), 2.6))
+for ax, (name, c) in zip(axs, climb.items()):
+    viz.show(ax, viz.colorize_weights(c["weights"], ladder_held["bind"][0, 3],
+                                      viz.matched_palette(c["weights"], ladder_held["parts"][0])[0]), name.replace("+ ", "+\n"))
+viz.show(axs[-1], viz.colorize_parts(ladder_held["parts"][0], ladder_held["bind"][0, 3]), "ground truth")
+viz.savefig(fig, "06_thesis_to_parts")
+plt.show()
+
+# %% [markdown]
+# A check cell: the first rung is the thesis's recipe and the last is ours, and every rung trained and was measured.
+
+# %%
+names = [n for n, _ in recipes.LADDER]
+assert list(climb) == names and all(c["steps"] > 0 for c in climb.values())
+rungs = recipes.ladder(size=S)
+assert rungs[0][1].b_design == "regress" and rungs[-1][1].a_segments > 0 and rungs[-1][1].events.splits > 0
+
+# %% [markdown]
+# The same ladder at full size, from `results/ablations/thesis_to_parts.json` (`python benchmarks/run_ablations.py
+# --which ladder`; one draw per rung: a run's figure moves by ±0.05–0.07 between draws, `results/rig_quality.md` round 17):
+
+# %%
+saved = Path(deeprig_lite.__file__).resolve().parent.parent / "results" / "ablations" / "thesis_to_parts.json"
+if saved.exists():
+    full = json.loads(saved.read_text())
+    print(f"commit {full['commit']}, {full['minutes_per_run']:g} min each at {full['size']}², {full['held_out']} held-out "
+          f"characters, {full['threads']} threads")
+    for name, v in full["variants"].items():
+        print(f"{name:46s} {v['steps']:6d} steps, part mIoU {v['part_miou']:.3f}, grouped {v['grouped_channels']:.2f}, "
+              f"recon PSNR {v['recon_psnr']:.2f} dB")
+
+# %% [markdown]
 # ## Summary
 # - The `thesis` recipe trains both networks end to end through Eq. 3.2; runs are resumable and
 #   stop cleanly at a budget.
@@ -169,6 +225,8 @@ print("run directory:", sorted(p.name for p in Path(trained["stream"]["run_dir"]
 # - Within minutes on a CPU the thesis recipe gives weights that group parts coarsely; the part
 #   mIoU above measures how far that is from isolating body parts (see `results/rig_quality.md`
 #   for what it takes to get further).
+# - Section 6 climbs from the thesis's recipe to ours one addition at a time at one budget: the table says what each
+#   addition changed in this run, the saved one what it changed at full size.
 #
 # ## Exercises
 # 1. Train the fixed run for longer: when does the test loss stop falling while the train loss

@@ -72,3 +72,19 @@ def test_the_parts_recipe_normalizes_overlaps_and_opaque_images_fall_back_to_the
     stack = torch.rand(1, 5, 3, 32, 32)
     with torch.no_grad():
         assert rig.procedure(stack).output.shape == (1, 4, 3, 32, 32)
+
+
+def test_the_ladder_climbs_from_the_thesis_recipe_to_ours_one_addition_at_a_time():
+    from dataclasses import asdict
+
+    from deeprig_lite import recipes
+
+    rungs = recipes.ladder(size=32, max_minutes=1.0, seed=3)
+    assert [n for n, _ in rungs] == [n for n, _ in recipes.LADDER]
+    assert rungs[0][1] == TrainConfig(recipe="thesis", size=32, max_minutes=1.0, seed=3).resolved()
+    parts = asdict(TrainConfig(recipe="parts", size=32, max_minutes=1.0, seed=3).resolved())
+    assert {**asdict(rungs[-1][1]), "recipe": "parts"} == parts
+    for (_, before), (name, after), (_, add) in zip(rungs, rungs[1:], recipes.LADDER[1:]):  # each rung changes what it names
+        a, b = asdict(before), asdict(after)
+        changed = {k for k in b if a[k] != b[k]}
+        assert changed == set(add), (name, changed)
