@@ -7,8 +7,9 @@ restructured (issue: one module, one job).
 A change meant to keep the recipe's behaviour bit for bit (a restructure) must pass the comparison against a reference
 recorded on the commit before it, on the same machine. The restructure into recipes / model / reseeding / refinement / runs
 did (results/rig_quality.md, round 24; the log of its reference, recorded on ba7c9b3, is in git history at
-results/replay/ba7c9b3.json up to commit 04a6fc6). Changes since then changed the bits on purpose (the motion event; the faster step of 62c9150 rounds
-differently), so no reference is kept in the repository: one lasts only until the next change of the recipe's arithmetic.
+results/replay/ba7c9b3.json up to commit 04a6fc6). Changes since then changed the bits on purpose (the motion event; the
+faster step of 62c9150 rounds differently), so no reference is kept in the repository: one lasts only until the next
+change of the recipe's arithmetic.
 A new reference's weights replay bit for bit (checked on 04a6fc6: `--save` then `--compare`, "bit-identical").
 
 Two runs, fixed seeds, a step budget (so a run is bit-reproducible): the stream of Dataset A characters at 64²
