@@ -18,6 +18,7 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
 from deeprig_lite import networks, procedure
+import timing
 from timing import median_ms
 
 
@@ -92,21 +93,8 @@ def main(argv=None):
         result[f"rig_infer_ms_{S}"] = round(cold, 2)
     # a training step of the default rig at 64² as the trainer takes it: the batch's superpixels are found on the prefetch
     # thread (timed apart), the step pools over them, renders with the normalised composite, backward, Adam
-    cfg = recipes.TrainConfig(size=64, m=m, n=n, batch_size=B).resolved()
-    rig = RigModel(cfg).to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
-    batch = characters.generate(B, characters.CharacterConfig(size=64, n=n), seed=2)
-    stack = torch.cat([batch["bind"][:, None], batch["targets"]], 1)
+    parts_step, batch, cfg = timing.parts_step(64, B=B, n=n, m=m)
     segments_ms = median_ms(lambda: nets.bind_segments(batch["bind"], cfg.a_segments), args.repeats, warmup=1)
-    segments = nets.bind_segments(batch["bind"], cfg.a_segments)
-    rig.net_a.use_segments(stack[:, 0], segments)
-
-    def parts_step():
-        opt.zero_grad(set_to_none=True)
-        loss, _, _ = rig(stack, regularizer=cfg.regularizer, generator=torch.Generator().manual_seed(0))
-        loss.backward()
-        opt.step()
-
     step_parts = median_ms(parts_step, args.repeats)
     print(f"S=  64: a training step of the default rig {step_parts:.1f} ms ({1e3 / step_parts:.1f} steps/s); the batch's "
           f"superpixels {segments_ms:.1f} ms on the prefetch thread")

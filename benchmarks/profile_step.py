@@ -19,8 +19,8 @@ import time
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import characters, networks, recipes, training
-from deeprig_lite.model import RigModel
+import timing
+from deeprig_lite import networks, recipes, training
 
 # the names `training.train` and `procedure.procedure_a` give the parts of a step (torch.profiler.record_function)
 LOOP = ("batch", "forward", "backward", "adam", "reseeding", "average", "epoch end", "checkpoint")
@@ -41,21 +41,9 @@ def loop_profile(cfg: recipes.TrainConfig) -> tuple:
     return total, steps, per, averages
 
 
-def operator_profile(S: int, read: int, steps: int = 10, top: int = 14) -> None:
+def operator_profile(S: int, steps: int = 10, top: int = 14) -> None:
     """torch.profiler of `steps` steps of the `parts` rig at side S on a streamed batch: the top operators by self time."""
-    cfg = recipes.TrainConfig(size=S, batch_size=8).resolved()
-    rig = RigModel(cfg).to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
-    batch = characters.generate(8, characters.CharacterConfig(size=S, n=4), seed=3)
-    stack = training.stack_of(batch)
-    rig.net_a.use_segments(stack[:, 0], networks.bind_segments(batch["bind"], cfg.a_segments))
-
-    def step():
-        opt.zero_grad(set_to_none=True)
-        loss, _, _ = rig(stack)
-        loss.backward()
-        opt.step()
-
+    step, _, _ = timing.parts_step(S, seed=3)
     for _ in range(3):
         step()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
@@ -108,9 +96,9 @@ def main(argv=None):
     if made:
         print("the prefetch thread's work, timed alone (ms a batch): " + ", ".join(f"{k} {v:.1f}" for k, v in made.items()))
     if not args.no_operators:
-        operator_profile(64, 32)
+        operator_profile(64)
         if cfg.small_size:
-            operator_profile(32, 32)
+            operator_profile(32)
     print(json.dumps({"loop_ms_per_step": round(step_ms, 2), **{k: round(v, 2) for k, v in {**per, **made}.items()}}))
 
 

@@ -82,8 +82,8 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     weights may have a batch of 1, shared by all B samples (`skinning.render_eq32`).
     free `(B, m)` bool: only these joints are corrected (None: all). `reseeding.split_gains` ranks splits with it.
     rest `(B, n, C, S, S)`: the moved layers of joints held fixed that `weights` and `tinv` leave out, as Eq. 3.2's sum
-    (`compose_layers` adds them before the composite): the same refinement as with those joints given and not free,
-    without rendering them at every step."""
+    (`skinning.render_eq32`'s `rest`): the same refinement as with those joints given and not free, without rendering
+    them at every step."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     if steps == 0:
@@ -104,22 +104,13 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     opt = torch.optim.Adam([delta], lr=lr)
     with torch.enable_grad():
         for _ in range(steps):
-            out = compose_layers(bind.detach(), w, transforms.compose(correction(delta), t0), composite, rest)
+            out = skinning.render_eq32(bind.detach(), w, transforms.compose(correction(delta), t0), check=False, composite=composite,
+                                       rest=rest)
             err = (out - targets).square().sum() / B  # a sum, so that Adam's epsilon stays far below the gradients
             opt.zero_grad()
             err.backward()
             opt.step()
     return transforms.compose(correction(delta.detach()), tinv)
-
-
-def compose_layers(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, composite: str = "sum",
-                   rest: torch.Tensor | None = None) -> torch.Tensor:
-    """`skinning.render_eq32` of `weights`' layers with `rest (B, n, C, S, S)` (other layers' moved sum, Eq. 3.2's) added
-    before the composite: the render of all the layers together. `rest` None: the plain render."""
-    if rest is None:
-        return skinning.render_eq32(bind, weights, tinv, check=False, composite=composite)
-    out = skinning.render_eq32(bind, weights, tinv, check=False) + rest  # (B, n, C, S, S) Eq. 3.2's sum of all layers
-    return out / out[:, :, 3:4].clamp_min(1.0) if composite == "normalized" else out
 
 
 def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "stacked",
@@ -230,5 +221,5 @@ def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", 
     return loss, {"recon": float(recon.detach()), "reg": float(reg.detach())}, out
 
 
-__all__ = ["procedure_a", "training_loss", "refine_transforms", "compose_layers", "channel_centres", "labels", "hard_weights",
+__all__ = ["procedure_a", "training_loss", "refine_transforms", "channel_centres", "labels", "hard_weights",
            "bind_foreground", "straight_colours", "l2", "random_small_motion", "warp_image", "ProcedureOutput", "REGULARIZERS"]

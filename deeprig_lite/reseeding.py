@@ -196,7 +196,7 @@ def split_gains(out: procedure.ProcedureOutput, stack: torch.Tensor, steps: int 
     def refined_error(w, tinv):  # (m·b,) the error per sample after refining the given joints over the rest
         t = procedure.refine_transforms(bind, w, tinv, targets, steps, lr, composite, rest=rest)
         with torch.no_grad():
-            return (procedure.compose_layers(bind, w, t, composite, rest) - targets).square().sum((1, 2, 3, 4))
+            return (skinning.render_eq32(bind, w, t, check=False, composite=composite, rest=rest) - targets).square().sum((1, 2, 3, 4))
 
     one = refined_error(own, t_own)  # the channel refined alone
     far = torch.stack([split_targets(w, fg, [(m, j)])[0] == m for j in range(m)])  # (m, b, S, S)

@@ -146,6 +146,7 @@ def render_eq32(
     weights_at: str = "source",
     check: bool = True,
     composite: str = "sum",
+    rest: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. 3.2 as the pipeline of Fig. 3-11 computes it: mask the bind image by each weight channel,
     warp each masked layer by `T_j⁻¹` with `grid_sample` (bilinear, zero outside), sum the layers.
@@ -178,6 +179,8 @@ def render_eq32(
                    adding, as a renderer that does not know their depth order best can. Elsewhere
                    it is the sum. See results/rig_quality.md: it makes the true parts a clearly
                    better fit than a wrong partition.
+    rest `(B, n, C, H, W)`: other layers' moved sum (Eq. 3.2's, rendered elsewhere), added before the composite: the
+    render of those layers and these together (`procedure.refine_transforms` moves a few layers over fixed others).
     """
     if check:
         _check_inputs(bind, weights, tinv, "tinv", shared=True)
@@ -195,6 +198,8 @@ def render_eq32(
         out = _eq32_sum(bind, weights, tinv.reshape(1, B * n, m, 2, 3), layout, weights_at).view(B, n, C, H, W)
     else:
         out = _eq32_sum(bind.expand(B, C, H, W), weights.expand(B, m, H, W), tinv, layout, weights_at)  # (B, n, C, H, W)
+    if rest is not None:
+        out = out + rest
     if composite == "normalized":
         out = out / out[:, :, 3:4].clamp_min(1.0)
     return out

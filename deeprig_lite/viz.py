@@ -46,14 +46,12 @@ def matched_palette(weights, parts) -> tuple:
     m = w.shape[0]
     P = max(int(par.max()) + 1, 1)
     match = metrics.match_channels(w, par, P)
-    colours = np.zeros((m, 3), dtype=np.float32)
     owned = {c: p for p, c in match["assignment"].items() if match["iou"][c, p] > 0}
-    pal = part_palette(P)
     unmatched = [c for c in range(m) if c not in owned]
-    for c, p in owned.items():
-        colours[c] = pal[p]
-    for k, c in enumerate(unmatched):  # greys from light to dark, so that two unmatched channels still differ
-        colours[c] = UNMATCHED * (1.25 - 0.5 * k / max(1, len(unmatched) - 1)) if len(unmatched) > 1 else UNMATCHED
+    colours = np.zeros((m, 3), dtype=np.float32)
+    colours[list(owned)] = part_palette(P)[list(owned.values())]
+    # greys from light to dark, so that two unmatched channels still differ
+    colours[unmatched] = UNMATCHED * (np.linspace(1.25, 0.75, len(unmatched)) if len(unmatched) > 1 else np.ones(1))[:, None]
     return colours.clip(0, 1), unmatched
 
 
