@@ -11,12 +11,18 @@ its votes and refitting each channel's transforms to the new labels (`procedure.
 layers (Wang & Adelson 1994) started from the trained rig's labels (`relabel`). It compares each pixel only with where each
 transform takes it: unlike the superpixels and the band's re-cut, it never assumes that colours bound the parts.
 
+The EM can only move pixels between the channels the rig has, with their transforms: a channel that holds two parts (a
+sleeve over the upper arm and the forearm) has one transform for both. `motion_splits` gives the rig's dead channels the
+far halves of the channels whose split most reduces the reconstruction error, and lets the EM refit both halves and move
+their boundary to where the motion changes (split-and-merge EM's split move, judged by the motion: round 28).
+
 `after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
 character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results
 round 25).
-The relabelled labels replace the rig's only where, with each labelling's transforms refitted, they reconstruct poses
-they were not made on better (`hard_fit`); then Network A is taught them pixel by pixel, and the superpixels and the band's
-re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).
+The relabelled labels (or the split ones, whichever fits better) replace the rig's only where, with each labelling's
+transforms refitted, they reconstruct poses they were not made on better (`hard_fit`); then Network A is taught them pixel
+by pixel, Network B moves each split channel as its source, and the superpixels and the band's re-cut (which read colour)
+are off in that rig (`KEPT_SETTINGS`).
 """
 
 import time
@@ -24,7 +30,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from . import procedure, skinning, transforms
+from . import procedure, reseeding, skinning, transforms
 
 ITERATIONS = 4  # EM rounds of `relabel` (on held-out poses the labels' part mIoU settles after 3-4)
 REFINE_STEPS = 10  # Adam steps of `procedure.refine_transforms` per round (from the last round's transforms)
@@ -37,7 +43,14 @@ CHECK_STEPS = 20  # refine_transforms steps per labelling in that comparison
 MARGIN = 0.03  # the relabelled labels are kept where their fit's error is at least this fraction below the rig's
 TEACH_STEPS = 100  # Adam steps teaching Network A the kept labels (agreement 0.97 with labels unlike its own, 64²)
 TEACH_LR = 3e-3
-SECONDS = 30.0  # a time budget ends training this much earlier with the event on (18-21 s at 64², 2 threads: round 25)
+B_STEPS = 100  # Adam steps of Network B on the kept labels' reconstruction afterwards (`refit_network_b`; round 28)
+B_LR = 1e-3
+SPLIT_ROUNDS = 6  # rounds of `motion_splits` after the relabelling (each splits as many channels as are dead)
+SPLIT_ITERATIONS = 2  # EM rounds of `relabel` after each round of splits
+GAIN_SAMPLES = 8  # samples whose reconstruction ranks the splits (`reseeding.split_gains`) ...
+GAIN_STEPS = 10  # ... with this many refinement steps
+MIN_SHARE = 0.01  # a channel winning less than this share of the character's pixels is dead: a split may take it
+SECONDS = 75.0  # a time budget ends training this much earlier with the event on (round 28)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 
 
@@ -109,6 +122,51 @@ def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, target
     return labels, tinv
 
 
+def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
+                  rounds: int = SPLIT_ROUNDS, iterations: int = SPLIT_ITERATIONS, composite: str = "normalized",
+                  say=None) -> tuple:
+    """Splits judged by motion: a channel that holds two parts has one transform for both, so the relabelling alone cannot
+    separate them (its far part has no transform of its own to vote for). Each round gives every dead channel (winning
+    < `MIN_SHARE` of the pixels) the far half of the live channel whose split gains most (`reseeding.split_gains`: the
+    reconstruction error that a transform of its own for the far half takes away, with the hard weights of `labels`),
+    starts its transforms as its source's, and runs `iterations` rounds of `relabel` so that both halves' transforms are
+    refitted to their pixels and the boundary moves to where the motion changes. A source whose split leaves either half
+    dead is not split again. bind `(1, C, S, S)`, labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets `(N, n, C, S, S)` ->
+    `(labels, tinv, origin)`, `origin (m,)` the channel whose transforms each channel started from (itself where it was
+    not split off): Network B's rows to give a split channel."""
+    inside = _inside(bind)  # (1, S, S)
+    N = len(targets)
+    stack = torch.cat([bind.expand(N, -1, -1, -1)[:, None], targets], 1)  # (N, n+1, C, S, S)
+    fg = procedure.bind_foreground(stack[:1])  # (1, 1, S, S)
+    origin, tried = torch.arange(m), set()
+    for k in range(rounds):
+        share = torch.bincount(labels[inside], minlength=m).to(bind.dtype) / inside.sum()  # (m,)
+        dead = [int(j) for j in torch.argsort(share) if share[j] < MIN_SHARE]
+        if not dead:
+            break
+        b = min(GAIN_SAMPLES, N)
+        hard = procedure.one_hot(labels, m, bind.dtype).expand(b, -1, -1, -1)  # (b, m, S, S)
+        gains = reseeding.split_gains(procedure.ProcedureOutput(None, hard, tinv[:b]), stack[:b], GAIN_STEPS, samples=b,
+                                       composite=composite)
+        gains[(share < 2 * MIN_SHARE) | torch.isin(torch.arange(m), torch.tensor(sorted(tried), dtype=torch.long))] = -torch.inf
+        sources = [int(j) for j in torch.argsort(gains, descending=True)[:len(dead)] if gains[j] > 0]
+        if not sources:
+            break
+        pairs = list(zip(dead, sources))
+        target, _ = reseeding.split_targets(procedure.one_hot(labels, m, bind.dtype), fg, pairs)  # (1, S, S)
+        labels = torch.where(inside, target, labels)
+        new, src = [d for d, _ in pairs], [s for _, s in pairs]
+        tinv = tinv.clone()
+        tinv[:, :, new] = tinv[:, :, src]
+        origin[new] = origin[src]
+        labels, tinv = relabel(bind, labels, tinv, targets, iterations, composite=composite)
+        share = torch.bincount(labels[inside], minlength=m).to(bind.dtype) / inside.sum()
+        tried |= {s for d, s in pairs if min(share[d], share[s]) < MIN_SHARE}
+        if say is not None:
+            say(f"  motion splits, round {k + 1} of {rounds}: (new, source) {pairs}")
+    return labels, tinv, origin
+
+
 def hard_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
              steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
     """How well the hard weights of `labels (1, S, S)` reconstruct `targets (N, n, C, S, S)` with their transforms refitted
@@ -138,13 +196,38 @@ def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_ST
     return float((got[fg] == target).float().mean())
 
 
-def after_training(rig, batch_stack, first: int, iterations: int = ITERATIONS, say=None) -> dict:
+def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: float = B_LR) -> float:
+    """`steps` Adam steps (an optimiser of its own) on Network B alone, on training batches `first`, `first + 1`, ... of
+    one character (`batch_stack(k)` -> `(B, n+1, C, S, S)`), towards the reconstruction (Eq. 3.3) with the weights the rig
+    now gives held fixed: the kept labels' channels, a split one's among them, get motions fitted to their pixels.
+    Returns the last batch's loss."""
+    net_b = rig.net_b
+    opt = torch.optim.Adam(net_b.parameters(), lr=lr)
+    loss = torch.zeros(())
+    with torch.no_grad():
+        stack = batch_stack(first)
+        w = rig.attachment_weights(stack[:1, 0])  # (1, m, S, S) the rig's weights, one character's
+        w = w[0] if isinstance(w, tuple) else w
+    with torch.enable_grad():
+        for k in range(steps):
+            stack = batch_stack(first + k) if k else stack
+            out = skinning.render_eq32(stack[:1, 0], w, net_b(stack), check=False, composite=rig.composite)  # (B, n, C, S, S)
+            loss = procedure.l2(out, stack[:, 1:])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    return float(loss.detach())
+
+
+def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
-    labels), in `iterations` rounds of `relabel`. `batch_stack(k)` gives training batch k as an input stack
-    `(B, n+1, C, S, S)` of the one character; the event reads batches `first`, `first + 1`, ... until it has `SAMPLES`
-    samples to relabel on and `CHECK_SAMPLES` more to judge on (a file with fewer repeats some). Returns what to log:
-    both labellings' fit, whether the relabelled labels were kept (`motion_kept`), how many pixels changed, the taught
-    agreement and the seconds."""
+    labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
+    training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the event reads batches `first`,
+    `first + 1`, ... until it has `SAMPLES` samples to relabel on and `CHECK_SAMPLES` more to judge on (a file with fewer
+    repeats some). Of the relabelled and the split labels, the one that fits the judging samples better replaces the rig's
+    where it fits them `MARGIN` better than the rig's own: Network A is taught it, and Network B's rows of each split
+    channel become its source's. Returns what to log: each labelling's fit, whether one was kept (`motion_kept`), the
+    splits kept (`motion_splits`, (channel, source) pairs), how many pixels changed, the taught agreement and the seconds."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
@@ -163,16 +246,37 @@ def after_training(rig, batch_stack, first: int, iterations: int = ITERATIONS, s
     m = w.shape[1]
     fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
     before = procedure.labels(w)  # (1, S, S)
-    labels, _ = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
+    labels, t = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
     fit_before = hard_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
     fit_after = hard_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    out = {"motion_fit_before": round(fit_before, 7), "motion_fit_relabelled": round(fit_after, 7)}
+    origin = torch.arange(m)
+    if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms
+        start = (labels, t) if fit_after < fit_before else (before, tinv[fit_on])
+        split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, say=say)
+        fit_split = hard_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
+        out["motion_fit_split"] = round(fit_split, 7)
+        if fit_split < fit_after:
+            labels, fit_after, origin = split, fit_split, split_origin
     fg = _inside(bind)[0]
-    out = {"motion_fit_before": round(fit_before, 7), "motion_fit_after": round(fit_after, 7),
-           "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
-           "motion_kept": fit_after < (1 - MARGIN) * fit_before}
+    moved = (origin != torch.arange(m)).nonzero()[:, 0].tolist()  # channels split off another's transforms
+    out.update({"motion_fit_after": round(fit_after, 7), "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
+                "motion_kept": fit_after < (1 - MARGIN) * fit_before, "motion_splits": [(j, int(origin[j])) for j in moved]})
     if out["motion_kept"]:
         use_kept_settings(rig)
         out["motion_taught"] = round(teach(rig.net_a, bind, labels), 4)
+        if moved:  # Network B moves each split channel as its source did (the transforms its split started from)
+            last, rows_new = reseeding.joint_rows(rig.net_b, moved)
+            _, rows_src = reseeding.joint_rows(rig.net_b, origin[moved].tolist())
+            for param in (last.weight, last.bias):
+                reseeding.copy_rows(param, None, rows_new, rows_src, 0.0, None)
+            if hasattr(rig.net_b, "prior_centres"):
+                with torch.no_grad():
+                    rig.net_b.prior_centres[moved] = rig.net_b.prior_centres[origin[moved]]
+        if B_STEPS:
+            out["motion_b_loss"] = round(refit_network_b(rig, batch_stack, k, B_STEPS), 7)
+    else:
+        out["motion_splits"] = []
     if say is not None:
         say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "
             f"{'kept' if out['motion_kept'] else 'not kept'}; {time.perf_counter() - t0:.0f} s")

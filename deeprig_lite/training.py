@@ -476,7 +476,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
     if cfg.events.motion and data.one_character:  # a file of one character's poses: relabel its weights by them
-        moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, cfg.events.motion, say)
+        moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, iterations=cfg.events.motion, say=say)
         if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
             moved = first_ranks(moved)
             if moved["motion_kept"]:

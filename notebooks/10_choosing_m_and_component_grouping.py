@@ -154,13 +154,41 @@ plt.show()
 # refitting each channel's transforms to the new labels (an EM of motion layers), and a per-character run keeps the result
 # only where it reconstructs poses it was not made on better (`grouping.after_training`; results/rig_quality.md, round 25, commit 853802a:
 # true transforms label a character's parts at 0.83–0.90 on every paint, a trained rig's at 0.39–0.58).
+#
+# The EM only moves pixels between the channels the rig has. A rig that gave the forearm to the upper arm's channel (one
+# sleeve over both) has no transform that follows the forearm, so no pose votes for it. `grouping.motion_splits` gives a
+# dead channel the far half of the channel whose split most lowers the reconstruction error (`reseeding.split_gains`),
+# starts it with its source's transforms, and lets the EM refit both halves: the boundary moves to where the motion
+# changes. Below: the true labels with the forearm merged into the upper arm and channel 4 dead, its transforms the
+# upper arm's.
+
+# %%
+merged = one["parts"][:1].clone()
+merged[one["parts"][:1] == 4] = 3  # the left forearm held by the upper arm's channel
+merged = merged.clamp_min(0)
+start = tinv[:12].clone()
+start[:, :, 4] = start[:, :, 3]  # channel 4 is dead: it moves as the upper arm does
+alone, _ = grouping.relabel(bind, merged, start, targets[:12], grouping.SPLIT_ITERATIONS)
+split, _, origin = grouping.motion_splits(bind, merged, start, targets[:12], 15, rounds=1)
+forearm = one["parts"][0] == 4
+share = lambda lab: float((lab[0][forearm] == 4).float().mean())
+print(f"the forearm's pixels in channel 4: merged {share(merged):.0%}, the EM alone {share(alone):.0%}, "
+      f"with the split {share(split):.0%} (channel 4 split off channel {int(origin[4])})")
+assert int(origin[4]) == 3 and share(split) > 0.5 and share(split) > share(alone) + 0.2  # the split, not the EM, gives it back
+fig, axs = viz.image_grid([viz.colorize_parts(one["parts"][0], bind[0, 3])]
+                          + [viz.colorize_weights(procedure.one_hot(lab, 15)[0], bind[0, 3],
+                                                  viz.matched_palette(procedure.one_hot(lab, 15)[0], one["parts"][0])[0])
+                             for lab in (merged, alone, split)],
+                          ["true parts", "forearm merged", "the EM alone", "motion split + EM"], size=2.6)
+plt.show()
 
 # %% [markdown]
 # ## Summary
 # - The sweep turns Fig. 5-2's qualitative procedure into numbers; the elbow rule needs no ground
 #   truth and is checked above against m* = 15.
 # - Channels that take disconnected parts are counted by `disconnected_channels`.
-# - Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5).
+# - Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5);
+#   a channel that holds two parts is split where the motion says so (`grouping.motion_splits`).
 #
 # ## Exercises
 # 1. Use "channels carrying mass at a large m" as the rule instead: what does it give here?

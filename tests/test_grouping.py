@@ -78,6 +78,77 @@ def test_relabel_gives_a_part_back_to_the_channel_whose_motion_it_follows(one_ch
     assert grouping.hard_fit(bind, parts.clamp_min(0), tinv, targets, m, steps=0) < grouping.hard_fit(bind, wrong, tinv, targets, m, steps=0)
 
 
+def test_motion_splits_give_a_dead_channel_the_part_a_merged_channel_holds_without_its_motion(one_character):
+    bind, targets, tinv = _stack(one_character, slice(0, 12))
+    parts = one_character["parts"][:1]  # (1, S, S)
+    merged = parts.clone()
+    merged[parts == 4] = 3  # the left forearm given to the upper arm's channel; channel 4 wins nothing (dead)
+    merged = merged.clamp_min(0)
+    start = tinv.clone()
+    start[:, :, 4] = start[:, :, 3]  # and its transforms are the upper arm's: nothing tells the forearm's motion yet
+    m, part4 = 15, parts[0] == 4
+    labels, refit, origin = grouping.motion_splits(bind, merged, start, targets, m, rounds=1)
+    assert origin.tolist() == [3 if j == 4 else j for j in range(m)]  # channel 4 split off channel 3, no other split
+    assert float((labels[0][part4] == 4).float().mean()) > 0.5
+    ideal = {k: v[:1] for k, v in one_character.items() if torch.is_tensor(v) and v.ndim > 1}
+    score = lambda lab: metrics.evaluate_weights(procedure.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
+    alone, _ = grouping.relabel(bind, merged, start, targets, grouping.SPLIT_ITERATIONS)  # the same EM without the split
+    assert float((labels[0][part4] == 4).float().mean()) > float((alone[0][part4] == 4).float().mean()) + 0.2
+    assert score(labels) > score(alone)  # (one colour: the EM also moves tied pixels elsewhere, with or without the split)
+    # its transforms were refitted to the forearm: they fit it better than the upper arm's it started from
+    err = grouping.residuals(bind, targets, refit)  # (N, n, m, S, S)
+    assert float(err[:, :, 4][..., part4].mean()) < float(err[:, :, 3][..., part4].mean())
+
+
+def test_motion_splits_leave_a_rig_without_dead_channels_as_it_is(one_character):
+    bind, targets, tinv = _stack(one_character, slice(0, 4))
+    labels = one_character["parts"][:1].clamp_min(0)
+    got, refit, origin = grouping.motion_splits(bind, labels, tinv, targets, 15)
+    assert torch.equal(got, labels) and torch.equal(refit, tinv) and torch.equal(origin, torch.arange(15))
+
+
+def test_the_motion_event_s_splits_give_network_b_each_split_channel_s_source_motion(one_character, monkeypatch):
+    from deeprig_lite.model import RigModel
+
+    for name, value in (("MARGIN", -10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 5), ("GAIN_SAMPLES", 2),
+                        ("GAIN_STEPS", 2), ("B_STEPS", 0)):
+        monkeypatch.setattr(grouping, name, value)  # always kept, cheap, and Network B not refitted afterwards
+    torch.manual_seed(0)
+    rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
+    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
+    with torch.no_grad():
+        before = rig.net_b(stack)  # (8, n, m, 2, 3)
+        dead = int((procedure.labels(rig.net_a(stack[:1, 0])) == torch.arange(15)[:, None, None]).sum((1, 2)).eq(0).sum())
+    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, splits=1)
+    assert dead > 0 and out["motion_kept"] and "motion_fit_split" in out
+    pairs = out["motion_splits"]
+    assert pairs and all(0 <= j < 15 and 0 <= s < 15 and j != s for j, s in pairs)
+    with torch.no_grad():
+        after = rig.net_b(stack)
+    for j, s in pairs:  # a split channel moves as its source did, which moves as before
+        torch.testing.assert_close(after[:, :, j], before[:, :, s])
+        torch.testing.assert_close(after[:, :, s], before[:, :, s])
+    others = [k for k in range(15) if k not in {j for j, _ in pairs}]
+    torch.testing.assert_close(after[:, :, others], before[:, :, others])
+
+
+def test_refit_network_b_fits_the_rig_s_weights_and_leaves_network_a_as_it_is():
+    from deeprig_lite.model import RigModel
+
+    torch.manual_seed(0)
+    s = characters.generate(16, characters.CharacterConfig(size=32, n=2), seed=5, same_character=True)
+    stack = torch.cat([s["bind"][:, None], s["targets"]], 1)  # (16, n+1, C, S, S)
+    rig = RigModel(recipes.TrainConfig(size=32, n=2, m=4, a_segments=0.0, a_band=0).resolved()).eval()
+    a_before = {k: v.clone() for k, v in rig.net_a.state_dict().items()}
+    loss = lambda: float(procedure.l2(rig.procedure(stack).output, stack[:, 1:]))
+    with torch.no_grad():
+        start = loss()
+    grouping.refit_network_b(rig, lambda k: stack[4 * (k % 4):4 * (k % 4) + 4], 0, steps=40, lr=3e-3)
+    with torch.no_grad():
+        assert loss() < 0.8 * start
+    torch.testing.assert_close(rig.net_a.state_dict(), a_before, rtol=0, atol=0)
+
+
 def test_teach_makes_network_a_give_the_labels_pixel_by_pixel(one_character):
     from deeprig_lite.networks import NetworkA
 
@@ -114,13 +185,14 @@ def test_a_per_character_run_keeps_the_relabelled_rig_with_its_settings_where_it
     res = training.train(cfg, tmp_path / "run", quiet=True)
     last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
     assert last["motion_kept"] is (margin < 0) and "motion_fit_after" in last
+    assert "motion_fit_split" in last and isinstance(last["motion_splits"], list)  # the splits were tried in the run
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     rig, c = runs.load_run(tmp_path / "run")
     assert c.a_segments == 5.0 and c.a_band == 2  # the run's own config ...
     test_bind = training.Batches(c).test["bind"]
     if margin < 0:  # ... the kept rig made without superpixels and the band, and it gives what the run's rig gave
         assert ck["kept"]["from"] == "motion relabelling" and ck["kept"]["settings"] == grouping.KEPT_SETTINGS
-        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_taught" in last
+        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_taught" in last and "motion_b_loss" in last
         audit = _colour_audit().variants(tmp_path / "run")[0]  # the audit compares it with the rig trained
         assert audit["no motion"].net_a.config.segments == 5.0 and audit["no motion"].band == 2
         torch.testing.assert_close(audit["no motion"].state_dict(), {k: v for k, v in ck["model"].items()})
@@ -139,3 +211,31 @@ def test_a_file_of_many_characters_skips_the_motion_event(tmp_path):
     records = [json.loads(line) for line in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
     assert records and not any("motion_kept" in r for r in records)
     assert torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["kept"]["from"] == "last step"
+
+
+def test_motion_event_benchmark_pairs_the_event_before_and_now_on_one_run_s_trained_rig(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("GAIN_SAMPLES", 2)):
+        monkeypatch.setattr(grouping, name, value)
+    data = tmp_path / "one.npz"
+    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
+    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
+    training.train(recipes.TrainConfig(data=str(data), epochs=1, test_fraction=0.2, **{**base, "events": dict(splits=0, recuts=0, motion=1)}),
+                   tmp_path / "run", quiet=True)
+    spec = importlib.util.spec_from_file_location("motion_event", ROOT / "benchmarks" / "motion_event.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setitem(module.VARIANTS, "now", dict(splits=1, b_steps=3))
+    module.main([str(tmp_path / "run"), "--figure", str(tmp_path / "w.png"), "--out", str(tmp_path / "rows.jsonl")])
+    row = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert row == json.loads((tmp_path / "rows.jsonl").read_text())
+    for k in ("trained", "before", "now"):
+        assert row[k]["mse"] > 0 and 0 <= row[k]["part_miou"] <= 1 and "rig_psnr_gap" in row[k]
+    assert row["before"]["splits"] == [] and isinstance(row["now"]["kept"], bool)
+    assert grouping.B_STEPS == 3  # the variants leave the module's setting as they found it
+    assert (tmp_path / "w.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="one character's file"):
+        stream = tmp_path / "stream"
+        training.train(recipes.TrainConfig(max_steps=2, **SMALL), stream, quiet=True)
+        module.main([str(stream)])

@@ -1,0 +1,117 @@
+"""The motion event after a per-character run, paired on the run's own trained rig: as it was before the splits (the
+relabelling alone, round 25) and as it ships (with `grouping.motion_splits` and Network B's refit, round 28).
+
+    python benchmarks/motion_event.py RUN_DIR [RUN_DIR ...] [--figure weights.png] [--out rows.jsonl]
+
+RUN_DIR is a run on one character's dataset file (`deeprig-lite train --data`, `benchmarks/rig_quality.py --out`). Its
+checkpoint's last training step (the rig before any event) gets the event twice, on the same samples. Each variant is
+judged by the held-out reconstruction MSE of the run's test split (Network B through Eq. 3.2's renderer) and, where the
+file has ground-truth parts (Dataset A), by `benchmarks/rig_quality.py`'s figures: held-out part mIoU, grouped channels,
+the MSE over the true-parts ceiling, and the rig PSNR gap to idealised weights on 320 novel poses. Real footage (Dataset B)
+has no ground truth: its MSE and the weights figure (`--figure`: the bind image and each variant's labels) are what can
+be compared. One JSON line per run.
+"""
+
+import argparse
+import copy
+import importlib.util
+import json
+import time
+from pathlib import Path
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import torch
+
+from deeprig_lite import dataset, grouping, procedure, runs, viz
+from deeprig_lite.model import RigModel
+
+
+def _rig_quality():
+    spec = importlib.util.spec_from_file_location("rig_quality", Path(__file__).with_name("rig_quality.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+VARIANTS = {"before": dict(splits=0, b_steps=0), "now": dict(splits=grouping.SPLIT_ROUNDS, b_steps=grouping.B_STEPS)}
+
+
+def trained_rig(run_dir):
+    """The rig of a run's last training step (before any event after training), its config and the dataset arrays."""
+    _, cfg = runs.load_run(run_dir)
+    if not cfg.data:
+        raise SystemExit(f"{run_dir}: the motion event is for runs on one character's file; this run streamed Dataset A")
+    ck = torch.load(Path(run_dir) / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    rig = RigModel(cfg, in_channels=ck.get("in_channels", 4))
+    rig.load_state_dict(ck["model"])
+    return rig.eval(), cfg, dataset.load(cfg.data)
+
+
+def event(rig, cfg, arrays, splits: int, b_steps: int) -> tuple:
+    """A copy of `rig` after the motion event with `splits` rounds of splits and `b_steps` of Network B's refit, on the run's
+    training samples in order (batches of the run's size); returns the rig and the event's log."""
+    train_idx, _ = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
+
+    def batch_stack(k):
+        s = dataset.to_tensors(arrays, [train_idx[(k * cfg.batch_size + i) % len(train_idx)] for i in range(cfg.batch_size)])
+        return torch.cat([s["bind"][:, None], s["targets"]], 1)
+
+    rig = copy.deepcopy(rig)
+    steps, grouping.B_STEPS = grouping.B_STEPS, b_steps
+    try:
+        out = grouping.after_training(rig, batch_stack, 0, iterations=cfg.events.motion or grouping.ITERATIONS, splits=splits)
+    finally:
+        grouping.B_STEPS = steps
+    return rig.eval(), out
+
+
+def figures(rig, cfg, arrays, rq) -> dict:
+    """Held-out MSE, and with ground truth the benchmark's per-character figures."""
+    test = rq.character_test_set(cfg.data, cfg.test_fraction, cfg.seed)
+    stack = torch.cat([test["bind"][:, None], test["targets"]], 1)
+    with torch.no_grad():
+        out = {"mse": round(float(procedure.l2(rig.procedure(stack).output, test["targets"])), 7)}
+    if "parts" in test:
+        f = rq.character_figures(rig, test)
+        meta = arrays["meta"]
+        g = rq.character_rig_figures(rig, cfg.size, meta["seed"], 320, meta["params"].get("paint", "parts"))
+        out.update({"part_miou": round(f["part_miou"], 4), "grouped": f["grouped"], "mse_ratio": round(f["mse"] / f["ceiling_mse"], 3),
+                    "rig_psnr_gap": round(g["ideal_psnr"] - g["rig_psnr"], 3)})
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="run directories on one character's file")
+    ap.add_argument("--figure", help="write the bind image and each variant's labels here (one row per run)")
+    ap.add_argument("--out", help="append the JSON lines to this file too")
+    args = ap.parse_args(argv)
+    rq = _rig_quality()
+    panels, titles = [], []
+    for run in args.runs:
+        rig, cfg, arrays = trained_rig(run)
+        row = {"run": str(run), "paint": arrays["meta"].get("params", {}).get("paint"), "trained": figures(rig, cfg, arrays, rq)}
+        bind = dataset.to_tensors(arrays, [0])["bind"]
+        with torch.no_grad():
+            weights = {"trained": rig.attachment_weights(bind)}
+        for name, v in VARIANTS.items():
+            t0 = time.perf_counter()
+            moved, log = event(rig, cfg, arrays, **v)
+            row[name] = {**figures(moved, cfg, arrays, rq), "kept": log["motion_kept"], "splits": log["motion_splits"],
+                         "seconds": round(time.perf_counter() - t0, 1)}
+            with torch.no_grad():
+                weights[name] = moved.attachment_weights(bind)
+        print(json.dumps(row), flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+        panels += [viz.to_display(bind[0])] + [viz.colorize_weights(procedure.hard_weights(w)[0], bind[0, 3]) for w in weights.values()]
+        titles += [Path(run).name] + [f"{k}: MSE {row[k]['mse'] * 1e3:.2f}e-3" for k in weights]
+    if args.figure:
+        fig, _ = viz.image_grid(panels, titles, ncols=4, size=2.4)
+        fig.savefig(args.figure, dpi=100, bbox_inches="tight")
+        print(f"wrote {args.figure}")
+
+
+if __name__ == "__main__":
+    main()
