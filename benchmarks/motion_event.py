@@ -1,7 +1,7 @@
 """The motion event after a per-character run, paired on the run's own trained rig: as it was before the splits (the
 relabelling alone, round 25) and as it ships (with `grouping.motion_splits` and Network B's refit, round 28).
 
-    python benchmarks/motion_event.py RUN_DIR [RUN_DIR ...] [--figure weights.png] [--out rows.jsonl]
+    python benchmarks/motion_event.py RUN_DIR [RUN_DIR ...] [--figure weights.png] [--out rows.jsonl] [--first 0 40 80]
 
 RUN_DIR is a run on one character's dataset file (`deeprig-lite train --data`, `benchmarks/rig_quality.py --out`). Its
 checkpoint's last training step (the rig before any event) gets the event twice, on the same samples. Each variant is
@@ -9,7 +9,8 @@ judged by the held-out reconstruction MSE of the run's test split (Network B thr
 file has ground-truth parts (Dataset A), by `benchmarks/rig_quality.py`'s figures: held-out part mIoU, grouped channels,
 the MSE over the true-parts ceiling, and the rig PSNR gap to idealised weights on 320 novel poses. Real footage (Dataset B)
 has no ground truth: its MSE and the weights figure (`--figure`: the bind image and each variant's labels) are what can
-be compared. One JSON line per run.
+be compared. One JSON line per run and draw: `--first` K starts the event's samples at training batch K (a draw of the
+event's own noise; the variants of one draw read the same samples).
 """
 
 import argparse
@@ -47,9 +48,9 @@ def trained_rig(run_dir):
     return rig.eval(), cfg, dataset.load(cfg.data)
 
 
-def event(rig, cfg, arrays, splits: int, b_steps: int) -> tuple:
+def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0) -> tuple:
     """A copy of `rig` after the motion event with `splits` rounds of splits and `b_steps` of Network B's refit, on the run's
-    training samples in order (batches of the run's size); returns the rig and the event's log."""
+    training samples in order from batch `first` (batches of the run's size); returns the rig and the event's log."""
     train_idx, _ = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
 
     def batch_stack(k):
@@ -59,7 +60,7 @@ def event(rig, cfg, arrays, splits: int, b_steps: int) -> tuple:
     rig = copy.deepcopy(rig)
     steps, grouping.B_STEPS = grouping.B_STEPS, b_steps
     try:
-        out = grouping.after_training(rig, batch_stack, 0, iterations=cfg.events.motion or grouping.ITERATIONS, splits=splits)
+        out = grouping.after_training(rig, batch_stack, first, iterations=cfg.events.motion or grouping.ITERATIONS, splits=splits)
     finally:
         grouping.B_STEPS = steps
     return rig.eval(), out
@@ -85,28 +86,31 @@ def main(argv=None):
     ap.add_argument("runs", nargs="+", help="run directories on one character's file")
     ap.add_argument("--figure", help="write the bind image and each variant's labels here (one row per run)")
     ap.add_argument("--out", help="append the JSON lines to this file too")
+    ap.add_argument("--first", type=int, nargs="+", default=[0], help="training batches the event's samples start at (draws)")
     args = ap.parse_args(argv)
     rq = _rig_quality()
     panels, titles = [], []
     for run in args.runs:
         rig, cfg, arrays = trained_rig(run)
-        row = {"run": str(run), "paint": arrays["meta"].get("params", {}).get("paint"), "trained": figures(rig, cfg, arrays, rq)}
+        trained = figures(rig, cfg, arrays, rq)
         bind = dataset.to_tensors(arrays, [0])["bind"]
-        with torch.no_grad():
-            weights = {"trained": rig.attachment_weights(bind)}
-        for name, v in VARIANTS.items():
-            t0 = time.perf_counter()
-            moved, log = event(rig, cfg, arrays, **v)
-            row[name] = {**figures(moved, cfg, arrays, rq), "kept": log["motion_kept"], "splits": log["motion_splits"],
-                         "seconds": round(time.perf_counter() - t0, 1)}
+        for first in args.first:
+            row = {"run": str(run), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first, "trained": trained}
             with torch.no_grad():
-                weights[name] = moved.attachment_weights(bind)
-        print(json.dumps(row), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(row) + "\n")
-        panels += [viz.to_display(bind[0])] + [viz.colorize_weights(procedure.hard_weights(w)[0], bind[0, 3]) for w in weights.values()]
-        titles += [Path(run).name] + [f"{k}: MSE {row[k]['mse'] * 1e3:.2f}e-3" for k in weights]
+                weights = {"trained": rig.attachment_weights(bind)}
+            for name, v in VARIANTS.items():
+                t0 = time.perf_counter()
+                moved, log = event(rig, cfg, arrays, **v, first=first)
+                row[name] = {**figures(moved, cfg, arrays, rq), "kept": log["motion_kept"], "splits": log["motion_splits"],
+                             "seconds": round(time.perf_counter() - t0, 1)}
+                with torch.no_grad():
+                    weights[name] = moved.attachment_weights(bind)
+            print(json.dumps(row), flush=True)
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+            panels += [viz.to_display(bind[0])] + [viz.colorize_weights(procedure.hard_weights(w)[0], bind[0, 3]) for w in weights.values()]
+            titles += [f"{Path(run).name} ({first})"] + [f"{k}: MSE {row[k]['mse'] * 1e3:.2f}e-3" for k in weights]
     if args.figure:
         fig, _ = viz.image_grid(panels, titles, ncols=4, size=2.4)
         fig.savefig(args.figure, dpi=100, bbox_inches="tight")
