@@ -26,7 +26,6 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
 from deeprig_lite import dataset, metrics, runs
-from deeprig_lite.model import RigModel
 
 
 def _rig_quality():
@@ -52,9 +51,7 @@ def variants(run_dir) -> dict:
         plain.band = 0
         out["no events, no band"] = plain
     if ck["kept"]["from"] == "motion relabelling":
-        trained = RigModel(cfg, in_channels=ck.get("in_channels", 4))
-        trained.load_state_dict(ck["model"])
-        out["no motion"] = trained
+        out["no motion"] = runs.load_run(run_dir, trained=True)[0]
     if kept.net_a.config.segments > 0:
         flat = copy.deepcopy(no_band)
         flat.net_a.config.segments = 0.0

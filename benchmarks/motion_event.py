@@ -24,7 +24,6 @@ import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
 from deeprig_lite import dataset, grouping, procedure, runs, viz
-from deeprig_lite.model import RigModel
 
 
 def _rig_quality():
@@ -39,13 +38,10 @@ VARIANTS = {"before": dict(splits=0, b_steps=0), "now": dict(splits=grouping.SPL
 
 def trained_rig(run_dir):
     """The rig of a run's last training step (before any event after training), its config and the dataset arrays."""
-    _, cfg = runs.load_run(run_dir)
-    if not cfg.data:
+    if not runs.read_config(run_dir).data:
         raise SystemExit(f"{run_dir}: the motion event is for runs on one character's file; this run streamed Dataset A")
-    ck = torch.load(Path(run_dir) / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
-    rig = RigModel(cfg, in_channels=ck.get("in_channels", 4))
-    rig.load_state_dict(ck["model"])
-    return rig.eval(), cfg, dataset.load(cfg.data)
+    rig, cfg = runs.load_run(run_dir, trained=True)
+    return rig, cfg, dataset.load(cfg.data)
 
 
 def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0) -> tuple:
@@ -58,11 +54,8 @@ def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0) -> tuple:
         return torch.cat([s["bind"][:, None], s["targets"]], 1)
 
     rig = copy.deepcopy(rig)
-    steps, grouping.B_STEPS = grouping.B_STEPS, b_steps
-    try:
-        out = grouping.after_training(rig, batch_stack, first, iterations=cfg.events.motion or grouping.ITERATIONS, splits=splits)
-    finally:
-        grouping.B_STEPS = steps
+    out = grouping.after_training(rig, batch_stack, first, iterations=cfg.events.motion or grouping.ITERATIONS, splits=splits,
+                                  b_steps=b_steps)
     return rig.eval(), out
 
 
@@ -94,10 +87,11 @@ def main(argv=None):
         rig, cfg, arrays = trained_rig(run)
         trained = figures(rig, cfg, arrays, rq)
         bind = dataset.to_tensors(arrays, [0])["bind"]
+        with torch.no_grad():
+            trained_weights = rig.attachment_weights(bind)
         for first in args.first:
             row = {"run": str(run), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first, "trained": trained}
-            with torch.no_grad():
-                weights = {"trained": rig.attachment_weights(bind)}
+            weights = {"trained": trained_weights}
             for name, v in VARIANTS.items():
                 t0 = time.perf_counter()
                 moved, log = event(rig, cfg, arrays, **v, first=first)

@@ -139,8 +139,9 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     stack = torch.cat([bind.expand(N, -1, -1, -1)[:, None], targets], 1)  # (N, n+1, C, S, S)
     fg = procedure.bind_foreground(stack[:1])  # (1, 1, S, S)
     origin, tried = torch.arange(m), set()
+    shares = lambda lab: torch.bincount(lab[inside], minlength=m).to(bind.dtype) / inside.sum()  # (m,) pixels won
+    share = shares(labels)
     for k in range(rounds):
-        share = torch.bincount(labels[inside], minlength=m).to(bind.dtype) / inside.sum()  # (m,)
         dead = [int(j) for j in torch.argsort(share) if share[j] < MIN_SHARE]
         if not dead:
             break
@@ -148,7 +149,8 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
         hard = procedure.one_hot(labels, m, bind.dtype).expand(b, -1, -1, -1)  # (b, m, S, S)
         gains = reseeding.split_gains(procedure.ProcedureOutput(None, hard, tinv[:b]), stack[:b], GAIN_STEPS, samples=b,
                                        composite=composite)
-        gains[(share < 2 * MIN_SHARE) | torch.isin(torch.arange(m), torch.tensor(sorted(tried), dtype=torch.long))] = -torch.inf
+        gains[share < 2 * MIN_SHARE] = -torch.inf
+        gains[sorted(tried)] = -torch.inf
         sources = [int(j) for j in torch.argsort(gains, descending=True)[:len(dead)] if gains[j] > 0]
         if not sources:
             break
@@ -160,7 +162,7 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
         tinv[:, :, new] = tinv[:, :, src]
         origin[new] = origin[src]
         labels, tinv = relabel(bind, labels, tinv, targets, iterations, composite=composite)
-        share = torch.bincount(labels[inside], minlength=m).to(bind.dtype) / inside.sum()
+        share = shares(labels)
         tried |= {s for d, s in pairs if min(share[d], share[s]) < MIN_SHARE}
         if say is not None:
             say(f"  motion splits, round {k + 1} of {rounds}: (new, source) {pairs}")
@@ -219,15 +221,17 @@ def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: floa
     return float(loss.detach())
 
 
-def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS, say=None) -> dict:
+def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,
+                   b_steps: int | None = None, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
     labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
     training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the event reads batches `first`,
     `first + 1`, ... until it has `SAMPLES` samples to relabel on and `CHECK_SAMPLES` more to judge on (a file with fewer
     repeats some). Of the relabelled and the split labels, the one that fits the judging samples better replaces the rig's
-    where it fits them `MARGIN` better than the rig's own: Network A is taught it, and Network B's rows of each split
-    channel become its source's. Returns what to log: each labelling's fit, whether one was kept (`motion_kept`), the
-    splits kept (`motion_splits`, (channel, source) pairs), how many pixels changed, the taught agreement and the seconds."""
+    where it fits them `MARGIN` better than the rig's own: Network A is taught it, Network B's rows of each split channel
+    become its source's, then Network B is refitted (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). Returns what to
+    log: each labelling's fit, whether one was kept (`motion_kept`), the splits kept (`motion_splits`, (channel, source)
+    pairs), how many pixels changed, the taught agreement and the seconds."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
@@ -260,23 +264,17 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
             labels, fit_after, origin = split, fit_split, split_origin
     fg = _inside(bind)[0]
     moved = (origin != torch.arange(m)).nonzero()[:, 0].tolist()  # channels split off another's transforms
+    kept = fit_after < (1 - MARGIN) * fit_before
     out.update({"motion_fit_after": round(fit_after, 7), "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
-                "motion_kept": fit_after < (1 - MARGIN) * fit_before, "motion_splits": [(j, int(origin[j])) for j in moved]})
-    if out["motion_kept"]:
+                "motion_kept": kept, "motion_splits": [(j, int(origin[j])) for j in moved] if kept else []})
+    if kept:
         use_kept_settings(rig)
         out["motion_taught"] = round(teach(rig.net_a, bind, labels), 4)
         if moved:  # Network B moves each split channel as its source did (the transforms its split started from)
-            last, rows_new = reseeding.joint_rows(rig.net_b, moved)
-            _, rows_src = reseeding.joint_rows(rig.net_b, origin[moved].tolist())
-            for param in (last.weight, last.bias):
-                reseeding.copy_rows(param, None, rows_new, rows_src, 0.0, None)
-            if hasattr(rig.net_b, "prior_centres"):
-                with torch.no_grad():
-                    rig.net_b.prior_centres[moved] = rig.net_b.prior_centres[origin[moved]]
-        if B_STEPS:
-            out["motion_b_loss"] = round(refit_network_b(rig, batch_stack, k, B_STEPS), 7)
-    else:
-        out["motion_splits"] = []
+            reseeding.copy_joints(rig.net_b, None, moved, origin[moved].tolist())
+        b_steps = B_STEPS if b_steps is None else b_steps
+        if b_steps:
+            out["motion_b_loss"] = round(refit_network_b(rig, batch_stack, k, b_steps), 7)
     if say is not None:
         say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "
             f"{'kept' if out['motion_kept'] else 'not kept'}; {time.perf_counter() - t0:.0f} s")

@@ -116,15 +116,21 @@ def reseed_dead_channels(rig, opt, share: torch.Tensor, blame, min_share: float 
     a = rig.net_a.weights_out
     copy_rows(a.weight, opt, dst, src, noise, g)
     copy_rows(a.bias, opt, dst, src, 0.0, g)
-    b = rig.net_b
-    last, rows_d = joint_rows(b, dst)
-    _, rows_s = joint_rows(b, src)
-    copy_rows(last.weight, opt, rows_d, rows_s, noise, g)
-    copy_rows(last.bias, opt, rows_d, rows_s, 0.0, g)
-    if isinstance(b, networks.KeypointNetworkB):
-        with torch.no_grad():
-            b.prior_centres[dst] = b.prior_centres[src] + noise * torch.randn(len(dst), 2, generator=g)
+    copy_joints(rig.net_b, opt, dst, src, noise, g)
     return pairs
+
+
+def copy_joints(net_b, opt, dst: list, src: list, noise: float = 0.0, generator=None) -> None:
+    """Network B moves joints `dst` as it moves `src`: their rows of its output layer (`joint_rows`) and, in the keypoint
+    design, their keypoints' prior centres are copied (+ `noise` as `copy_rows` adds it), `opt`'s Adam moments too."""
+    last, rows_d = joint_rows(net_b, dst)
+    _, rows_s = joint_rows(net_b, src)
+    copy_rows(last.weight, opt, rows_d, rows_s, noise, generator)
+    copy_rows(last.bias, opt, rows_d, rows_s, 0.0, generator)
+    if isinstance(net_b, networks.KeypointNetworkB):
+        with torch.no_grad():
+            centres = net_b.prior_centres[src]
+            net_b.prior_centres[dst] = centres + noise * torch.randn(len(dst), 2, generator=generator) if noise > 0 else centres
 
 
 def principal_axis(weights: torch.Tensor, fg: torch.Tensor, j: int, lab: torch.Tensor | None = None) -> tuple:

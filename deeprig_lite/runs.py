@@ -168,16 +168,18 @@ def framing(run_dir, cfg: TrainConfig) -> dict:
     return images.framing_of(characters.generate(64, characters.CharacterConfig(size=cfg.size), seed=0)["bind"])
 
 
-def load_run(run_dir, device="cpu") -> tuple:
+def load_run(run_dir, device="cpu", trained: bool = False) -> tuple:
     """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel` (made
     with the settings the checkpoint keeps beside it, where an event changed them: `grouping.KEPT_SETTINGS`); the config
-    is the run's own."""
+    is the run's own. With `trained`, the rig of the last training step instead (before any event after training, with the
+    run's own settings)."""
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
     ck = _read(run_dir / "checkpoints" / "last.pt")
-    rig = RigModel(replace(cfg, **ck.get("kept", {}).get("settings", {})), in_channels=ck.get("in_channels", 4))
+    settings = {} if trained else ck.get("kept", {}).get("settings", {})
+    rig = RigModel(replace(cfg, **settings), in_channels=ck.get("in_channels", 4))
     try:
-        rig.load_state_dict(kept(ck)[0])
+        rig.load_state_dict(ck["model"] if trained else kept(ck)[0])
     except RuntimeError as e:  # a config.json edited or copied from another run
         first = str(e).strip().splitlines()
         raise TrainingError(f"{run_dir}: the checkpoint does not fit the run's config.json ({first[-1].strip() if first else e})") from e
