@@ -23,6 +23,7 @@ class RigModel(nn.Module):
         self.net_b = networks.make_network_b(m=cfg.m, n=cfg.n, in_channels=in_channels, transform=cfg.transform,
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.band = cfg.a_band  # the radius of the band's re-cut of the weights (`attachment_weights(band=True)`)
+        self.gate = cfg.a_gate  # the pooling gate of those weights (`networks.pooling_gate`; 0: always pooled)
         self.composite = cfg.composite
         if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
             warnings.warn("opaque (3-channel) images carry no coverage to normalise by: using Eq. 3.2's sum", stacklevel=2)
@@ -30,14 +31,21 @@ class RigModel(nn.Module):
 
     def attachment_weights(self, bind: torch.Tensor, band: bool = True):
         """Network A's weights of `bind (B, C, S, S)` -> `(B, m, S, S)` (with a mask head, `(weights, mask)`); with `band`,
-        in eval mode, the boundary band re-cut by colour (`refinement.band_recut`, where this rig has a radius). Training
-        and the events after training read Network A's own weights (`band=False`)."""
-        a = self.net_a(bind)
-        if not (band and self.band and not self.training):
-            return a
-        if isinstance(a, tuple):
-            return refinement.band_recut(bind, a[0], self.band), a[1]
-        return refinement.band_recut(bind, a, self.band)
+        in eval mode, the weights a finished rig gives: pooled over superpixels only where that agrees with the network's
+        own per-pixel labels (`networks.pooling_gate`, where this rig has a gate), then the boundary band re-cut by colour
+        (`refinement.band_recut`, where this rig has a radius). Training and the events after training read Network A's own
+        weights (`band=False`)."""
+        if not (band and not self.training):
+            return self.net_a(bind)
+        recut = (lambda w: refinement.band_recut(bind, w, self.band)) if self.band else (lambda w: w)
+        if self.net_a.config.segments > 0 and self.gate:
+            pooled, own, mask = self.net_a.pooled_and_own(bind)  # (B, m, S, S) twice, (B, 1, S, S) or None
+            w = networks.pooling_gate(bind, recut(pooled), recut(own), self.gate)
+        else:
+            a = self.net_a(bind)
+            w, mask = a if isinstance(a, tuple) else (a, None)
+            w = recut(w)
+        return w if mask is None else (w, mask)
 
     def procedure(self, stack: torch.Tensor, band: bool = True) -> procedure.ProcedureOutput:
         """Procedure A (Fig. 3-12) with this rig's networks and compositing; with `band`, in eval mode, on the weights the rig

@@ -97,6 +97,19 @@ def bind_segments(bind: torch.Tensor, scale: float = 5.0) -> torch.Tensor:
     return torch.stack(out).to(bind.device)  # (B, S, S)
 
 
+def pooling_gate(bind: torch.Tensor, pooled: torch.Tensor, own: torch.Tensor, gate: float) -> torch.Tensor:
+    """Per character, the pooled weights `pooled (B, m, S, S)` where the superpixels agree with Network A's own per-pixel
+    weights `own (B, m, S, S)`, else `own` (logits work alike): the superpixels apply where colour bounds the parts, and the
+    image shows whether it does through the network itself. Where pooling changes the largest channel of more than `gate`
+    of the character's pixels (alpha > 0.5 of `bind (B, C, S, S)`; every pixel of an opaque RGB image), its superpixels cut
+    across what the network found: a garment over several parts, a character of one colour. Compared after the band's
+    re-cut of each (round 29: on held-out characters pooling then changes 1-8 % of a parts-painted character's labels, 8-16 %
+    of a clothed one's, 17-31 % of a one-colour one's; before it, 8-13 % of a parts-painted one's)."""
+    inside = bind[:, 3] > 0.5 if bind.shape[1] == 4 else torch.ones_like(bind[:, 0], dtype=torch.bool)  # (B, S, S)
+    changed = ((pooled.argmax(1) != own.argmax(1)) & inside).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)  # (B,)
+    return torch.where((changed > gate)[:, None, None, None], own, pooled)
+
+
 def segment_mean(z: torch.Tensor, segments: torch.Tensor) -> torch.Tensor:
     """Average `z (B, k, S, S)` over each segment of `segments (B, S, S)` (distinct ids across the batch):
     every pixel gets its segment's mean; the gradient spreads evenly over the segment."""
@@ -202,6 +215,16 @@ class NetworkA(nn.Module):
         if self.config.mask:
             return weights, torch.sigmoid(z[:, m:])
         return weights
+
+    def pooled_and_own(self, bind: torch.Tensor) -> tuple:
+        """One pass of a pooling network: `(pooled, own, mask)`, its weights `(B, m, S, S)` with the logits averaged over the
+        superpixels (what `forward` gives) and without (per pixel), and the mask `(B, 1, S, S)` (None without a mask head).
+        `model.RigModel.attachment_weights` chooses between them per character (`pooling_gate`)."""
+        z = self.logits(bind)
+        m = self.config.m
+        act = (lambda x: torch.softmax(x, 1)) if self.config.activation == "softmax" else torch.sigmoid
+        mask = torch.sigmoid(z[:, m:]) if self.config.mask else None
+        return act(self.weight_logits(z[:, :m], bind)), act(z[:, :m]), mask
 
     def weight_logits(self, z: torch.Tensor, bind: torch.Tensor) -> torch.Tensor:
         """What the softmax reads: the m weight logits `z (B, m, S, S)` averaged over the bind image's

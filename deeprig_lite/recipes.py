@@ -47,7 +47,7 @@ RECIPES = {
     # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2 (Eq. 3.3), random initial transforms, Network B
     # regressing the transforms from the whole stack, Eq. 3.2's sum
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", b_design="regress", b_read_size=0,
-                   composite="sum", a_segments=0.0, a_band=0, small_size=0, small_until=0.0, ema=0.0,
+                   composite="sum", a_segments=0.0, a_band=0, a_gate=0.0, small_size=0, small_until=0.0, ema=0.0,
                    reseed=dict(every=0, until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
                    events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0)),
     # ours (results/rig_quality.md's summary page has each step's measured gain): Network B finds a keypoint and an
@@ -55,17 +55,19 @@ RECIPES = {
     # layers average (the normalized composite), Network A's logits averaged over the bind image's superpixels, a 32²
     # size curriculum for the first half of a streamed run, dead channels re-seeded every 50 steps as taught splits
     # ranked by gain and judged from half the run on, the rig kept is the moving average of the weights once
-    # re-seeding ends, then the events after training, and the kept rig re-cuts its boundary band by colour
+    # re-seeding ends, then the events after training, and the kept rig re-cuts its boundary band by colour and pools a
+    # character only where the pooling agrees with the network's own labels (the pooling gate)
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", b_design="keypoints", b_read_size=32,
-                  composite="normalized", a_segments=5.0, a_band=4, small_size=32, small_until=0.5, ema=0.98,
+                  composite="normalized", a_segments=5.0, a_band=4, a_gate=0.1, small_size=32, small_until=0.5, ema=0.98,
                   reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5, trial_from=0.5),
                   events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5, motion=0)),
 }
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh characters:
 # no size curriculum, splits by blamed error (every event is at full size there), untaught, never undone, re-seeding
-# until half the run, no moving average, and after training not the colour events but the motion relabelling, on a file of
-# one character's poses (`grouping`; results/rig_quality.md, round 25)
-FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0,
+# until half the run, no moving average, after training not the colour events but the motion relabelling, on a file of
+# one character's poses (`grouping`; results/rig_quality.md, round 25), and no pooling gate (round 29: level there, the motion
+# event decides which pixels go together)
+FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0, a_gate=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
                            events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=4))}
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
@@ -80,7 +82,8 @@ LADDER = [
     ("+ re-seeding (taught splits by gain, trials)", dict(reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5,
                                                                        trial_from=0.5))),
     ("+ weight averaging", dict(ema=0.98)),
-    ("+ events after training, band re-cut", dict(events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5), a_band=4)),
+    ("+ events after training, band re-cut, pooling gate", dict(events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5),
+                                                             a_band=4, a_gate=0.1)),
 ]
 
 
@@ -125,6 +128,8 @@ class TrainConfig:
     a_segments: float | None = None  # > 0: Network A's logits averaged over the bind image's superpixels of this scale
     a_band: int | None = None  # > 0: the kept rig re-cuts its weights' boundary band by colour within this radius
     # (refinement.band_recut; 0 = off)
+    a_gate: float | None = None  # > 0: the kept rig pools a character only where that changes at most this share of its labels
+    # (networks.pooling_gate; 0 = always pooled)
     b_design: str | None = None  # Network B: "regress" (the thesis) or "keypoints" (networks.KeypointNetworkB)
     b_read_size: int | None = None  # the keypoint design reads larger images average-pooled to this side (0 = as they are)
     transform: str = "rigid"  # Network B's output: rigid / affine (§3.4.1)
@@ -220,6 +225,8 @@ class TrainConfig:
             raise ValueError(f"b_read_size must be 0 or >= 16, got {self.b_read_size}")
         if self.a_band < 0:
             raise ValueError(f"a_band (the radius of the weights' boundary band re-cut) must be >= 0, got {self.a_band}")
+        if not 0 <= self.a_gate <= 1:
+            raise ValueError(f"a_gate (a share of a character's pixels) must be in [0, 1], got {self.a_gate}")
         if self.a_segments < 0:
             raise ValueError(f"a_segments (a superpixel scale) must be >= 0, got {self.a_segments}")
         if not 0 <= self.ema < 1:

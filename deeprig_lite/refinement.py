@@ -27,6 +27,7 @@ SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earl
 RECUT_SECONDS = 20.0  # ... and this much earlier with the re-cuts on ...
 ROUND_SECONDS = 15.0  # ... and this much more for each further round (the events took 15-28 s on 64 characters at 64²)
 BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gains most; a third adds nothing)
+BAND_MARGIN = 3e-3  # a band pixel moves only to a channel this much nearer in colour (squared RGB) than its own (round 29)
 
 
 def seconds_needed(cfg) -> float:
@@ -303,8 +304,11 @@ def band_recut(bind: torch.Tensor, weights: torch.Tensor, radius: int = 4, passe
     `bind (B, C, S, S)` (RGBA premultiplied, or opaque RGB), `weights (B, m, S, S)` -> weights of the same shape. A *band*
     pixel is one of the character whose 3x3 neighbourhood holds another channel's pixels (argmax labels). It goes to the
     channel, of those in that neighbourhood, that has the pixel nearest to it in colour among its *inside* (not band) pixels
-    within `radius`; where that is another channel than its own, the pixel's weights of the two channels trade places (the
-    partition of unity and the soft values stay). `passes` times, each on the labels the last one left. Why: the superpixels
+    within `radius`, where that pixel is nearer than any of its own channel's by `BAND_MARGIN`: the pixel's weights of the two
+    channels trade places (the partition of unity and the soft values stay). A pixel stays where the colours tie (two
+    channels on one garment, or on a character of one colour: no colour boundary to move to) and where its own channel has
+    no inside pixel within `radius` (a thin channel, all band, keeps its pixels). `passes` times, each on the labels the
+    last one left. Why: the superpixels
     that Network A pools over merge the antialiased pixels along a boundary into one side or the other, and 86-91 % of a
     good rig's wrong pixels touch a boundary; an antialiased pixel is a blend of the two parts' colours, nearer
     to the part that covers more of it, which is the part it is labelled with."""
@@ -331,8 +335,9 @@ def band_recut(bind: torch.Tensor, weights: torch.Tensor, radius: int = 4, passe
                 d = (colour_p[:, :, dy:dy + S, dx:dx + W] - colour).square().sum(1)  # (B, S, W)
                 dist.scatter_reduce_(1, inner_p[:, None, dy:dy + S, dx:dx + W], d[:, None], "amin")
         dist = torch.where(near, dist[:, :m], inf)  # (B, m, S, W) only channels next to the pixel
-        best = dist.min(1).indices  # (B, S, W)
-        move = band & torch.isfinite(dist).any(1) & (best != lab)  # (B, S, W)
+        best_d, best = dist.min(1)  # (B, S, W)
+        own_d = dist.gather(1, lab[:, None])[:, 0]  # (B, S, W) the own channel's nearest colour (inf: none near)
+        move = band & torch.isfinite(own_d) & (best_d + BAND_MARGIN < own_d)  # (B, S, W) only where the colour tells
         if not move.any():
             break
         w_own, w_best = weights.gather(1, lab[:, None]), weights.gather(1, best[:, None])  # (B, 1, S, W)

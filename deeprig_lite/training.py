@@ -484,7 +484,8 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         events.update(moved)
         if moved["motion_kept"]:
             final_model, final_from = kept.state_dict(), "motion relabelling"
-    if final_model is not None or cfg.a_band:  # the figures of the rig kept, where they are not the last ones evaluated
+    if final_model is not None or cfg.a_band or events:  # the figures of the rig kept and the events' log, where they are not the
+        # last ones evaluated
         rec, _ = evaluated(kept.eval(), band=True)
         after.append({"epoch": history[-1]["epoch"] if history else 0, "step": step, **rec, **events,
                       **({"band": cfg.a_band} if cfg.a_band else {}), "seconds": round(seconds_before + time.perf_counter() - t_start, 2)})

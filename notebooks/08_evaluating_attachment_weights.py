@@ -252,8 +252,10 @@ plt.show()
 # blend of its two parts' colours, nearer in colour to the part that covers more of it — the part it is
 # labelled with. `refinement.band_recut` gives each *band* pixel (one whose 3x3 neighbourhood holds another
 # channel) to the neighbouring channel with the nearest-coloured pixel inside it (not in the band) within a
-# radius; the pixel's weights of the two channels trade places, so the partition of unity and the soft values
-# stay. The kept rig's weights are re-cut so (`RigModel.attachment_weights`, `TrainConfig.a_band`: the `parts`
+# radius, where that pixel is nearer in colour than any of its own channel's by `refinement.BAND_MARGIN`; the pixel's
+# weights of the two channels trade places, so the partition of unity and the soft values stay. Where the colours tie (two
+# channels on one garment, a character of one colour) nothing moves: there the colour says nothing about the boundary
+# (round 29: the rule that moved ties cost clothed and mono rigs 0.09-0.15 of part mIoU). The kept rig's weights are re-cut so (`RigModel.attachment_weights`, `TrainConfig.a_band`: the `parts`
 # recipe's rig re-cuts within 4 pixels, in `refinement.BAND_PASSES` passes; training and its events see Network A's
 # own weights). Step by step, checked against the library, and measured on the same held-out characters:
 
@@ -272,6 +274,9 @@ moved = recut.argmax(1) != lab
 one_pass = refinement.band_recut(sample["bind"], own, RADIUS, 1)
 assert not ((one_pass.argmax(1) != lab) & ~band).any()  # a pass moves band pixels only (the next pass, the band it left)
 torch.testing.assert_close(recut.sum(1), own.sum(1))  # the partition of unity stays
+grey = sample["bind"].clone()
+grey[:, :3] = 0.5 * grey[:, 3:4]  # the same characters in one grey (premultiplied): no colour boundary anywhere
+assert torch.equal(refinement.band_recut(grey, own, RADIUS, refinement.BAND_PASSES), own)  # ties move nothing
 for name, w in (("Network A's own weights", own), (f"band re-cut within {RADIUS} px", recut)):
     ev = metrics.evaluate_weights(w, sample, poses=POSES, state=state)
     print(f"{name:26s} part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, rig PSNR {ev['rig_psnr']:.2f} dB "

@@ -209,3 +209,27 @@ def test_superpixel_pooling_makes_the_weights_constant_on_segments_that_follow_t
         nw.NetworkA(m=5, segments=-1.0)
 
 
+
+
+def test_the_pooling_gate_keeps_the_superpixels_only_where_they_agree_with_the_per_pixel_labels():
+    bind = torch.zeros(3, 4, 8, 8)
+    bind[:, 3, :, 1:7] = 1.0  # the character: columns 1-6; the background's pixels do not count
+    own = torch.zeros(3, 2, 8, 8)
+    own[:, 0, :, :4] = own[:, 1, :, 4:] = 1.0  # the network's own labels: channel 0 left, channel 1 right
+    pooled = own.clone()
+    pooled[1, :, :2, 1:4] = own[1, :, :2, 1:4].flip(0)  # pooling changes 6 of the 48 character pixels (12.5 %)
+    pooled[2, :, :1, 1:4] = own[2, :, :1, 1:4].flip(0)  # ... 3 of 48 (6.25 %)
+    pooled[2, :, :, 0] = own[2, :, :, 0].flip(0)  # and a background column, which does not count
+    got = nw.pooling_gate(bind, pooled, own, gate=0.1)
+    torch.testing.assert_close(got[0], pooled[0])  # nothing changed: pooled
+    torch.testing.assert_close(got[1], own[1])  # more than the gate changed: the per-pixel logits
+    torch.testing.assert_close(got[2], pooled[2])  # less than the gate: pooled
+    torch.testing.assert_close(nw.pooling_gate(bind[:, :3], pooled, own, 0.1)[2], own[2])  # opaque RGB: every pixel counts (11 of 64)
+    # one pass of a pooling Network A gives what forward gives and the per-pixel weights
+    net = nw.NetworkA(m=4, segments=5.0).eval()
+    d = ch.generate(2, ch.CharacterConfig(size=32, n=1), seed=3)
+    with torch.no_grad():
+        pooled_w, own_w, mask = net.pooled_and_own(d["bind"])
+        torch.testing.assert_close(pooled_w, net(d["bind"]))
+        torch.testing.assert_close(own_w, torch.softmax(net.logits(d["bind"])[:, :4], 1))
+    assert mask is None and not torch.allclose(pooled_w, own_w)

@@ -295,7 +295,7 @@ def test_a_training_run_ends_with_its_final_splits_and_keeps_the_split_rig(tmp_p
     calls.clear()  # a round that changes nothing is the last (and re-cuts that change nothing call no second splits)
     changes = False
     res = training.train(cfg, tmp_path / "still", quiet=True)
-    assert [c[:6] for c in calls] == one_round[:2] and "final_splits" not in res["history"][-1]
+    assert [c[:6] for c in calls] == one_round[:2] and res["history"][-1]["final_splits"] == []  # (the events' log is kept)
     calls.clear()  # a budget with no room left for a round as long as the first: one round
     changes = True
     monkeypatch.setattr(refinement, "final_recuts", lambda *a, **k: (time.sleep(1.0), spy_recuts(*a, **k))[1])
@@ -402,6 +402,27 @@ def test_band_recut_moves_a_boundary_one_pixel_off_onto_the_colour_boundary_and_
         refinement.band_recut(bind, w[..., :8])
 
 
+def test_band_recut_leaves_a_boundary_where_the_colours_tie_and_a_channel_with_no_inside_pixel():
+    S = 16
+    one = _two_colour_bind(S, boundary=8)
+    one[0, :3] = torch.tensor([0.2, 0.5, 0.3])[:, None, None]  # one garment over both channels: no colour boundary
+    for column in (5, 7, 9):
+        w = _soft_split(S, column)
+        assert torch.equal(refinement.band_recut(one, w, 3), w)  # ties stay (the rule before round 29 walked them to channel 0)
+    shaded = one.clone()  # light shading within the margin, brighter to the right: still a tie
+    shaded[0, :3] *= torch.linspace(0.98, 1.02, S)
+    assert torch.equal(refinement.band_recut(shaded, _soft_split(S, 7), 3), _soft_split(S, 7))
+    # a channel two pixels wide is all band (no inside pixel): it keeps its pixels, though its neighbours' colour is nearer
+    bind = _two_colour_bind(S, boundary=8)
+    w = _soft_split(S, 8)
+    w[0, 2, :, 8:10] = 0.9
+    w = w / w.sum(1, keepdim=True)
+    out = refinement.band_recut(bind, w, 3)
+    assert (out.argmax(1)[0, :, 8:10] == 2).all()
+    # the same boundary one pixel off a colour boundary still moves (the margin is far below red against blue)
+    assert (refinement.band_recut(bind, _soft_split(S, 7), 3, 1).argmax(1)[0, :, 7] == 0).all()
+
+
 def test_the_rig_re_cuts_its_band_in_eval_mode_only_and_where_asked():
     d = characters.generate(2, characters.CharacterConfig(size=32, n=2), seed=1)
     torch.manual_seed(0)
@@ -411,7 +432,13 @@ def test_the_rig_re_cuts_its_band_in_eval_mode_only_and_where_asked():
         torch.testing.assert_close(rig.train().attachment_weights(d["bind"]), rig.net_a(d["bind"]))  # training: Network A's own
         own = rig.eval().net_a(d["bind"])
         banded = rig.attachment_weights(d["bind"])
-        torch.testing.assert_close(banded, refinement.band_recut(d["bind"], own, 3, refinement.BAND_PASSES))
+        pooled_cut = refinement.band_recut(d["bind"], own, 3, refinement.BAND_PASSES)
+        pixel_cut = refinement.band_recut(d["bind"], rig.net_a.pooled_and_own(d["bind"])[1], 3, refinement.BAND_PASSES)
+        inside = d["bind"][:, 3] > 0.5
+        assert rig.gate == 0.1 and recipes.TrainConfig(data="one.npz").resolved().a_gate == 0  # the stream's rig gates, a file's not
+        for i in range(2):  # each character pooled or per pixel, by the share of its labels the pooling changes
+            changed = float(((pooled_cut[i].argmax(0) != pixel_cut[i].argmax(0)) & inside[i]).sum() / inside[i].sum())
+            torch.testing.assert_close(banded[i], pixel_cut[i] if changed > rig.gate else pooled_cut[i])
         torch.testing.assert_close(rig.attachment_weights(d["bind"], band=False), own)
         torch.testing.assert_close(rig.procedure(training.stack_of(d)).weights, banded)  # a finished rig's Procedure A: its weights
         torch.testing.assert_close(rig.procedure(training.stack_of(d), band=False).weights, own)
@@ -437,3 +464,23 @@ def test_the_colour_audit_judges_a_rig_with_and_without_each_colour_step(tmp_pat
     want = metrics.evaluate_weights(metrics.learned_weights(rigs["kept"], held["bind"]),
                                     {k: v for k, v in held.items() if k != "state"}, poses=0)["part_miou"]
     assert table["mono"]["kept"] == round(want, 4)
+
+
+def test_the_pooling_ceiling_is_the_best_labelling_whole_superpixels_allow():
+    import importlib.util
+    import sys
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location("superpixel_pooling", bench / "superpixel_pooling.py")
+        pooling = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(pooling)
+    finally:
+        sys.path.remove(str(bench))
+    bind = _two_colour_bind(16, boundary=8)  # red left, blue right
+    parts = torch.zeros(1, 16, 16, dtype=torch.long)
+    parts[0, :, 8:] = 1
+    assert pooling.pooling_ceiling(bind, parts, 5.0) == pytest.approx(1.0)  # colours bound the parts: pooling costs nothing
+    parts[0, 8:, :8] = 2  # the red half holds two parts (a sleeve over two bones): one superpixel, one part can have it
+    assert pooling.pooling_ceiling(bind, parts, 5.0) == pytest.approx((0.5 + 1.0 + 0.0) / 3)
