@@ -37,14 +37,17 @@ class RigModel(nn.Module):
         weights (`band=False`)."""
         if not (band and not self.training):
             return self.net_a(bind)
-        recut = (lambda w: refinement.band_recut(bind, w, self.band)) if self.band else (lambda w: w)
-        if self.net_a.config.segments > 0 and self.gate:
+        gated = self.net_a.config.segments > 0 and self.gate
+        if gated:
             pooled, own, mask = self.net_a.pooled_and_own(bind)  # (B, m, S, S) twice, (B, 1, S, S) or None
-            w = networks.pooling_gate(bind, recut(pooled), recut(own), self.gate)
+            w = torch.cat([pooled, own])  # (2B, m, S, S): both re-cut in one batch
         else:
             a = self.net_a(bind)
             w, mask = a if isinstance(a, tuple) else (a, None)
-            w = recut(w)
+        if self.band:
+            w = refinement.band_recut(bind.repeat(len(w) // len(bind), 1, 1, 1), w, self.band)
+        if gated:
+            w = networks.pooling_gate(bind, *w.chunk(2), self.gate)
         return w if mask is None else (w, mask)
 
     def procedure(self, stack: torch.Tensor, band: bool = True) -> procedure.ProcedureOutput:

@@ -26,7 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import transforms
+from . import procedure, transforms
 
 
 def coord_channels(B: int, H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -105,7 +105,7 @@ def pooling_gate(bind: torch.Tensor, pooled: torch.Tensor, own: torch.Tensor, ga
     across what the network found: a garment over several parts, a character of one colour. Compared after the band's
     re-cut of each (round 29: on held-out characters pooling then changes 1-8 % of a parts-painted character's labels, 8-16 %
     of a clothed one's, 17-31 % of a one-colour one's; before it, 8-13 % of a parts-painted one's)."""
-    inside = bind[:, 3] > 0.5 if bind.shape[1] == 4 else torch.ones_like(bind[:, 0], dtype=torch.bool)  # (B, S, S)
+    inside = procedure.bind_foreground(bind[:, None])[:, 0] > 0.5  # (B, S, S)
     changed = ((pooled.argmax(1) != own.argmax(1)) & inside).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1)  # (B,)
     return torch.where((changed > gate)[:, None, None, None], own, pooled)
 
@@ -210,11 +210,14 @@ class NetworkA(nn.Module):
         """`bind (B, C, S, S)` -> `weights (B, m, S, S)`, or `(weights, mask (B, 1, S, S))` with a mask head."""
         z = self.logits(bind, hints)
         m = self.config.m
-        wz = self.weight_logits(z[:, :m], bind)
-        weights = torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
+        weights = self._activate(self.weight_logits(z[:, :m], bind))
         if self.config.mask:
             return weights, torch.sigmoid(z[:, m:])
         return weights
+
+    def _activate(self, wz: torch.Tensor) -> torch.Tensor:
+        """The weight logits `(B, m, S, S)` -> weights: softmax (a partition of unity) or the thesis's sigmoid."""
+        return torch.softmax(wz, 1) if self.config.activation == "softmax" else torch.sigmoid(wz)
 
     def pooled_and_own(self, bind: torch.Tensor) -> tuple:
         """One pass of a pooling network: `(pooled, own, mask)`, its weights `(B, m, S, S)` with the logits averaged over the
@@ -222,9 +225,8 @@ class NetworkA(nn.Module):
         `model.RigModel.attachment_weights` chooses between them per character (`pooling_gate`)."""
         z = self.logits(bind)
         m = self.config.m
-        act = (lambda x: torch.softmax(x, 1)) if self.config.activation == "softmax" else torch.sigmoid
         mask = torch.sigmoid(z[:, m:]) if self.config.mask else None
-        return act(self.weight_logits(z[:, :m], bind)), act(z[:, :m]), mask
+        return self._activate(self.weight_logits(z[:, :m], bind)), self._activate(z[:, :m]), mask
 
     def weight_logits(self, z: torch.Tensor, bind: torch.Tensor) -> torch.Tensor:
         """What the softmax reads: the m weight logits `z (B, m, S, S)` averaged over the bind image's

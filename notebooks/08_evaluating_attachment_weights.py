@@ -255,9 +255,9 @@ plt.show()
 # radius, where that pixel is nearer in colour than any of its own channel's by `refinement.BAND_MARGIN`; the pixel's
 # weights of the two channels trade places, so the partition of unity and the soft values stay. Where the colours tie (two
 # channels on one garment, a character of one colour) nothing moves: there the colour says nothing about the boundary
-# (round 29: the rule that moved ties cost clothed and mono rigs 0.09-0.15 of part mIoU). The kept rig's weights are re-cut so (`RigModel.attachment_weights`, `TrainConfig.a_band`: the `parts`
-# recipe's rig re-cuts within 4 pixels, in `refinement.BAND_PASSES` passes; training and its events see Network A's
-# own weights). Step by step, checked against the library, and measured on the same held-out characters:
+# (round 29: the rule that moved ties cost clothed and mono rigs 0.09-0.15 of part mIoU). The kept rig's weights are
+# re-cut so (`RigModel.attachment_weights`, `TrainConfig.a_band`: the `parts` recipe's rig re-cuts within 4 pixels, in
+# `refinement.BAND_PASSES` passes; training and its events see Network A's own weights). Step by step, checked against the library, and measured on the same held-out characters:
 
 # %%
 RADIUS = rig_model.band or 4  # the rig's own radius (the recipe's 4 for a rig trained without)

@@ -209,8 +209,6 @@ def test_superpixel_pooling_makes_the_weights_constant_on_segments_that_follow_t
         nw.NetworkA(m=5, segments=-1.0)
 
 
-
-
 def test_the_pooling_gate_keeps_the_superpixels_only_where_they_agree_with_the_per_pixel_labels():
     bind = torch.zeros(3, 4, 8, 8)
     bind[:, 3, :, 1:7] = 1.0  # the character: columns 1-6; the background's pixels do not count
