@@ -19,10 +19,12 @@ their boundary to where the motion changes (split-and-merge EM's split move, jud
 `after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
 character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results
 round 25).
-The relabelled labels (or the split ones, whichever fits better) replace the rig's only where, with each labelling's
-transforms refitted, they reconstruct poses they were not made on better (`hard_fit`); then Network A is taught them pixel
-by pixel, Network B moves each split channel as its source, and the superpixels and the band's re-cut (which read colour)
-are off in that rig (`KEPT_SETTINGS`).
+The split labels replace the rig's only where, with each labelling's transforms refitted, they explain poses they were not
+made on better than the relabelled labels and the rig's own: each pixel judged in the bind image by where its own
+channel's transform takes it (`motion_fit`), not by the rendered picture, whose error at overlapping joints favours the
+rig's own labels over the true parts (round 30). Then Network A is taught them pixel by pixel, Network B moves each
+split channel as its source, and the superpixels and the band's re-cut (which read colour) are off in that rig
+(`KEPT_SETTINGS`).
 """
 
 import time
@@ -38,9 +40,9 @@ KERNEL = 3  # the side of the neighbourhood whose votes a pixel adds up (`smooth
 PRIOR = 0.05  # a pixel keeps its label unless another channel wins this much more of the votes around it
 TIE = 1e-3  # a channel within this squared error of a pixel's best one ties with it (`votes`)
 SAMPLES = 32  # training samples (each with the file's n targets) whose poses vote
-CHECK_SAMPLES = 16  # other training samples on which the two labellings' fit is compared (`hard_fit`)
-CHECK_STEPS = 20  # refine_transforms steps per labelling in that comparison
-MARGIN = 0.03  # the relabelled labels are kept where their fit's error is at least this fraction below the rig's
+CHECK_SAMPLES = 16  # other training samples on which the labellings' fit is compared (`motion_fit`)
+CHECK_STEPS = 60  # refine_transforms steps per labelling in that comparison (20 left a parts-paint rig's labels behind: round 30)
+MARGIN = 0.03  # the split labels are kept where their fit's error is at least this fraction below the rig's (kept ones: 4-52 %)
 TEACH_STEPS = 100  # Adam steps teaching Network A the kept labels (agreement 0.97 with labels unlike its own, 64²)
 TEACH_LR = 3e-3
 B_STEPS = 100  # Adam steps of Network B on the kept labels' reconstruction afterwards (`refit_network_b`; round 28)
@@ -50,7 +52,7 @@ SPLIT_ITERATIONS = 2  # EM rounds of `relabel` after each round of splits
 GAIN_SAMPLES = 8  # samples whose reconstruction ranks the splits (`reseeding.split_gains`) ...
 GAIN_STEPS = 10  # ... with this many refinement steps
 MIN_SHARE = 0.01  # a channel winning less than this share of the character's pixels is dead: a split may take it
-SECONDS = 75.0  # a time budget ends training this much earlier with the event on (round 28)
+SECONDS = 90.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 
 
@@ -169,14 +171,20 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     return labels, tinv, origin
 
 
-def hard_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
-             steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
-    """How well the hard weights of `labels (1, S, S)` reconstruct `targets (N, n, C, S, S)` with their transforms refitted
-    (`steps` of `procedure.refine_transforms` from `tinv (N, n, m, 2, 3)`): the mean squared error."""
-    w = procedure.one_hot(labels, m)
-    t = procedure.refine_transforms(bind, w, tinv, targets, steps, composite=composite)
+def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
+               steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
+    """How well the motion of the layers `labels (1, S, S)` explains `targets (N, n, C, S, S)`: with each pose's transforms
+    refitted to the labels' hard weights (`steps` of `procedure.refine_transforms` from `tinv (N, n, m, 2, 3)`), the mean
+    over the character's pixels and the poses of `residuals` under each pixel's own channel, whether its channel's
+    transform carries it to where the target shows its colour. Judged in the bind image, not on the rendered picture: the
+    renderer's error at joints, where layers overlap, favours labels that hide it (Dataset A's true parts with their true
+    transforms render its targets worse than trained rigs' own labels), while a pixel the target hides costs every
+    labelling alike (round 30)."""
+    t = procedure.refine_transforms(bind, procedure.one_hot(labels, m), tinv, targets, steps, composite=composite)
     with torch.no_grad():
-        return float((skinning.render_eq32(bind, w, t, composite=composite) - targets).square().mean())
+        r = residuals(bind, targets, t)  # (N, n, m, S, S)
+        own = r.gather(2, labels[None, None].expand(*r.shape[:2], 1, -1, -1))[:, :, 0]  # (N, n, S, S) each pixel's own channel's
+        return float(own[:, :, _inside(bind)[0]].mean())
 
 
 def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_STEPS, lr: float = TEACH_LR) -> float:
@@ -227,11 +235,12 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
     training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the event reads batches `first`,
     `first + 1`, ... until it has `SAMPLES` samples to relabel on and `CHECK_SAMPLES` more to judge on (a file with fewer
-    repeats some). Of the relabelled and the split labels, the one that fits the judging samples better replaces the rig's
-    where it fits them `MARGIN` better than the rig's own: Network A is taught it, Network B's rows of each split channel
-    become its source's, then Network B is refitted (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). Returns what to
-    log: each labelling's fit, whether one was kept (`motion_kept`), the splits kept (`motion_splits`, (channel, source)
-    pairs), how many pixels changed, the taught agreement and the seconds."""
+    repeats some). The split labels replace the rig's where they fit the judging samples (`motion_fit`) better than the
+    relabelled ones and `MARGIN` better than the rig's own (with `splits` 0, the relabelled labels where they fit better):
+    Network A is taught them, Network B's rows of each split channel become its source's, then Network B is refitted
+    (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). Returns what to log: each labelling's fit, whether one was kept
+    (`motion_kept`), the splits kept (`motion_splits`, (channel, source) pairs), how many pixels changed, the taught
+    agreement and the seconds."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
@@ -251,20 +260,22 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
     before = procedure.labels(w)  # (1, S, S)
     labels, t = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
-    fit_before = hard_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
-    fit_after = hard_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    fit_before = motion_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    fit_after = motion_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
     out = {"motion_fit_before": round(fit_before, 7), "motion_fit_relabelled": round(fit_after, 7)}
     origin = torch.arange(m)
     if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms
         start = (labels, t) if fit_after < fit_before else (before, tinv[fit_on])
         split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, say=say)
-        fit_split = hard_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
+        fit_split = motion_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
         out["motion_fit_split"] = round(fit_split, 7)
         if fit_split < fit_after:
             labels, fit_after, origin = split, fit_split, split_origin
     fg = _inside(bind)[0]
     moved = (origin != torch.arange(m)).nonzero()[:, 0].tolist()  # channels split off another's transforms
-    kept = fit_after < (1 - MARGIN) * fit_before
+    # with splits, only a split is kept: the relabelled labels alone are the EM's optimum of the very residuals the fit
+    # reads, so against the rig's labels they win by construction (round 30: kept on parts paint, they lost 0.02-0.07)
+    kept = fit_after < (1 - MARGIN) * fit_before and bool(moved or not splits)
     out.update({"motion_fit_after": round(fit_after, 7), "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
                 "motion_kept": kept, "motion_splits": [(j, int(origin[j])) for j in moved] if kept else []})
     if kept:

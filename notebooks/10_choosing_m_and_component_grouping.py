@@ -151,16 +151,18 @@ plt.show()
 
 # %% [markdown]
 # With a trained rig, the transforms are its channels', not the parts': `grouping.relabel` alternates the votes with
-# refitting each channel's transforms to the new labels (an EM of motion layers), and a per-character run keeps the result
-# only where it reconstructs poses it was not made on better (`grouping.after_training`; results/rig_quality.md, round 25, commit 853802a:
-# true transforms label a character's parts at 0.83–0.90 on every paint, a trained rig's at 0.39–0.58).
+# refitting each channel's transforms to the new labels (an EM of motion layers; results/rig_quality.md, round 25, commit
+# 853802a: true transforms label a character's parts at 0.83–0.90 on every paint, a trained rig's at 0.39–0.58).
 #
 # The EM only moves pixels between the channels the rig has. A rig that gave the forearm to the upper arm's channel (one
 # sleeve over both) has no transform that follows the forearm, so no pose votes for it. `grouping.motion_splits` gives a
 # dead channel the far half of the channel whose split most lowers the reconstruction error (`reseeding.split_gains`),
 # starts it with its source's transforms, and lets the EM refit both halves: the boundary moves to where the motion
-# changes. Below: the true labels with the forearm merged into the upper arm and channel 4 dead, its transforms the
-# upper arm's.
+# changes. A per-character run keeps the split labels only where they explain poses they were not made on better than
+# the rig's and the relabelled labels (`grouping.after_training`), each pixel judged in the bind image by where its own
+# channel's transform takes it (`grouping.motion_fit`; round 30: the rendered picture's error ranked the true parts below
+# trained rigs' own labels). Below: the true labels with the forearm merged into the upper arm and channel 4 dead, its
+# transforms the upper arm's.
 
 # %%
 merged = one["parts"][:1].clone()
@@ -181,6 +183,12 @@ fig, axs = viz.image_grid([viz.colorize_parts(one["parts"][0], bind[0, 3])]
                              for lab in (merged, alone, split)],
                           ["true parts", "forearm merged", "the EM alone", "motion split + EM"], size=2.6)
 plt.show()
+
+# the event's judge, in the bind image: with the true transforms, the true parts explain the poses best
+fits = {name: grouping.motion_fit(bind, lab, tinv[:12], targets[:12], 15, steps=0)
+        for name, lab in (("true parts", one["parts"][:1].clamp_min(0)), ("forearm merged", merged), ("motion split + EM", split))}
+print("motion_fit (x 1e3):", {k: round(v * 1e3, 2) for k, v in fits.items()})
+assert fits["true parts"] < 0.8 * fits["forearm merged"]
 
 # %% [markdown]
 # ## Summary

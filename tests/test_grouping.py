@@ -74,8 +74,22 @@ def test_relabel_gives_a_part_back_to_the_channel_whose_motion_it_follows(one_ch
     fg, part4 = parts[0] >= 0, parts[0] == 4
     assert float((labels[0][part4] == 4).float().mean()) > 0.4  # the forearm's far end: its elbow end ties (it moves least)
     assert float((labels[0][fg] == parts[0][fg]).float().mean()) > 0.95 > float((wrong[0][fg] == parts[0][fg]).float().mean())
-    # hard_fit: the true labels reconstruct the poses better than the merged ones
-    assert grouping.hard_fit(bind, parts.clamp_min(0), tinv, targets, m, steps=0) < grouping.hard_fit(bind, wrong, tinv, targets, m, steps=0)
+    # motion_fit: the true labels' motion explains the poses better than the merged ones'
+    assert grouping.motion_fit(bind, parts.clamp_min(0), tinv, targets, m, steps=0) < grouping.motion_fit(bind, wrong, tinv, targets, m, steps=0)
+
+
+def test_motion_fit_is_the_residual_of_each_character_pixel_under_its_own_channel(one_character):
+    bind, targets, tinv = _stack(one_character, slice(0, 6))
+    labels = one_character["parts"][:1].clamp_min(0)  # (1, S, S)
+    inside = grouping._inside(bind)[0]
+    r = grouping.residuals(bind, targets, tinv)  # (N, n, m, S, S)
+    own = r.gather(2, labels[None, None].expand(6, 4, 1, -1, -1))[:, :, 0]  # (N, n, S, S)
+    got = grouping.motion_fit(bind, labels, tinv, targets, 15, steps=0)
+    assert got == pytest.approx(float(own[:, :, inside].mean()), rel=1e-5)
+    assert got < float(r[:, :, :, inside].mean()) / 2  # its own part's transform, not any channel's
+    background = labels.clone()
+    background[0][~inside] = 7  # the labels outside the character count for nothing
+    assert grouping.motion_fit(bind, background, tinv, targets, 15, steps=0) == got
 
 
 def test_motion_splits_give_a_dead_channel_the_part_a_merged_channel_holds_without_its_motion(one_character):
@@ -239,3 +253,25 @@ def test_motion_event_benchmark_pairs_the_event_before_and_now_on_one_run_s_trai
         stream = tmp_path / "stream"
         training.train(recipes.TrainConfig(max_steps=2, **SMALL), stream, quiet=True)
         module.main([str(stream)])
+
+
+def test_motion_judge_benchmark_scores_each_labelling_and_the_true_parts_by_both_fits(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("GAIN_SAMPLES", 2)):
+        monkeypatch.setattr(grouping, name, value)
+    data = tmp_path / "one.npz"
+    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
+    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
+    training.train(recipes.TrainConfig(data=str(data), epochs=1, test_fraction=0.2, **{**base, "events": dict(splits=0, recuts=0, motion=1)}),
+                   tmp_path / "run", quiet=True)
+    spec = importlib.util.spec_from_file_location("motion_judge", ROOT / "benchmarks" / "motion_judge.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main([str(tmp_path / "run"), "--steps", "0", "2", "--out", str(tmp_path / "rows.jsonl")])
+    row = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert row == json.loads((tmp_path / "rows.jsonl").read_text())
+    truth, rig = row["true parts"], row["rig"]
+    assert truth["part_miou"] == 1.0 and set(truth) == {"part_miou", "render_0", "bind_0", "render_2", "bind_2"}
+    assert truth["bind_0"] < rig["bind_0"] and truth["render_0"] < rig["render_0"]  # an untrained rig's labels against the truth
+    assert all(row[k]["bind_2"] > 0 for k in ("rig", "relabelled", "split"))

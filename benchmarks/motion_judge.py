@@ -1,0 +1,85 @@
+"""Which judge of the motion event agrees with the true parts: on a per-character run's trained rig, each labelling the
+event weighs (the rig's own, the relabelled, the split) and the ground-truth parts, scored by part mIoU and by two fits on
+the event's judging samples, each with the labelling's transforms refitted (`procedure.refine_transforms`, `--steps`):
+
+- render: the mean squared error of the rendered targets (Eq. 3.2 with the labels' hard weights; the judge before round 30);
+- bind: `grouping.motion_fit`, each character pixel's residual under its own channel's transform, in the bind image.
+
+    python benchmarks/motion_judge.py RUN_DIR [RUN_DIR ...] [--steps 20 60] [--first 0] [--out rows.jsonl]
+
+A judge fit for the event ranks the true parts (with their true transforms) first and the labellings in their mIoU order.
+RUN_DIR is a run on one character's Dataset A file (`benchmarks/rig_quality.py --out`): the ground truth is read from it.
+"""
+
+import argparse
+import json
+import time
+
+import deeprig_lite  # noqa: F401  (thread policy before torch)
+import torch
+
+from deeprig_lite import dataset, grouping, metrics, procedure, runs, skinning, transforms
+
+
+def render_fit(bind, labels, tinv, targets, m, steps, composite):
+    """The rendered targets' mean squared error with the hard weights of `labels` and the transforms refitted."""
+    w = procedure.one_hot(labels, m)
+    t = procedure.refine_transforms(bind, w, tinv, targets, steps, composite=composite)
+    with torch.no_grad():
+        return float((skinning.render_eq32(bind, w, t, composite=composite) - targets).square().mean())
+
+
+def judge_run(run_dir, steps: list, first: int = 0) -> dict:
+    rig, cfg = runs.load_run(run_dir, trained=True)
+    arrays = dataset.load(cfg.data)
+    if "parts" not in arrays:
+        raise SystemExit(f"{run_dir}: its file has no ground-truth parts (Dataset A's files have)")
+    train_idx, _ = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
+    n_samples = grouping.SAMPLES + grouping.CHECK_SAMPLES
+    idx = [train_idx[(first * cfg.batch_size + i) % len(train_idx)] for i in range(n_samples)]  # the event's samples
+    s = dataset.to_tensors(arrays, idx)
+    stack = torch.cat([s["bind"][:, None], s["targets"]], 1)  # (N, n+1, C, S, S)
+    bind, targets, true_tinv = stack[:1, 0], stack[:, 1:], transforms.invert(s["target_transforms"])
+    parts = s["parts"][:1]  # (1, S, S), -1 background
+    rig.eval()
+    with torch.no_grad():
+        w = rig.attachment_weights(bind)
+        w = w[0] if isinstance(w, tuple) else w
+        tinv = torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])  # (N, n, m, 2, 3)
+    m, P = w.shape[1], true_tinv.shape[2]
+    fit_on, check = slice(0, grouping.SAMPLES), slice(grouping.SAMPLES, None)
+    t0 = time.perf_counter()
+    before = procedure.labels(w)
+    relabelled, t = grouping.relabel(bind, before, tinv[fit_on], targets[fit_on], cfg.events.motion or grouping.ITERATIONS,
+                                     composite=rig.composite)
+    split, _, origin = grouping.motion_splits(bind, relabelled, t, targets[fit_on], m, composite=rig.composite)
+    labellings = {"rig": (before, tinv, m), "relabelled": (relabelled, tinv, m), "split": (split, tinv[:, :, origin], m),
+                  "true parts": (parts.clamp_min(0), true_tinv, P)}
+    row = {"run": str(run_dir), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first}
+    for name, (lab, start, k) in labellings.items():
+        r = {"part_miou": round(metrics.part_metrics(procedure.one_hot(lab, k)[0], parts[0])["part_miou"], 4)}
+        for n in steps:
+            r[f"render_{n}"] = round(render_fit(bind, lab, start[check], targets[check], k, n, rig.composite) * 1e3, 4)
+            r[f"bind_{n}"] = round(grouping.motion_fit(bind, lab, start[check], targets[check], k, n, rig.composite) * 1e3, 4)
+        row[name] = r
+    row["seconds"] = round(time.perf_counter() - t0, 1)
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="run directories on one character's Dataset A file")
+    ap.add_argument("--steps", type=int, nargs="+", default=[grouping.CHECK_STEPS], help="refinement steps of each fit")
+    ap.add_argument("--first", type=int, default=0, help="the training batch the event's samples start at")
+    ap.add_argument("--out", help="append the JSON lines to this file too")
+    args = ap.parse_args(argv)
+    for run in args.runs:
+        row = judge_run(run, args.steps, args.first)
+        print(json.dumps(row), flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
