@@ -52,7 +52,7 @@ SPLIT_ITERATIONS = 2  # EM rounds of `relabel` after each round of splits
 GAIN_SAMPLES = 8  # samples whose reconstruction ranks the splits (`reseeding.split_gains`) ...
 GAIN_STEPS = 10  # ... with this many refinement steps
 MIN_SHARE = 0.01  # a channel winning less than this share of the character's pixels is dead: a split may take it
-SECONDS = 90.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
+SECONDS = 80.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 
 
