@@ -146,6 +146,21 @@ def test_the_motion_event_s_splits_give_network_b_each_split_channel_s_source_mo
     torch.testing.assert_close(after[:, :, others], before[:, :, others])
 
 
+def test_the_motion_event_keeps_the_relabelled_labels_alone_only_without_splits(one_character, monkeypatch):
+    from deeprig_lite.model import RigModel
+
+    for name, value in (("MARGIN", -10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 2), ("B_STEPS", 0), ("CHECK_STEPS", 0)):
+        monkeypatch.setattr(grouping, name, value)  # any labelling fits "better"; cheap
+    monkeypatch.setattr(grouping, "motion_splits", lambda bind, labels, tinv, targets, m, *a, **k: (labels, tinv, torch.arange(m)))
+    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
+    for splits, kept in ((1, False), (0, True)):  # no split found: the relabelling alone is kept only where splits are off
+        torch.manual_seed(0)
+        rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
+        out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, splits=splits)
+        assert out["motion_kept"] is kept and out["motion_changed"] > 0 and out["motion_splits"] == []
+        assert ("motion_taught" in out) is kept
+
+
 def test_refit_network_b_fits_the_rig_s_weights_and_leaves_network_a_as_it_is():
     from deeprig_lite.model import RigModel
 
@@ -227,16 +242,21 @@ def test_a_file_of_many_characters_skips_the_motion_event(tmp_path):
     assert torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["kept"]["from"] == "last step"
 
 
-def test_motion_event_benchmark_pairs_the_event_before_and_now_on_one_run_s_trained_rig(tmp_path, monkeypatch, capsys):
-    import importlib.util
-
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("GAIN_SAMPLES", 2)):
-        monkeypatch.setattr(grouping, name, value)
+def _one_character_run(tmp_path):
+    """A one-epoch run at 16² on a file of one character's poses, its motion event on, in `tmp_path / "run"`."""
     data = tmp_path / "one.npz"
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
     training.train(recipes.TrainConfig(data=str(data), epochs=1, test_fraction=0.2, **{**base, "events": dict(splits=0, recuts=0, motion=1)}),
                    tmp_path / "run", quiet=True)
+
+
+def test_motion_event_benchmark_pairs_the_event_before_and_now_on_one_run_s_trained_rig(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("GAIN_SAMPLES", 2)):
+        monkeypatch.setattr(grouping, name, value)
+    _one_character_run(tmp_path)
     spec = importlib.util.spec_from_file_location("motion_event", ROOT / "benchmarks" / "motion_event.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -260,11 +280,7 @@ def test_motion_judge_benchmark_scores_each_labelling_and_the_true_parts_by_both
 
     for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("GAIN_SAMPLES", 2)):
         monkeypatch.setattr(grouping, name, value)
-    data = tmp_path / "one.npz"
-    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
-    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
-    training.train(recipes.TrainConfig(data=str(data), epochs=1, test_fraction=0.2, **{**base, "events": dict(splits=0, recuts=0, motion=1)}),
-                   tmp_path / "run", quiet=True)
+    _one_character_run(tmp_path)
     spec = importlib.util.spec_from_file_location("motion_judge", ROOT / "benchmarks" / "motion_judge.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
