@@ -1,7 +1,6 @@
 """Which judge of the motion event agrees with the true parts: on a per-character run's trained rig, each labelling the
 event weighs (the rig's own, the relabelled, the split) and the ground-truth parts, scored by part mIoU and by two fits on
-the event's judging samples, each with the labelling's transforms refitted (`procedure.refine_transforms`, `--steps`; the
-split channels' from their sources' turned about where they meet, `grouping.pivot_starts`, as the event judges them):
+the event's judging samples, each with the labelling's transforms refitted (`procedure.refine_transforms`, `--steps`):
 
 - render: the mean squared error of the rendered targets (Eq. 3.2 with the labels' hard weights; the judge before round 30);
 - bind: `grouping.motion_fit`, each character pixel's residual under its own channel's transform, in the bind image.
@@ -53,10 +52,8 @@ def judge_run(run_dir, steps: list, first: int = 0) -> dict:
     before = procedure.labels(w)
     relabelled, t = grouping.relabel(bind, before, tinv[fit_on], targets[fit_on], cfg.events.motion or grouping.ITERATIONS,
                                      composite=rig.composite)
-    split, _, origin, source = grouping.motion_splits(bind, relabelled, t, targets[fit_on], m, composite=rig.composite)
-    pairs = [(j, int(source[j])) for j in (origin != torch.arange(m)).nonzero()[:, 0].tolist()]
-    turned = grouping.pivot_starts(bind, split, tinv[:, :, origin], targets, pairs, composite=rig.composite)  # as the event judges
-    labellings = {"rig": (before, tinv, m), "relabelled": (relabelled, tinv, m), "split": (split, turned, m),
+    split, _, origin = grouping.motion_splits(bind, relabelled, t, targets[fit_on], m, composite=rig.composite)
+    labellings = {"rig": (before, tinv, m), "relabelled": (relabelled, tinv, m), "split": (split, tinv[:, :, origin], m),
                   "true parts": (parts.clamp_min(0), true_tinv, P)}
     row = {"run": str(run_dir), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first}
     for name, (lab, start, k) in labellings.items():

@@ -13,10 +13,8 @@ transform takes it: unlike the superpixels and the band's re-cut, it never assum
 
 The EM can only move pixels between the channels the rig has, with their transforms: a channel that holds two parts (a
 sleeve over the upper arm and the forearm) has one transform for both. `motion_splits` gives the rig's dead channels the
-far halves of the channels whose split most reduces the reconstruction error, starts each far half as its source turned
-about where the two meet (`pivot_starts`: a part is attached to its neighbour at the joint), and lets the EM refit both
-halves and move their boundary to where the motion changes (split-and-merge EM's split move, judged by the motion:
-rounds 28, 31).
+far halves of the channels whose split most reduces the reconstruction error, and lets the EM refit both halves and move
+their boundary to where the motion changes (split-and-merge EM's split move, judged by the motion: round 28).
 
 `after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
 character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results
@@ -24,13 +22,11 @@ round 25).
 The split labels replace the rig's only where, with each labelling's transforms refitted, they explain poses they were not
 made on better than the relabelled labels and the rig's own: each pixel judged in the bind image by where its own
 channel's transform takes it (`motion_fit`), not by the rendered picture, whose error at overlapping joints favours the
-rig's own labels over the true parts (round 30); in those poses, too, a split channel starts turned about where it meets
-its source (round 31). Then Network A is taught them pixel by pixel, Network B moves each
+rig's own labels over the true parts (round 30). Then Network A is taught them pixel by pixel, Network B moves each
 split channel as its source, and the superpixels and the band's re-cut (which read colour) are off in that rig
 (`KEPT_SETTINGS`).
 """
 
-import math
 import time
 
 import torch
@@ -56,7 +52,6 @@ SPLIT_ITERATIONS = 2  # EM rounds of `relabel` after each round of splits
 GAIN_SAMPLES = 8  # samples whose reconstruction ranks the splits (`reseeding.split_gains`) ...
 GAIN_STEPS = 10  # ... with this many refinement steps
 MIN_SHARE = 0.01  # a channel winning less than this share of the character's pixels is dead: a split may take it
-ANGLES = 24  # turns of a split channel's start about where it meets its source that `pivot_starts` tries (15° apart)
 SECONDS = 80.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 
@@ -129,51 +124,6 @@ def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, target
     return labels, tinv
 
 
-def pivots(bind: torch.Tensor, labels: torch.Tensor, pairs: list) -> torch.Tensor:
-    """Where each split channel meets its source: for each `(d, s)` of `pairs`, the mean pixel position `(x, y)` of d's
-    character pixels of `labels (1, S, S)` that have one of s's in their 3x3 neighbourhood (d's centroid where none
-    has; the image's centre where d has no pixel). bind `(1, C, S, S)` -> `(len(pairs), 2)`."""
-    lab = torch.where(_inside(bind)[0], labels[0], -1)  # (S, S), -1 outside the character
-    grid = transforms.pixel_grid(*lab.shape, dtype=bind.dtype, device=bind.device)  # (S, S, 2)
-    out = []
-    for d, s in pairs:
-        own = lab == d
-        meets = own & (F.max_pool2d((lab == s)[None, None].to(bind.dtype), 3, 1, 1)[0, 0] > 0)
-        at = meets if meets.any() else own
-        out.append(grid[at].mean(0) if at.any() else grid.flatten(0, 1).mean(0))
-    return torch.stack(out)
-
-
-def pivot_starts(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, pairs: list,
-                 angles: int = ANGLES, composite: str = "normalized") -> torch.Tensor:
-    """Starts for split channels' transforms that the refinement can reach the far part from. A split channel starts
-    with its source's transforms, but where its part has turned away from its source (a forearm bent at the elbow),
-    the render's gradient cannot carry it there: it sees only nearby pixels. The part is attached to its source where
-    they meet (`pivots`), so its motion is its start turned about that point: in each pose, each split channel d of
-    `pairs [(d, s), ...]` gets the best of its transforms turned by each of `angles` angles (0 included) about where it
-    meets s, by the rendered error of that pose's targets with the other channels as they are (Eq. 3.2 with the hard
-    weights of `labels`; the channels in turn). bind `(1, C, S, S)`, labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`,
-    targets `(N, n, C, S, S)` -> tinv with the split channels' transforms replaced."""
-    if not pairs:
-        return tinv
-    N, n, m = tinv.shape[:3]
-    tinv = tinv.clone()
-    hard = procedure.one_hot(labels, m, bind.dtype)  # (1, m, S, S)
-    turn = torch.arange(angles, dtype=bind.dtype, device=bind.device) * (2 * math.pi / angles)  # (K,)
-    with torch.no_grad():
-        full = skinning.render_eq32(bind, hard, tinv, check=False)  # (N, n, C, S, S) Eq. 3.2's sum, before the composite
-        for (d, _), c in zip(pairs, pivots(bind, labels, pairs)):
-            own = hard[:, d:d + 1]  # (1, 1, S, S)
-            rest = full - skinning.render_eq32(bind, own, tinv[:, :, d:d + 1], check=False)  # (N, n, C, S, S) the others
-            # T_d ∘ R(θ, c): turn about c in the bind image, then move as before; as inverse maps R(-θ, c) ∘ T_d⁻¹
-            cand = transforms.compose(transforms.rotation_about(-turn, c.expand(angles, 2)), tinv[:, :, d, None])  # (N, n, K, 2, 3)
-            err = torch.stack([(skinning.render_eq32(bind, own, cand[:, :, k, None], check=False, composite=composite, rest=rest)
-                                - targets).square().sum((2, 3, 4)) for k in range(angles)], -1)  # (N, n, K) each pose's error
-            tinv[:, :, d] = cand.gather(2, err.argmin(2)[..., None, None, None].expand(N, n, 1, 2, 3))[:, :, 0]
-            full = rest + skinning.render_eq32(bind, own, tinv[:, :, d:d + 1], check=False)
-    return tinv
-
-
 def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
                   rounds: int = SPLIT_ROUNDS, iterations: int = SPLIT_ITERATIONS, composite: str = "normalized",
                   say=None) -> tuple:
@@ -181,18 +131,16 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     separate them (its far part has no transform of its own to vote for). Each round gives every dead channel (winning
     < `MIN_SHARE` of the pixels) the far half of the live channel whose split gains most (`reseeding.split_gains`: the
     reconstruction error that a transform of its own for the far half takes away, with the hard weights of `labels`),
-    starts its transforms as its source's turned about where the halves meet (`pivot_starts`), and runs `iterations`
-    rounds of `relabel` so that both halves' transforms are refitted to their pixels and the boundary moves to where the
-    motion changes. A source whose split leaves either half dead is not split again. bind `(1, C, S, S)`, labels
-    `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets `(N, n, C, S, S)` -> `(labels, tinv, origin, source)`: `origin (m,)` the
-    channel whose transforms each channel started from (itself where it was not split off), Network B's rows to give a
-    split channel; `source (m,)` the channel it was last split off (itself where none), whose meeting `pivot_starts`
-    turns it about."""
+    starts its transforms as its source's, and runs `iterations` rounds of `relabel` so that both halves' transforms are
+    refitted to their pixels and the boundary moves to where the motion changes. A source whose split leaves either half
+    dead is not split again. bind `(1, C, S, S)`, labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets `(N, n, C, S, S)` ->
+    `(labels, tinv, origin)`, `origin (m,)` the channel whose transforms each channel started from (itself where it was
+    not split off): Network B's rows to give a split channel."""
     inside = _inside(bind)  # (1, S, S)
     N = len(targets)
     stack = torch.cat([bind.expand(N, -1, -1, -1)[:, None], targets], 1)  # (N, n+1, C, S, S)
     fg = procedure.bind_foreground(stack[:1])  # (1, 1, S, S)
-    origin, source, tried = torch.arange(m), torch.arange(m), set()
+    origin, tried = torch.arange(m), set()
     shares = lambda lab: torch.bincount(lab[inside], minlength=m).to(bind.dtype) / inside.sum()  # (m,) pixels won
     share = shares(labels)
     for k in range(rounds):
@@ -214,14 +162,13 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
         new, src = [d for d, _ in pairs], [s for _, s in pairs]
         tinv = tinv.clone()
         tinv[:, :, new] = tinv[:, :, src]
-        tinv = pivot_starts(bind, labels, tinv, targets, pairs, composite=composite)
-        origin[new], source[new] = origin[src], torch.tensor(src)
+        origin[new] = origin[src]
         labels, tinv = relabel(bind, labels, tinv, targets, iterations, composite=composite)
         share = shares(labels)
         tried |= {s for d, s in pairs if min(share[d], share[s]) < MIN_SHARE}
         if say is not None:
             say(f"  motion splits, round {k + 1} of {rounds}: (new, source) {pairs}")
-    return labels, tinv, origin, source
+    return labels, tinv, origin
 
 
 def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
@@ -317,12 +264,10 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     fit_after = motion_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
     out = {"motion_fit_before": round(fit_before, 7), "motion_fit_relabelled": round(fit_after, 7)}
     origin = torch.arange(m)
-    if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms, turned
+    if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms
         start = (labels, t) if fit_after < fit_before else (before, tinv[fit_on])
-        split, _, split_origin, source = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, say=say)
-        pairs = [(j, int(source[j])) for j in (split_origin != torch.arange(m)).nonzero()[:, 0].tolist()]
-        t_split = pivot_starts(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], pairs, composite=rig.composite)
-        fit_split = motion_fit(bind, split, t_split, stack[check, 1:], m, composite=rig.composite)
+        split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, say=say)
+        fit_split = motion_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
         out["motion_fit_split"] = round(fit_split, 7)
         if fit_split < fit_after:
             labels, fit_after, origin = split, fit_split, split_origin

@@ -43,7 +43,7 @@ RESULTS = Path("../results/ablations") if Path("../results/ablations").exists() 
 LIVE_MINUTES = 0.05 if SMOKE else 0.5  # budget of each live run
 LIVE_MS = [5, 15] if SMOKE else [5, 10, 15]  # the live sweep
 LIVE_OUT = viz.fig_dir() / "10_live"
-MOTION_SAMPLES = 24 if SMOKE else 48  # section 5: samples (of 4 poses each) of one character that vote (the last 12 of 24 judge)
+MOTION_SAMPLES = 12 if SMOKE else 48  # section 5: samples (of 4 poses each) of one character that vote
 
 # %% [markdown]
 # ## 1-2. The committed sweep and the rule
@@ -157,8 +157,7 @@ plt.show()
 # The EM only moves pixels between the channels the rig has. A rig that gave the forearm to the upper arm's channel (one
 # sleeve over both) has no transform that follows the forearm, so no pose votes for it. `grouping.motion_splits` gives a
 # dead channel the far half of the channel whose split most lowers the reconstruction error (`reseeding.split_gains`),
-# starts it with its source's transforms turned, in each pose, about the point where the two meet (`grouping.pivot_starts`:
-# the angle whose render fits that pose best), and lets the EM refit both halves: the boundary moves to where the motion
+# starts it with its source's transforms, and lets the EM refit both halves: the boundary moves to where the motion
 # changes. A per-character run keeps the split labels only where they explain poses they were not made on better than
 # the rig's and the relabelled labels (`grouping.after_training`), each pixel judged in the bind image by where its own
 # channel's transform takes it (`grouping.motion_fit`; round 30: the rendered picture's error ranked the true parts below
@@ -172,7 +171,7 @@ merged = merged.clamp_min(0)
 start = tinv[:12].clone()
 start[:, :, 4] = start[:, :, 3]  # channel 4 is dead: it moves as the upper arm does
 alone, _ = grouping.relabel(bind, merged, start, targets[:12], grouping.SPLIT_ITERATIONS)
-split, _, origin, _ = grouping.motion_splits(bind, merged, start, targets[:12], 15, rounds=1)
+split, _, origin = grouping.motion_splits(bind, merged, start, targets[:12], 15, rounds=1)
 forearm = one["parts"][0] == 4
 share = lambda lab: float((lab[0][forearm] == 4).float().mean())
 print(f"the forearm's pixels in channel 4: merged {share(merged):.0%}, the EM alone {share(alone):.0%}, "
@@ -190,31 +189,6 @@ fits = {name: grouping.motion_fit(bind, lab, tinv[:12], targets[:12], 15, steps=
         for name, lab in (("true parts", one["parts"][:1].clamp_min(0)), ("forearm merged", merged), ("motion split + EM", split))}
 print("motion_fit (x 1e3):", {k: round(v * 1e3, 2) for k, v in fits.items()})
 assert fits["true parts"] < 0.8 * fits["forearm merged"]
-
-# %% [markdown]
-# The event judges the split on other poses, where the split channel has no transforms of its own yet: it starts from its
-# source's. Started as the upper arm's, the forearm's layer lies where the upper arm would carry it; turned about the elbow
-# first (`grouping.pivot_starts`, the angle whose render fits each pose best), it starts near the forearm's own motion.
-# The judge then refines every channel's transforms by the render's gradient (`grouping.CHECK_STEPS` steps) before it
-# reads the fit, and here that refinement washes the difference out again: it pulls even the true transforms away from
-# the fit the judge reads (round 31, results/rig_quality.md: the judge's next fix).
-
-# %%
-judge = slice(12, 24)  # poses the split was not made on, as the event's judging samples
-copied = tinv[judge].clone()
-copied[:, :, 4] = copied[:, :, 3]  # channel 4's start: its source's transforms
-turned = grouping.pivot_starts(bind, split, copied, targets[judge], [(4, 3)])
-off = lambda t: float((t[:, :, 4] - tinv[judge][:, :, 4]).abs().amax((-1, -2)).median())  # from the forearm's true motion
-print(f"channel 4's start, off the forearm's true inverse transforms (largest entry, median over poses): copied "
-      f"{off(copied):.1f}, turned {off(turned):.1f}")
-for steps in (0, grouping.CHECK_STEPS):
-    judged = {name: grouping.motion_fit(bind, lab, t, targets[judge], 15, steps=steps) for name, lab, t in
-              (("true parts", one["parts"][:1].clamp_min(0), tinv[judge]), ("forearm merged", merged, copied),
-               ("split, its source's start", split, copied), ("split, turned about the elbow", split, turned))}
-    print(f"motion_fit after {steps} refinement steps (x 1e3):", {k: round(v * 1e3, 2) for k, v in judged.items()})
-    if steps == 0:  # from the starts themselves, the turned split explains the poses better than the merged labels
-        assert judged["split, turned about the elbow"] < 0.9 * min(judged["split, its source's start"], judged["forearm merged"])
-assert off(turned) < 0.5 * off(copied)
 
 # %% [markdown]
 # ## Summary

@@ -101,9 +101,8 @@ def test_motion_splits_give_a_dead_channel_the_part_a_merged_channel_holds_witho
     start = tinv.clone()
     start[:, :, 4] = start[:, :, 3]  # and its transforms are the upper arm's: nothing tells the forearm's motion yet
     m, part4 = 15, parts[0] == 4
-    labels, refit, origin, source = grouping.motion_splits(bind, merged, start, targets, m, rounds=1)
+    labels, refit, origin = grouping.motion_splits(bind, merged, start, targets, m, rounds=1)
     assert origin.tolist() == [3 if j == 4 else j for j in range(m)]  # channel 4 split off channel 3, no other split
-    assert torch.equal(source, origin)
     assert float((labels[0][part4] == 4).float().mean()) > 0.5
     ideal = {k: v[:1] for k, v in one_character.items() if torch.is_tensor(v) and v.ndim > 1}
     score = lambda lab: metrics.evaluate_weights(procedure.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
@@ -115,31 +114,11 @@ def test_motion_splits_give_a_dead_channel_the_part_a_merged_channel_holds_witho
     assert float(err[:, :, 4][..., part4].mean()) < float(err[:, :, 3][..., part4].mean())
 
 
-def test_pivot_starts_turn_a_split_channel_about_where_it_meets_its_source_onto_its_part_s_motion(one_character):
-    from deeprig_lite import skinning
-
-    bind, targets, tinv = _stack(one_character, slice(0, 8))
-    labels = one_character["parts"][:1].clamp_min(0)  # (1, S, S) the true parts
-    elbow = grouping.pivots(bind, labels, [(4, 3), (7, 6)])  # forearms meeting their upper arms
-    assert float((elbow - one_character["joints"][0, [4, 7]]).norm(dim=1).max()) < 3.0  # at the elbows, in pixels
-    start = tinv.clone()
-    start[:, :, 4] = tinv[:, :, 3]  # a split's start: the forearm moves as its upper arm
-    got = grouping.pivot_starts(bind, labels, start, targets, [(4, 3)])
-    assert torch.equal(got[:, :, :4], start[:, :, :4]) and torch.equal(got[:, :, 5:], start[:, :, 5:])  # only channel 4 moves
-    corner = lambda t: transforms.apply(transforms.invert(t[:, :, 4]), one_character["joints"][0, 5].expand(*t.shape[:2], 1, 2))
-    far = lambda t: (corner(t) - corner(tinv)).norm(dim=-1)  # where the forearm's far end (the wrist) lands, against the truth
-    assert float(far(got).median()) < 0.5 * float(far(start).median())
-    w = procedure.one_hot(labels, 15)
-    err = lambda t: (skinning.render_eq32(bind, w, t, composite="normalized") - targets).square().sum((2, 3, 4))  # (N, n)
-    assert bool((err(got) <= err(start) + 1e-6).all())  # no turn at all is one of the choices: no pose renders worse
-    assert torch.equal(grouping.pivot_starts(bind, labels, start, targets, []), start)
-
-
 def test_motion_splits_leave_a_rig_without_dead_channels_as_it_is(one_character):
     bind, targets, tinv = _stack(one_character, slice(0, 4))
     labels = one_character["parts"][:1].clamp_min(0)
-    got, refit, origin, source = grouping.motion_splits(bind, labels, tinv, targets, 15)
-    assert torch.equal(got, labels) and torch.equal(refit, tinv) and torch.equal(origin, torch.arange(15)) and torch.equal(source, origin)
+    got, refit, origin = grouping.motion_splits(bind, labels, tinv, targets, 15)
+    assert torch.equal(got, labels) and torch.equal(refit, tinv) and torch.equal(origin, torch.arange(15))
 
 
 def test_the_motion_event_s_splits_give_network_b_each_split_channel_s_source_motion(one_character, monkeypatch):
@@ -172,7 +151,7 @@ def test_the_motion_event_keeps_the_relabelled_labels_alone_only_without_splits(
 
     for name, value in (("MARGIN", -10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 2), ("B_STEPS", 0), ("CHECK_STEPS", 0)):
         monkeypatch.setattr(grouping, name, value)  # any labelling fits "better"; cheap
-    monkeypatch.setattr(grouping, "motion_splits", lambda bind, labels, tinv, targets, m, *a, **k: (labels, tinv, torch.arange(m), torch.arange(m)))
+    monkeypatch.setattr(grouping, "motion_splits", lambda bind, labels, tinv, targets, m, *a, **k: (labels, tinv, torch.arange(m)))
     stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
     for splits, kept in ((1, False), (0, True)):  # no split found: the relabelling alone is kept only where splits are off
         torch.manual_seed(0)
