@@ -53,6 +53,7 @@ GAIN_SAMPLES = 8  # samples whose reconstruction ranks the splits (`reseeding.sp
 GAIN_STEPS = 10  # ... with this many refinement steps
 MIN_SHARE = 0.01  # a channel winning less than this share of the character's pixels is dead: a split may take it
 SECONDS = 80.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
+CLOSING_SECONDS = 15.0  # what the splits leave for teaching Network A and refitting Network B (1.0 + 11.4 s, a mocap character)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 
 
@@ -126,7 +127,7 @@ def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, target
 
 def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
                   rounds: int = SPLIT_ROUNDS, iterations: int = SPLIT_ITERATIONS, composite: str = "normalized",
-                  say=None) -> tuple:
+                  until: float | None = None, say=None) -> tuple:
     """Splits judged by motion: a channel that holds two parts has one transform for both, so the relabelling alone cannot
     separate them (its far part has no transform of its own to vote for). Each round gives every dead channel (winning
     < `MIN_SHARE` of the pixels) the far half of the live channel whose split gains most (`reseeding.split_gains`: the
@@ -135,7 +136,8 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     refitted to their pixels and the boundary moves to where the motion changes. A source whose split leaves either half
     dead is not split again. bind `(1, C, S, S)`, labels `(1, S, S)`, tinv `(N, n, m, 2, 3)`, targets `(N, n, C, S, S)` ->
     `(labels, tinv, origin)`, `origin (m,)` the channel whose transforms each channel started from (itself where it was
-    not split off): Network B's rows to give a split channel."""
+    not split off): Network B's rows to give a split channel. until: a `time.perf_counter()` time by which the splits must
+    end: a round starts only where one as long as the last still ends by then (None: no limit)."""
     inside = _inside(bind)  # (1, S, S)
     N = len(targets)
     stack = torch.cat([bind.expand(N, -1, -1, -1)[:, None], targets], 1)  # (N, n+1, C, S, S)
@@ -143,10 +145,16 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     origin, tried = torch.arange(m), set()
     shares = lambda lab: torch.bincount(lab[inside], minlength=m).to(bind.dtype) / inside.sum()  # (m,) pixels won
     share = shares(labels)
+    last = 0.0  # the last round's seconds
     for k in range(rounds):
         dead = [int(j) for j in torch.argsort(share) if share[j] < MIN_SHARE]
         if not dead:
             break
+        if until is not None and time.perf_counter() + last > until:
+            if say is not None:
+                say(f"  motion splits: out of time after {k} of {rounds} rounds")
+            break
+        t_round = time.perf_counter()
         b = min(GAIN_SAMPLES, N)
         hard = procedure.one_hot(labels, m, bind.dtype).expand(b, -1, -1, -1)  # (b, m, S, S)
         gains = reseeding.split_gains(procedure.ProcedureOutput(None, hard, tinv[:b]), stack[:b], GAIN_STEPS, samples=b,
@@ -166,6 +174,7 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
         labels, tinv = relabel(bind, labels, tinv, targets, iterations, composite=composite)
         share = shares(labels)
         tried |= {s for d, s in pairs if min(share[d], share[s]) < MIN_SHARE}
+        last = time.perf_counter() - t_round
         if say is not None:
             say(f"  motion splits, round {k + 1} of {rounds}: (new, source) {pairs}")
     return labels, tinv, origin
@@ -230,7 +239,7 @@ def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: floa
 
 
 def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,
-                   b_steps: int | None = None, say=None) -> dict:
+                   b_steps: int | None = None, time_left=None, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
     labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
     training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the event reads batches `first`,
@@ -238,9 +247,11 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     repeats some). The split labels replace the rig's where they fit the judging samples (`motion_fit`) better than the
     relabelled ones and `MARGIN` better than the rig's own (with `splits` 0, the relabelled labels where they fit better):
     Network A is taught them, Network B's rows of each split channel become its source's, then Network B is refitted
-    (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). Returns what to log: each labelling's fit, whether one was kept
+    (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). `time_left()`: the seconds the event may still take (None: no
+    limit); the rounds of splits end early enough to leave time for the split's judging (as long as the rig's took) and
+    for the teaching and the refit (`CLOSING_SECONDS`). Returns what to log: each labelling's fit, whether one was kept
     (`motion_kept`), the splits kept (`motion_splits`, (channel, source) pairs), how many pixels changed, the taught
-    agreement and the seconds."""
+    agreement, the seconds, and with `time_left` the seconds it left (`motion_time_left`)."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
@@ -260,17 +271,22 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
     before = procedure.labels(w)  # (1, S, S)
     labels, t = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
+    t_fit = time.perf_counter()
     fit_before = motion_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    t_fit = time.perf_counter() - t_fit  # one labelling's judging: the split's comes after the splits
     fit_after = motion_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
     out = {"motion_fit_before": round(fit_before, 7), "motion_fit_relabelled": round(fit_after, 7)}
     origin = torch.arange(m)
     if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms
         start = (labels, t) if fit_after < fit_before else (before, tinv[fit_on])
-        split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, say=say)
-        fit_split = motion_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
-        out["motion_fit_split"] = round(fit_split, 7)
-        if fit_split < fit_after:
-            labels, fit_after, origin = split, fit_split, split_origin
+        until = None if time_left is None else time.perf_counter() + time_left() - t_fit - CLOSING_SECONDS
+        split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, until=until,
+                                               say=say)
+        if (split_origin != torch.arange(m)).any():  # no split made (none dead, none gaining, or no time): nothing to judge
+            fit_split = motion_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
+            out["motion_fit_split"] = round(fit_split, 7)
+            if fit_split < fit_after:
+                labels, fit_after, origin = split, fit_split, split_origin
     fg = _inside(bind)[0]
     moved = (origin != torch.arange(m)).nonzero()[:, 0].tolist()  # channels split off another's transforms
     # with splits, only a split is kept: the relabelled labels alone are the EM's optimum of the very residuals the fit
@@ -290,5 +306,7 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
         say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "
             f"{'kept' if out['motion_kept'] else 'not kept'}; {time.perf_counter() - t0:.0f} s")
     out["motion_seconds"] = round(time.perf_counter() - t0, 2)
+    if time_left is not None:
+        out["motion_time_left"] = round(time_left(), 2)
     rig.train(was_training)
     return out

@@ -121,6 +121,43 @@ def test_motion_splits_leave_a_rig_without_dead_channels_as_it_is(one_character)
     assert torch.equal(got, labels) and torch.equal(refit, tinv) and torch.equal(origin, torch.arange(15))
 
 
+def test_motion_splits_start_no_round_they_cannot_end_in_time(one_character):
+    import time
+
+    bind, targets, tinv = _stack(one_character, slice(0, 12))
+    parts = one_character["parts"][:1]
+    merged = torch.where(parts == 4, 3, parts).clamp_min(0)  # channel 4 dead: a split would give it the forearm
+    start = tinv.clone()
+    start[:, :, 4] = start[:, :, 3]
+    said = []
+    got, refit, origin = grouping.motion_splits(bind, merged, start, targets, 15, rounds=1, until=time.perf_counter() - 1, say=said.append)
+    assert torch.equal(got, merged) and torch.equal(refit, start) and torch.equal(origin, torch.arange(15))
+    assert said == ["  motion splits: out of time after 0 of 1 rounds"]
+    _, _, origin = grouping.motion_splits(bind, merged, start, targets, 15, rounds=1, until=time.perf_counter() + 600)
+    assert int(origin[4]) == 3  # with the time, the same call splits
+
+
+def test_the_motion_event_leaves_the_time_it_is_given(one_character, monkeypatch):
+    from deeprig_lite.model import RigModel
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 2), ("B_STEPS", 0), ("CHECK_STEPS", 0)):
+        monkeypatch.setattr(grouping, name, value)
+    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
+    calls = []
+    monkeypatch.setattr(grouping, "motion_splits", lambda *a, until=None, **k: calls.append(until) or (a[1], a[2], torch.arange(a[4])))
+    torch.manual_seed(0)
+    rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
+    import time
+
+    end = time.perf_counter() + 100.0
+    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, time_left=lambda: end - time.perf_counter())
+    assert len(calls) == 1 and calls[0] < end - grouping.CLOSING_SECONDS  # the splits end early enough for what follows
+    assert 0 < out["motion_time_left"] < 100.0 and "motion_fit_split" not in out  # no split made: nothing judged
+    assert out["motion_kept"] is False
+    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1)
+    assert calls[-1] is None and "motion_time_left" not in out
+
+
 def test_the_motion_event_s_splits_give_network_b_each_split_channel_s_source_motion(one_character, monkeypatch):
     from deeprig_lite.model import RigModel
 
