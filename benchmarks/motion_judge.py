@@ -41,11 +41,7 @@ def judge_run(run_dir, steps: list, first: int = 0) -> dict:
     stack = torch.cat([s["bind"][:, None], s["targets"]], 1)  # (N, n+1, C, S, S)
     bind, targets, true_tinv = stack[:1, 0], stack[:, 1:], transforms.invert(s["target_transforms"])
     parts = s["parts"][:1]  # (1, S, S), -1 background
-    rig.eval()
-    with torch.no_grad():
-        w = rig.attachment_weights(bind)
-        w = w[0] if isinstance(w, tuple) else w
-        tinv = torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])  # (N, n, m, 2, 3)
+    w, tinv = grouping.rig_start(rig.eval(), stack)  # (1, m, S, S), (N, n, m, 2, 3) as the event starts
     m, P = w.shape[1], true_tinv.shape[2]
     fit_on, check = slice(0, grouping.SAMPLES), slice(grouping.SAMPLES, None)
     t0 = time.perf_counter()

@@ -238,6 +238,16 @@ def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: floa
     return float(loss.detach())
 
 
+def rig_start(rig, stack: torch.Tensor) -> tuple:
+    """What the motion event starts from: the weights `rig` (`model.RigModel`) gives the bind image of one character's
+    samples `stack (N, n+1, C, S, S)` now (band included), `(1, m, S, S)`, and Network B's inverse transforms of each
+    sample, 32 at a time, `(N, n, m, 2, 3)`."""
+    with torch.no_grad():
+        w = rig.attachment_weights(stack[:1, 0])
+        w = w[0] if isinstance(w, tuple) else w
+        return w, torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])
+
+
 def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,
                    b_steps: int | None = None, time_left=None, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
@@ -263,10 +273,7 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
         raise ValueError("the motion event relabels one character: the batches' bind images differ")
     was_training = rig.training
     rig.eval()
-    with torch.no_grad():
-        w = rig.attachment_weights(bind)  # (1, m, S, S) the weights the rig gives now (band included)
-        w = w[0] if isinstance(w, tuple) else w
-        tinv = torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])  # (N, n, m, 2, 3)
+    w, tinv = rig_start(rig, stack)  # (1, m, S, S), (N, n, m, 2, 3)
     m = w.shape[1]
     fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
     before = procedure.labels(w)  # (1, S, S)

@@ -462,9 +462,9 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         dist.broadcast_object_list(box, 0)
         return box[0]
 
+    time_left = None if cfg.max_minutes is None else \
+        (lambda: 60 * cfg.max_minutes - (seconds_before + time.perf_counter() - t_start))  # seconds of the budget left
     if cfg.events.splits or cfg.events.recuts:
-        time_left = None if cfg.max_minutes is None else \
-            (lambda: 60 * cfg.max_minutes - (seconds_before + time.perf_counter() - t_start))
         events = refinement.after_training(kept, cfg, lambda k: stack_of(data.batch(k)).to(device), total, time_left, say)
         if distributed:  # each rank split on its own batches: all keep the first rank's rig
             events = first_ranks(events)
@@ -476,10 +476,8 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
     if cfg.events.motion and data.one_character:  # a file of one character's poses: relabel its weights by them
-        time_left = None if cfg.max_minutes is None else \
-            (lambda: 60 * cfg.max_minutes - FINAL_EVAL_SECONDS - (seconds_before + time.perf_counter() - t_start))
         moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, iterations=cfg.events.motion,
-                                        time_left=time_left, say=say)
+                                        time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS), say=say)
         if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
             moved = first_ranks(moved)
             if moved["motion_kept"]:

@@ -1,4 +1,5 @@
 import json
+import time
 
 import pytest
 import torch
@@ -122,8 +123,6 @@ def test_motion_splits_leave_a_rig_without_dead_channels_as_it_is(one_character)
 
 
 def test_motion_splits_start_no_round_they_cannot_end_in_time(one_character):
-    import time
-
     bind, targets, tinv = _stack(one_character, slice(0, 12))
     parts = one_character["parts"][:1]
     merged = torch.where(parts == 4, 3, parts).clamp_min(0)  # channel 4 dead: a split would give it the forearm
@@ -147,8 +146,6 @@ def test_the_motion_event_leaves_the_time_it_is_given(one_character, monkeypatch
     monkeypatch.setattr(grouping, "motion_splits", lambda *a, until=None, **k: calls.append(until) or (a[1], a[2], torch.arange(a[4])))
     torch.manual_seed(0)
     rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
-    import time
-
     end = time.perf_counter() + 100.0
     out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, time_left=lambda: end - time.perf_counter())
     assert len(calls) == 1 and calls[0] < end - grouping.CLOSING_SECONDS  # the splits end early enough for what follows
