@@ -51,7 +51,6 @@ SPLIT_ROUNDS = 6  # rounds of `motion_splits` after the relabelling (each splits
 SPLIT_ITERATIONS = 2  # EM rounds of `relabel` after each round of splits
 GAIN_SAMPLES = 8  # samples whose reconstruction ranks the splits (`reseeding.split_gains`) ...
 GAIN_STEPS = 10  # ... with this many refinement steps
-MOVES = 4  # trials of `merge_moves` after the splits (each a merge paired with a split, kept where the EM's fit falls)
 MIN_SHARE = 0.01  # a channel winning less than this share of the character's pixels is dead: a split may take it
 SECONDS = 80.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
 CLOSING_SECONDS = 15.0  # what the splits leave for teaching Network A and refitting Network B (1.0 + 11.4 s, a mocap character)
@@ -181,84 +180,6 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     return labels, tinv, origin
 
 
-def neighbour_pairs(labels: torch.Tensor, inside: torch.Tensor, m: int, contact: int = 3) -> list:
-    """The pairs of channels whose regions touch along at least `contact` pixel edges inside the character, each as
-    `(keep, free)` with `keep` the larger region: the merges `merge_moves` weighs. labels, inside `(1, S, S)`."""
-    lab = torch.where(inside, labels, -1)[0]  # (S, S)
-    touch = torch.zeros(m, m, dtype=torch.long)
-    for a, b in ((lab[:, 1:], lab[:, :-1]), (lab[1:], lab[:-1])):  # right and down neighbours
-        ok = (a >= 0) & (b >= 0) & (a != b)
-        touch.index_put_((a[ok], b[ok]), torch.ones(int(ok.sum()), dtype=torch.long), accumulate=True)
-    touch = touch + touch.T
-    size = torch.bincount(lab[lab >= 0], minlength=m)
-    return [(i, j) if size[i] >= size[j] else (j, i) for i in range(m) for j in range(i + 1, m) if touch[i, j] >= contact]
-
-
-def own_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor) -> float:
-    """`motion_fit` without refitting: the mean over the character's pixels and the poses of `residuals` under each pixel's
-    own channel, with the transforms `tinv (N, n, m, 2, 3)` as they are."""
-    with torch.no_grad():
-        r = residuals(bind, targets, tinv)  # (N, n, m, S, S)
-        own = r.gather(2, labels[None, None].expand(*r.shape[:2], 1, -1, -1))[:, :, 0]  # (N, n, S, S)
-        return float(own[:, :, _inside(bind)[0]].mean())
-
-
-def merge_moves(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, origin: torch.Tensor,
-                m: int, moves: int = MOVES, iterations: int = SPLIT_ITERATIONS, composite: str = "normalized",
-                until: float | None = None, say=None) -> tuple:
-    """Split-and-merge EM's paired move (Ueda et al. 2000) where no channel is dead: the two touching channels whose merge
-    costs least (`reseeding.merge_costs`: two channels on one part cost nearly nothing) free one, which takes the far half
-    of the channel whose split gains most (`reseeding.split_gains`), where the gain exceeds the cost; `iterations` rounds of
-    `relabel` refit both, and the move is kept where the labels then explain the poses better (`own_fit`, the EM's own
-    objective, on the samples it ran on), else undone and the next candidate tried. `moves` trials at most, each started
-    only where one as long as the last still ends by `until` (a `time.perf_counter()` time; None: no limit). bind, labels,
-    tinv, targets, origin as `motion_splits` gives and takes them -> `(labels, tinv, origin)`."""
-    inside = _inside(bind)  # (1, S, S)
-    N = len(targets)
-    stack = torch.cat([bind.expand(N, -1, -1, -1)[:, None], targets], 1)  # (N, n+1, C, S, S)
-    fg = procedure.bind_foreground(stack[:1])  # (1, 1, S, S)
-    b = min(GAIN_SAMPLES, N)
-    fit, ranked, last, refused = own_fit(bind, labels, tinv, targets), None, 0.0, set()
-    for k in range(moves):
-        if until is not None and time.perf_counter() + last > until:
-            if say is not None:
-                say(f"  merge moves: out of time after {k} of {moves} trials")
-            break
-        t_move = time.perf_counter()
-        if ranked is None:  # the candidates of the labels as they are now
-            hard = procedure.one_hot(labels, m, bind.dtype).expand(b, -1, -1, -1)  # (b, m, S, S)
-            out = procedure.ProcedureOutput(None, hard, tinv[:b])
-            gains = reseeding.split_gains(out, stack[:b], GAIN_STEPS, samples=b, composite=composite)
-            pairs = neighbour_pairs(labels, inside, m)
-            costs = reseeding.merge_costs(out, stack[:b], pairs, GAIN_STEPS, samples=b, composite=composite) if pairs else \
-                torch.zeros(0)
-            ranked = [(float(costs[q] - gains[s]), s, *pairs[q]) for s in range(m) for q in range(len(pairs))
-                      if s not in pairs[q] and gains[s] > costs[q]]
-            ranked.sort()
-        ranked = [r for r in ranked if (r[1], r[2], r[3]) not in refused]
-        if not ranked:
-            break
-        _, s, keep, free = ranked[0]
-        moved = torch.where(inside & (labels == free), keep, labels)  # the merge frees `free`
-        target, _ = reseeding.split_targets(procedure.one_hot(moved, m, bind.dtype), fg, [(free, s)])
-        moved = torch.where(inside, target, moved)
-        t = tinv.clone()
-        t[:, :, free] = tinv[:, :, s]
-        moved, t = relabel(bind, moved, t, targets, iterations, composite=composite)
-        new_fit = own_fit(bind, moved, t, targets)
-        if new_fit < fit:
-            labels, tinv, fit, ranked = moved, t, new_fit, None
-            origin = origin.clone()
-            origin[free] = origin[s]
-        else:
-            refused.add((s, keep, free))
-        last = time.perf_counter() - t_move
-        if say is not None:
-            say(f"  merge move {k + 1} of {moves}: {free} into {keep}, {free} from {s}'s far half, "
-                f"{'kept' if ranked is None else 'undone'} (fit {new_fit:.6f})")
-    return labels, tinv, origin
-
-
 def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
                steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
     """How well the motion of the layers `labels (1, S, S)` explains `targets (N, n, C, S, S)`: with each pose's transforms
@@ -327,7 +248,7 @@ def rig_start(rig, stack: torch.Tensor) -> tuple:
         return w, torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])
 
 
-def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS, moves: int = MOVES,
+def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,
                    b_steps: int | None = None, time_left=None, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
     labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
@@ -366,11 +287,8 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms
         start = (labels, t) if fit_after < fit_before else (before, tinv[fit_on])
         until = None if time_left is None else time.perf_counter() + time_left() - t_fit - CLOSING_SECONDS
-        split, t_split, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite,
-                                                     until=until, say=say)
-        if moves:
-            split, _, split_origin = merge_moves(bind, split, t_split, stack[fit_on, 1:], split_origin, m, moves,
-                                                 composite=rig.composite, until=until, say=say)
+        split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, until=until,
+                                               say=say)
         if (split_origin != torch.arange(m)).any():  # no split made (none dead, none gaining, or no time): nothing to judge
             fit_split = motion_fit(bind, split, tinv[check][:, :, split_origin], stack[check, 1:], m, composite=rig.composite)
             out["motion_fit_split"] = round(fit_split, 7)

@@ -199,42 +199,16 @@ def split_gains(out: procedure.ProcedureOutput, stack: torch.Tensor, steps: int 
         rest = skinning.render_eq32(stack[:, 0], w, tinv, check=False).repeat(m, 1, 1, 1, 1) \
             - skinning.render_eq32(bind, own, t_own, check=False)  # (m·b, n, C, S, S)
 
-    one = _refined_error(bind, own, t_own, targets, rest, steps, lr, composite)  # the channel refined alone
+    def refined_error(w, tinv):  # (m·b,) the error per sample after refining the given joints over the rest
+        t = procedure.refine_transforms(bind, w, tinv, targets, steps, lr, composite, rest=rest)
+        with torch.no_grad():
+            return (skinning.render_eq32(bind, w, t, check=False, composite=composite, rest=rest) - targets).square().sum((1, 2, 3, 4))
+
+    one = refined_error(own, t_own)  # the channel refined alone
     far = torch.stack([split_targets(w, fg, [(m, j)])[0] == m for j in range(m)])  # (m, b, S, S)
     far = far.to(w.dtype).reshape(m * b, 1, *w.shape[2:])
-    two = _refined_error(bind, torch.cat([own * (1 - far), own * far], 1), t_own.expand(-1, -1, 2, -1, -1), targets, rest, steps,
-                         lr, composite)  # its far half apart
+    two = refined_error(torch.cat([own * (1 - far), own * far], 1), t_own.expand(-1, -1, 2, -1, -1))  # its far half apart
     return (one - two).view(m, b).sum(1)
-
-
-def _refined_error(bind, w, tinv, targets, rest, steps, lr, composite) -> torch.Tensor:
-    """The error of each of a batch of candidates `(K,)` after refining the transforms `tinv (K, n, L, 2, 3)` of its layers
-    `w (K, L, S, S)` by `steps` Adam steps over the moved layers `rest (K, n, C, S, S)` that stay put."""
-    t = procedure.refine_transforms(bind, w, tinv, targets, steps, lr, composite, rest=rest)
-    with torch.no_grad():
-        return (skinning.render_eq32(bind, w, t, check=False, composite=composite, rest=rest) - targets).square().sum((1, 2, 3, 4))
-
-
-def merge_costs(out: procedure.ProcedureOutput, stack: torch.Tensor, pairs: list, steps: int = 5, lr: float = 0.01,
-                samples: int = 4, composite: str = "sum") -> torch.Tensor:
-    """Per pair `(keep, free)` of channels `(len(pairs),)`: how much the reconstruction error of the first `samples` samples
-    grows when channel `free`'s pixels join channel `keep`'s layer and move with its transforms, both refined as in
-    `split_gains` (the union refined alone, against the two refined apart): the merge move's cost, in the split gains'
-    units (split-and-merge EM pairs a merge with a split, Ueda et al. 2000). Two channels sharing one part cost nearly
-    nothing; two parts that move apart cost what splitting them would gain."""
-    w, tinv = out.weights[:samples].detach(), out.tinv[:samples].detach()  # (b, m, S, S), (b, n, m, 2, 3)
-    stack = stack[:samples]
-    b, k = w.shape[0], len(pairs)
-    keep, free = [p[0] for p in pairs], [p[1] for p in pairs]
-    bind, targets = stack[:, 0].repeat(k, 1, 1, 1), stack[:, 1:].repeat(k, 1, 1, 1, 1)  # pair-major: (k·b, ...)
-    both = torch.stack([w[:, keep], w[:, free]], 2).transpose(0, 1).reshape(k * b, 2, *w.shape[2:])  # (k·b, 2, S, S)
-    t_both = torch.stack([tinv[:, :, keep], tinv[:, :, free]], 3).permute(2, 0, 1, 3, 4, 5).reshape(k * b, tinv.shape[1], 2, 2, 3)
-    with torch.no_grad():  # every other channel's moved layers (Eq. 3.2's sum)
-        rest = skinning.render_eq32(stack[:, 0], w, tinv, check=False).repeat(k, 1, 1, 1, 1) \
-            - skinning.render_eq32(bind, both, t_both, check=False)  # (k·b, n, C, S, S)
-    one = _refined_error(bind, both.sum(1, keepdim=True), t_both[:, :, :1], targets, rest, steps, lr, composite)  # merged
-    two = _refined_error(bind, both, t_both, targets, rest, steps, lr, composite)  # apart
-    return (one - two).view(k, b).sum(1)
 
 
 def teach_split(net_a, bind: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, channels: list, steps: int = 10,

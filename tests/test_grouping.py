@@ -136,15 +136,6 @@ def test_motion_splits_start_no_round_they_cannot_end_in_time(one_character):
     assert int(origin[4]) == 3  # with the time, the same call splits
 
 
-def test_neighbour_pairs_are_the_touching_channels_with_the_larger_kept():
-    labels = torch.tensor([[0, 0, 0, 1, 1, 2], [0, 0, 0, 1, 1, 2], [0, 0, 0, 1, 1, 2], [3, 3, 3, 3, 3, 3]])[None]  # (1, 4, 6)
-    inside = torch.ones_like(labels, dtype=torch.bool)
-    assert grouping.neighbour_pairs(labels, inside, 5) == [(0, 1), (0, 3), (1, 2)]  # three edges each; 1 and 3 share two
-    assert grouping.neighbour_pairs(labels, inside, 5, contact=1) == [(0, 1), (0, 3), (1, 2), (1, 3), (3, 2)]  # 2 and 3: one
-    inside[:, 3] = False  # the bottom row outside the character: channel 3 touches nothing
-    assert grouping.neighbour_pairs(labels, inside, 5) == [(0, 1), (1, 2)]
-
-
 def test_the_motion_event_leaves_the_time_it_is_given(one_character, monkeypatch):
     from deeprig_lite.model import RigModel
 

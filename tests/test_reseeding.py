@@ -437,27 +437,3 @@ def test_split_gains_equal_the_gains_with_every_channel_rendered_at_every_step()
     slow = (one - two).view(m, b).sum(1)
     assert slow.abs().max() > 1e-3  # the gains are not all zero
     torch.testing.assert_close(fast, slow, rtol=1e-9, atol=1e-9)
-
-
-def test_merge_costs_are_small_for_two_channels_on_one_part_and_large_for_two_parts_moving_apart():
-    from deeprig_lite import skinning, transforms
-
-    S = 32
-    d = characters.generate(4, characters.CharacterConfig(size=S, n=3), seed=5)
-    names = d["part_names"]
-    w = characters.idealised_weights(d["parts"])  # (4, 15, S, S) the true parts ...
-    truth = transforms.invert(d["target_transforms"])  # (4, 3, 15, 2, 3)
-    targets = skinning.render_eq32(d["bind"], w, truth, composite="normalized")  # ... reproduce these targets exactly
-    chest, shin, foot = names.index("chest"), names.index("l_shin"), names.index("l_foot")
-    half = torch.zeros_like(w[:, :1])  # a 16th channel: the chest's right half, moving with the chest
-    half[..., S // 2:] = w[:, chest:chest + 1, :, S // 2:]
-    w = torch.cat([w, half], 1)
-    w[:, chest] -= half[:, 0]
-    tinv = torch.cat([truth, truth[:, :, chest:chest + 1]], 2)  # (4, 3, 16, 2, 3)
-    stack = torch.cat([d["bind"][:, None], targets], 1)
-    out = procedure.ProcedureOutput(None, w, tinv, None)
-    pairs = [(chest, 15), (shin, foot)]
-    exact = reseeding.merge_costs(out, stack, pairs, steps=0, samples=4, composite="normalized")  # the true transforms, kept
-    assert exact.shape == (2,) and abs(float(exact[0])) < 1e-6 and exact[1] > 1.0, exact  # one part costs nothing to merge
-    cost = reseeding.merge_costs(out, stack, pairs, steps=10, lr=0.01, samples=4, composite="normalized")  # the event's
-    assert cost[1] > 3 * cost[0].abs(), cost  # (refining from the optimum drifts a little: two layers more than one)
