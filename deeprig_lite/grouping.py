@@ -116,7 +116,7 @@ def relabel(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, target
     inside = _inside(bind)  # (1, S, S)
     for k in range(iterations):
         hard = procedure.one_hot(labels, m)  # (1, m, S, S)
-        tinv = procedure.refine_transforms(bind, hard, tinv, targets, steps, composite=composite, keep_best=True)
+        tinv = procedure.refine_transforms(bind, hard, tinv, targets, steps, composite=composite)
         with torch.no_grad():
             v = votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))[None]  # (1, m, S, S)
             labels = torch.where(inside, procedure.labels(smooth(v, kernel) + prior * hard), labels)
@@ -189,7 +189,7 @@ def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, tar
     renderer's error at joints, where layers overlap, favours labels that hide it (Dataset A's true parts with their true
     transforms render its targets worse than trained rigs' own labels), while a pixel the target hides costs every
     labelling alike (round 30)."""
-    t = procedure.refine_transforms(bind, procedure.one_hot(labels, m), tinv, targets, steps, composite=composite, keep_best=True)
+    t = procedure.refine_transforms(bind, procedure.one_hot(labels, m), tinv, targets, steps, composite=composite)
     with torch.no_grad():
         r = residuals(bind, targets, t)  # (N, n, m, S, S)
         own = r.gather(2, labels[None, None].expand(*r.shape[:2], 1, -1, -1))[:, :, 0]  # (N, n, S, S) each pixel's own channel's

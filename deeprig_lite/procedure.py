@@ -70,7 +70,7 @@ def channel_centres(weights: torch.Tensor) -> torch.Tensor:
 
 def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, steps: int,
                       lr: float = 0.02, composite: str = "sum", free: torch.Tensor | None = None,
-                      rest: torch.Tensor | None = None, keep_best: bool = False) -> torch.Tensor:
+                      rest: torch.Tensor | None = None) -> torch.Tensor:
     """Analysis by synthesis: correct Network B's inverse transforms per sample by
     `steps` Adam steps on the reconstruction error, the weights held fixed.
 
@@ -83,9 +83,7 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     free `(B, m)` bool: only these joints are corrected (None: all). `reseeding.split_gains` ranks splits with it.
     rest `(B, n, C, S, S)`: the moved layers of joints held fixed that `weights` and `tinv` leave out, as Eq. 3.2's sum
     (`skinning.render_eq32`'s `rest`): the same refinement as with those joints given and not free, without rendering
-    them at every step.
-    keep_best: each target's transforms are those of the step that rendered it best (the start included), not the last
-    step's: Adam's steps are about `lr` long however small the gradient, so from near the optimum they wander off it."""
+    them at every step."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     if steps == 0:
@@ -104,24 +102,15 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
 
     delta = torch.zeros(*tinv.shape[:3], 3, dtype=w.dtype, device=w.device, requires_grad=True)
     opt = torch.optim.Adam([delta], lr=lr)
-    best, best_err = delta.detach().clone(), None  # keep_best: each target's best correction so far, and its error
     with torch.enable_grad():
-        for k in range(steps + 1 if keep_best else steps):
+        for _ in range(steps):
             out = skinning.render_eq32(bind.detach(), w, transforms.compose(correction(delta), t0), check=False, composite=composite,
                                        rest=rest)
-            if keep_best:
-                with torch.no_grad():
-                    per = (out - targets).square().sum((2, 3, 4))  # (B, n) each target's error
-                    better = torch.ones_like(per, dtype=torch.bool) if best_err is None else per < best_err
-                    best_err = per if best_err is None else torch.where(better, per, best_err)
-                    best[better] = delta.detach()[better]
-                if k == steps:
-                    break
             err = (out - targets).square().sum() / B  # a sum, so that Adam's epsilon stays far below the gradients
             opt.zero_grad()
             err.backward()
             opt.step()
-    return transforms.compose(correction(best if keep_best else delta.detach()), tinv)
+    return transforms.compose(correction(delta.detach()), tinv)
 
 
 def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "stacked",

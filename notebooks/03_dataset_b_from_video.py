@@ -226,12 +226,13 @@ else:
     plt.show()
 
 # %% [markdown]
-# What a rig learns from this clip (results/rig_quality.md, round 28; the event of commit 1a30d6d): `deeprig-lite train --data` on
-# 200 samples of it for 10 minutes, then the motion event after training (`grouping.after_training`) judged by
-# `benchmarks/motion_event.py` on two draws of its samples. The event's relabelled and split labels both fitted held-out
-# poses worse than the rig's own (3.450 and 3.737 against 3.343 × 10⁻³ in the run's draw), so it kept the rig as trained:
-# the held-out reconstruction MSE is 3.12 × 10⁻³ before and after. Each row: the bind frame, then the labels of the rig
-# trained, after the event as it was before round 28 (relabelling only), and as it ships (with motion splits).
+# What a rig learns from this clip (results/rig_quality.md, round 32; the event of commit 9bd5f53, judged in the bind image):
+# `deeprig-lite train --data` on 200 samples of it for 10 minutes (2,907 steps), then the motion event after training
+# (`grouping.after_training`), and `benchmarks/motion_event.py` on two more draws of its samples. In the run the split labels
+# (4 rounds of splits) and the relabelled ones both fitted held-out poses worse than the rig's own labels (62.0 and 63.1
+# against 60.0 × 10⁻³), and neither is kept in the two other draws: the event keeps the rig as trained, and its held-out
+# reconstruction MSE is 3.05 × 10⁻³ before and after. Each row: the bind frame, then the labels of the rig trained, after the
+# event as it was before round 28 (relabelling only), and as it ships (with motion splits).
 
 # %%
 figure = Path(deeprig_lite.__file__).resolve().parent.parent / "results" / "own_character" / "pose2sim_motion_event.png"

@@ -36,23 +36,6 @@ def test_refinement_through_the_renderer_recovers_perturbed_transforms():
         procedure.refine_transforms(d["bind"], w, start, d["targets"], -1)
 
 
-def test_refinement_kept_at_its_best_step_never_leaves_a_target_worse_than_it_started():
-    from deeprig_lite import skinning, transforms
-
-    S = 32
-    d = characters.generate(2, characters.CharacterConfig(size=S, n=2), seed=5)
-    w = characters.idealised_weights(d["parts"])  # (2, 15, S, S) the true parts
-    truth = transforms.invert(d["target_transforms"])  # (2, 2, 15, 2, 3): near the optimum (Eq. 3.2 is not Dataset A's drawing)
-    per = lambda t: (skinning.render_eq32(d["bind"], w, t, composite="normalized") - d["targets"]).square().sum((2, 3, 4))  # (2, 2)
-    drifted = procedure.refine_transforms(d["bind"], w, truth, d["targets"], steps=10, lr=0.02, composite="normalized")
-    kept = procedure.refine_transforms(d["bind"], w, truth, d["targets"], steps=10, lr=0.02, composite="normalized", keep_best=True)
-    assert (per(drifted) > 1.1 * per(truth)).all()  # Adam's steps, about lr long however small the gradient, wander off
-    assert (per(kept) <= per(truth)).all()  # kept at each target's best step: never worse than the start
-    assert float(per(kept).sum()) < float(per(drifted).sum()) * 0.9
-    slow = procedure.refine_transforms(d["bind"], w, truth, d["targets"], steps=10, lr=0.01, composite="normalized", keep_best=True)
-    assert (per(slow) < per(truth)).all()  # where a step finds a better fit, it is the one kept
-
-
 def test_regularizers_are_zero_exactly_when_the_text_says():
     d = characters.generate(2, characters.CharacterConfig(size=32, n=2), seed=0)
     s = torch.cat([d["bind"][:, None], d["targets"]], 1)
