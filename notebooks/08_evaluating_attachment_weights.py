@@ -268,8 +268,14 @@ onehot = torch.nn.functional.one_hot(lab, own.shape[1]).permute(0, 3, 1, 2).floa
 band = (alpha > 0.5) & ((torch.nn.functional.max_pool2d(onehot, 3, 1, 1) > 0).sum(1) > 1)  # (N, S, S) the band
 print(f"the band holds {float(band.sum() / (alpha > 0.5).sum()):.1%} of the characters' pixels")
 recut = refinement.band_recut(sample["bind"], own, RADIUS, refinement.BAND_PASSES)
-if rig_model.band == RADIUS:  # the rig's weights are this re-cut
-    torch.testing.assert_close(learned, recut)
+if rig_model.band == RADIUS:  # the rig's weights are this re-cut: of the pooled weights, or, where the pooling gate chose
+    expected = recut  # them for a character, of the per-pixel ones (`networks.pooling_gate`)
+    if rig_model.net_a.config.segments > 0 and rig_model.gate:
+        with torch.no_grad():
+            per_pixel = rig_model.net_a.pooled_and_own(sample["bind"])[1]
+        expected = networks.pooling_gate(sample["bind"], recut, refinement.band_recut(sample["bind"], per_pixel, RADIUS,
+                                                                                      refinement.BAND_PASSES), rig_model.gate)
+    torch.testing.assert_close(learned, expected)
 moved = recut.argmax(1) != lab
 one_pass = refinement.band_recut(sample["bind"], own, RADIUS, 1)
 assert not ((one_pass.argmax(1) != lab) & ~band).any()  # a pass moves band pixels only (the next pass, the band it left)
