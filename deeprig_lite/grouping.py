@@ -223,10 +223,8 @@ def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: floa
     net_b = rig.net_b
     opt = torch.optim.Adam(net_b.parameters(), lr=lr)
     loss = torch.zeros(())
-    with torch.no_grad():
-        stack = batch_stack(first)
-        w = rig.attachment_weights(stack[:1, 0])  # (1, m, S, S) the rig's weights, one character's
-        w = w[0] if isinstance(w, tuple) else w
+    stack = batch_stack(first)
+    w = rig_start(rig, stack[:1])[0]  # (1, m, S, S) the rig's weights, one character's
     with torch.enable_grad():
         for k in range(steps):
             stack = batch_stack(first + k) if k else stack
