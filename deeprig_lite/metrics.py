@@ -182,18 +182,25 @@ def rig_error(weights: torch.Tensor, sample: dict, assignments: list, poses: int
 def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed: int = 0, state=None, extend: bool = True) -> dict:
     """All weight metrics over N characters with ground truth (means; per-part IoU averaged per part).
 
-    weights `(N, m, S, S)`; sample: a Dataset A batch (bind, parts, joints, parents); `extend`: see `rig_error`."""
+    weights `(N, m, S, S)`; sample: a Dataset A batch (bind, parts, joints, parents); `extend`: see `rig_error`. Where
+    every row is the first one's (one character's held-out poses, whose weights are one bind image's: the per-character
+    regime's epoch ends), the part metrics are those of the first row, the same means at 1/N of the cost."""
     P = len(sample["parents"])
-    per = [part_metrics(weights[i], sample["parts"][i], P=P) for i in range(weights.shape[0])]
-    props = [weight_properties(weights[i], sample["bind"][i, 3] if sample["bind"].shape[1] == 4 else
-                               (sample["parts"][i] >= 0).float()) for i in range(weights.shape[0])]
+    N = weights.shape[0]
+    bind, parts = sample["bind"], sample["parts"]
+    same = N > 1 and all(torch.equal(x, x[:1].expand_as(x)) for x in map(torch.as_tensor, (weights, parts, bind[:, 3:] if
+                                                                                       bind.shape[1] == 4 else parts)))
+    rows = range(1) if same else range(N)
+    per = [part_metrics(weights[i], parts[i], P=P) for i in rows]
+    props = [weight_properties(weights[i], bind[i, 3] if bind.shape[1] == 4 else (parts[i] >= 0).float()) for i in rows]
     out = {k: float(np.mean([p[k] for p in per])) for k in ("part_miou", "grouped_channels", "split_parts", "disconnected_channels")}
     with warnings.catch_warnings():  # a part absent from every image gives NaN, on purpose
         warnings.simplefilter("ignore", RuntimeWarning)
         out["per_part_iou"] = np.nanmean([p["per_part_iou"] for p in per], 0).round(4).tolist()
     out.update({k: float(np.mean([p[k] for p in props])) for k in props[0]})
     if poses:
-        out.update(rig_error(weights, sample, [p["assignment"] for p in per], poses=poses, seed=seed, state=state, extend=extend))
+        out.update(rig_error(weights, sample, [p["assignment"] for p in per] * (N if same else 1), poses=poses, seed=seed,
+                             state=state, extend=extend))
     return out
 
 

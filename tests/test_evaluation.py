@@ -19,6 +19,23 @@ def test_perfect_and_permuted_weights_score_one(sample):
     assert metrics.evaluate_weights(perm, sample, poses=0)["part_miou"] == 1.0
 
 
+def test_one_character_s_rows_are_scored_once_with_the_figures_of_every_row(sample, monkeypatch):
+    one = ch.generate(4, ch.CharacterConfig(size=64), seed=2, same_character=True)  # one bind image, four poses
+    weights = torch.softmax(3 * torch.randn(1, 15, 64, 64, generator=torch.Generator().manual_seed(0)), 1).expand(4, -1, -1, -1)
+    calls = []
+    part_metrics = metrics.part_metrics
+    monkeypatch.setattr(metrics, "part_metrics", lambda *a, **k: (calls.append(1), part_metrics(*a, **k))[1])
+    shared = metrics.evaluate_weights(weights, one, poses=0)
+    assert len(calls) == 1  # one character: its rows are scored once
+    first = metrics.evaluate_weights(weights[:1], {**one, "bind": one["bind"][:1], "parts": one["parts"][:1]}, poses=0)
+    assert shared == pytest.approx(first, rel=1e-12)  # ... and give the figures of every row
+    other = weights.clone()
+    other[2] = other[2, torch.randperm(15, generator=torch.Generator().manual_seed(1))].roll(5, -1)  # one row differs
+    calls.clear()
+    mixed = metrics.evaluate_weights(other, one, poses=0)
+    assert len(calls) == 4 and mixed["part_miou"] != shared["part_miou"]
+
+
 def test_two_parts_merged_are_one_grouped_channel_and_cost_the_expected_iou(sample):
     ideal = ch.idealised_weights(sample["parts"][:1])
     merged = ideal.clone()
