@@ -188,8 +188,8 @@ def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed:
     P = len(sample["parents"])
     N = weights.shape[0]
     bind, parts = sample["bind"], sample["parts"]
-    same = N > 1 and all(torch.equal(x, x[:1].expand_as(x)) for x in map(torch.as_tensor, (weights, parts, bind[:, 3:] if
-                                                                                       bind.shape[1] == 4 else parts)))
+    alpha = bind[:, 3:] if bind.shape[1] == 4 else parts
+    same = N > 1 and all(torch.equal(x, x[:1].expand_as(x)) for x in map(torch.as_tensor, (weights, parts, alpha)))
     rows = range(1) if same else range(N)
     per = [part_metrics(weights[i], parts[i], P=P) for i in rows]
     props = [weight_properties(weights[i], bind[i, 3] if bind.shape[1] == 4 else (parts[i] >= 0).float()) for i in rows]
