@@ -224,7 +224,7 @@ def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: floa
     opt = torch.optim.Adam(net_b.parameters(), lr=lr)
     loss = torch.zeros(())
     stack = batch_stack(first)
-    w = rig_start(rig, stack[:1])[0]  # (1, m, S, S) the rig's weights, one character's
+    w = rig_weights(rig, stack[:1, 0])  # (1, m, S, S) the rig's weights, one character's
     with torch.enable_grad():
         for k in range(steps):
             stack = batch_stack(first + k) if k else stack
@@ -236,14 +236,20 @@ def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: floa
     return float(loss.detach())
 
 
+def rig_weights(rig, bind: torch.Tensor) -> torch.Tensor:
+    """The weights `rig` (`model.RigModel`) gives one character's bind image `bind (1, C, S, S)` now (band included, without
+    the mask head's mask), `(1, m, S, S)`, without gradients."""
+    with torch.no_grad():
+        w = rig.attachment_weights(bind)
+    return w[0] if isinstance(w, tuple) else w
+
+
 def rig_start(rig, stack: torch.Tensor) -> tuple:
     """What the motion event starts from: the weights `rig` (`model.RigModel`) gives the bind image of one character's
-    samples `stack (N, n+1, C, S, S)` now (band included), `(1, m, S, S)`, and Network B's inverse transforms of each
+    samples `stack (N, n+1, C, S, S)` now (`rig_weights`), `(1, m, S, S)`, and Network B's inverse transforms of each
     sample, 32 at a time, `(N, n, m, 2, 3)`."""
     with torch.no_grad():
-        w = rig.attachment_weights(stack[:1, 0])
-        w = w[0] if isinstance(w, tuple) else w
-        return w, torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])
+        return rig_weights(rig, stack[:1, 0]), torch.cat([rig.net_b(stack[i:i + 32]) for i in range(0, len(stack), 32)])
 
 
 def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,

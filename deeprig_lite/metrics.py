@@ -187,12 +187,12 @@ def evaluate_weights(weights: torch.Tensor, sample: dict, poses: int = 10, seed:
     regime's epoch ends), the part metrics are those of the first row, the same means at 1/N of the cost."""
     P = len(sample["parents"])
     N = weights.shape[0]
-    bind, parts = sample["bind"], sample["parts"]
-    alpha = bind[:, 3:] if bind.shape[1] == 4 else parts
-    same = N > 1 and all(torch.equal(x, x[:1].expand_as(x)) for x in map(torch.as_tensor, (weights, parts, alpha)))
+    bind, parts = sample["bind"], torch.as_tensor(sample["parts"])
+    alpha = bind[:, 3] if bind.shape[1] == 4 else (parts >= 0).float()  # (N, S, S) the characters' coverage
+    same = N > 1 and all(torch.equal(x, x[:1].expand_as(x)) for x in (weights, parts, alpha))
     rows = range(1) if same else range(N)
     per = [part_metrics(weights[i], parts[i], P=P) for i in rows]
-    props = [weight_properties(weights[i], bind[i, 3] if bind.shape[1] == 4 else (parts[i] >= 0).float()) for i in rows]
+    props = [weight_properties(weights[i], alpha[i]) for i in rows]
     out = {k: float(np.mean([p[k] for p in per])) for k in ("part_miou", "grouped_channels", "split_parts", "disconnected_channels")}
     with warnings.catch_warnings():  # a part absent from every image gives NaN, on purpose
         warnings.simplefilter("ignore", RuntimeWarning)
