@@ -1,7 +1,9 @@
-"""The motion event after a per-character run, paired on the run's own trained rig: as it was before the splits (the
-relabelling alone, round 25) and as it ships (with `grouping.motion_splits` and Network B's refit, round 28).
+"""The motion event after a per-character run, paired on the run's own trained rig: the relabelling alone (round 25),
+with `grouping.motion_splits` and Network B's refit (round 28), and with its last stage, the channels regrouped from
+fragments by their motions (`grouping.motion_clusters`, round 34), after those stages or alone.
 
     python benchmarks/motion_event.py RUN_DIR [RUN_DIR ...] [--figure weights.png] [--out rows.jsonl] [--first 0 40 80]
+                                      [--variants before splits clusters "clusters alone"]
 
 RUN_DIR is a run on one character's dataset file (`deeprig-lite train --data`, `benchmarks/rig_quality.py --out`). Its
 checkpoint's last training step (the rig before any event) gets the event twice, on the same samples. Each variant is
@@ -33,7 +35,9 @@ def _rig_quality():
     return module
 
 
-VARIANTS = {"before": dict(splits=0, b_steps=0), "now": dict(splits=grouping.SPLIT_ROUNDS, b_steps=grouping.B_STEPS)}
+VARIANTS = {"before": dict(splits=0, b_steps=0), "splits": dict(splits=grouping.SPLIT_ROUNDS, b_steps=grouping.B_STEPS),
+            "clusters": dict(splits=grouping.SPLIT_ROUNDS, b_steps=grouping.B_STEPS, clusters=True),
+            "clusters alone": dict(iterations=0, splits=0, b_steps=grouping.B_STEPS, clusters=True)}
 
 
 def trained_rig(run_dir):
@@ -44,9 +48,11 @@ def trained_rig(run_dir):
     return rig, cfg, dataset.load(cfg.data)
 
 
-def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0) -> tuple:
-    """A copy of `rig` after the motion event with `splits` rounds of splits and `b_steps` of Network B's refit, on the run's
-    training samples in order from batch `first` (batches of the run's size); returns the rig and the event's log."""
+def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0, iterations: int | None = None, clusters: bool = False) -> tuple:
+    """A copy of `rig` after the motion event with `iterations` EM rounds of the relabelling (None: the run's), `splits`
+    rounds of splits, `b_steps` of Network B's refit and with `clusters` its last stage (`grouping.motion_clusters`), on
+    the run's training samples in order from batch `first` (batches of the run's size); returns the rig and the event's
+    log."""
     train_idx, _ = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
 
     def batch_stack(k):
@@ -54,8 +60,8 @@ def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0) -> tuple:
         return torch.cat([s["bind"][:, None], s["targets"]], 1)
 
     rig = copy.deepcopy(rig)
-    out = grouping.after_training(rig, batch_stack, first, iterations=cfg.events.motion or grouping.ITERATIONS, splits=splits,
-                                  b_steps=b_steps)
+    iterations = (cfg.events.motion or grouping.ITERATIONS) if iterations is None else iterations
+    out = grouping.after_training(rig, batch_stack, first, iterations=iterations, splits=splits, clusters=clusters, b_steps=b_steps)
     return rig.eval(), out
 
 
@@ -80,6 +86,7 @@ def main(argv=None):
     ap.add_argument("--figure", help="write the bind image and each variant's labels here (one row per run)")
     ap.add_argument("--out", help="append the JSON lines to this file too")
     ap.add_argument("--first", type=int, nargs="+", default=[0], help="training batches the event's samples start at (draws)")
+    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS), help="the event's variants to pair")
     args = ap.parse_args(argv)
     rq = _rig_quality()
     panels, titles = [], []
@@ -92,10 +99,11 @@ def main(argv=None):
         for first in args.first:
             row = {"run": str(run), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first, "trained": trained}
             weights = {"trained": trained_weights}
-            for name, v in VARIANTS.items():
+            for name in args.variants:
                 t0 = time.perf_counter()
-                moved, log = event(rig, cfg, arrays, **v, first=first)
+                moved, log = event(rig, cfg, arrays, **VARIANTS[name], first=first)
                 row[name] = {**figures(moved, cfg, arrays, rq), "kept": log["motion_kept"], "splits": log["motion_splits"],
+                             **({"clusters_kept": log["motion_clusters_kept"]} if "motion_clusters_kept" in log else {}),
                              "seconds": round(time.perf_counter() - t0, 1)}
                 with torch.no_grad():
                     weights[name] = moved.attachment_weights(bind)

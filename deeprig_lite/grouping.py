@@ -16,6 +16,14 @@ sleeve over the upper arm and the forearm) has one transform for both. `motion_s
 far halves of the channels whose split most reduces the reconstruction error, and lets the EM refit both halves and move
 their boundary to where the motion changes (split-and-merge EM's split move, judged by the motion: round 28).
 
+Both start from the rig's channels and their transforms, and a channel's one transform is a compromise of the parts it
+holds. `motion_clusters` groups from the bottom up instead: each channel is cut into fragments of a few dozen pixels by
+position alone (`fragments`), each fragment's motion in every pose is fitted on its own through the renderer (so a
+fragment of one colour is held by the holes and overlaps its moves would make), and the fragments are merged back into
+m channels by how much worse each fits under the other's motion (`fragment_costs`, Ward's criterion over touching
+fragments: `agglomerate`). With the true transforms that cost tells the fragments of one part from those of two
+perfectly; from a trained rig's transforms the fragments' own fits are what separate them (round 34).
+
 `after_training` runs it on one character's file (the per-character regime, where hundreds of poses vote; on a streamed
 character's four targets, with Network B's transforms, the per-pixel fit alone scores part mIoU 0.28-0.40: results
 round 25).
@@ -24,7 +32,8 @@ made on better than the relabelled labels and the rig's own: each pixel judged i
 channel's transform takes it (`motion_fit`), not by the rendered picture, whose error at overlapping joints favours the
 rig's own labels over the true parts (round 30). Then Network A is taught them pixel by pixel, Network B moves each
 split channel as its source, and the superpixels and the band's re-cut (which read colour) are off in that rig
-(`KEPT_SETTINGS`).
+(`KEPT_SETTINGS`). With `clusters`, a last stage regroups the rig so made (or left) by `motion_clusters` and keeps that
+where it fits the judging samples better, taught and refitted the same way.
 """
 
 import time
@@ -55,6 +64,12 @@ MIN_SHARE = 0.01  # a channel winning less than this share of the character's pi
 SECONDS = 80.0  # a time budget ends training this much earlier with the event on (72-82 s in round 30, two runs at once)
 CLOSING_SECONDS = 15.0  # what the splits leave for teaching Network A and refitting Network B (1.0 + 11.4 s, a mocap character)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
+CELL = 18.0  # pixels per fragment of `motion_clusters` (64²: 30-45 fragments a character)
+CLUSTER_STEPS = 30  # refine_transforms steps fitting each fragment's motion
+CLUSTER_SAMPLES = 16  # the event's samples whose poses fit the fragments' motions
+CLUSTER_ROUNDS = 3  # rounds of `motion_clusters`, each from the last one's channels (ten trained rigs: 0.675, 0.692, 0.706)
+CLUSTER_SECONDS = 75.0  # a time budget ends training this much earlier with the clusters on (one thread: ~15 s a round,
+# two judging fits, the teaching and Network B's refit)
 
 
 def residuals(bind: torch.Tensor, targets: torch.Tensor, tinv: torch.Tensor) -> torch.Tensor:
@@ -180,6 +195,123 @@ def motion_splits(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, 
     return labels, tinv, origin
 
 
+def fragments(labels: torch.Tensor, inside: torch.Tensor, m: int, cell: float = CELL, iterations: int = 15,
+              generator: torch.Generator | None = None) -> tuple:
+    """Cut each channel's region of `labels (S, S)` inside the character `inside (S, S)` into compact fragments of about
+    `cell` pixels (k-means of the pixels' positions, `iterations` rounds; never their colour) -> `(fragment (S, S)` long,
+    -1 outside the character, `parent (K,)` the channel each of the K fragments was cut from)."""
+    S = labels.shape[-1]
+    xy = transforms.pixel_grid(S, S, torch.float32, labels.device)  # (S, S, 2)
+    frag = torch.full_like(labels, -1)
+    parent, K = [], 0
+    for j in range(m):
+        sel = inside & (labels == j)  # (S, S)
+        pts = xy[sel]  # (p, 2)
+        if len(pts) == 0:
+            continue
+        k = max(1, round(len(pts) / cell))
+        centres = pts[torch.randperm(len(pts), generator=generator, device=pts.device)[:k]]  # (k, 2)
+        for _ in range(iterations):
+            near = torch.cdist(pts, centres).argmin(1)  # (p,)
+            count = torch.bincount(near, minlength=k).to(pts.dtype)[:, None]  # (k, 1)
+            summed = torch.zeros_like(centres).index_add_(0, near, pts)
+            centres = torch.where(count > 0, summed / count.clamp_min(1), centres)
+        near = torch.cdist(pts, centres).argmin(1)
+        used, near = torch.unique(near, return_inverse=True)  # the cells that kept pixels, numbered from 0
+        frag[sel] = near + K
+        parent += [j] * len(used)
+        K += len(used)
+    return frag, torch.tensor(parent, dtype=torch.long, device=labels.device)
+
+
+def fragment_costs(bind: torch.Tensor, frag: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, chunk: int = 8) -> tuple:
+    """How much worse each fragment's pixels fit the targets under another fragment's motion than under their own:
+    `cost[a, b]` = the mean over a's pixels and the poses of `residuals` under b's transforms less under a's, plus the
+    same for b's pixels under a's (0 for two fragments with one motion; a fragment of one colour, whose motion the image
+    hardly fixes, costs little against either neighbour). bind `(1, C, S, S)`, frag `(S, S)` (-1 outside), tinv
+    `(N, n, K, 2, 3)` the fragments' transforms, targets `(N, n, C, S, S)` -> `(cost (K, K), size (K,)` pixels)."""
+    K = tinv.shape[2]
+    total = 0
+    for k in range(0, len(targets), chunk):
+        total = total + residuals(bind, targets[k:k + chunk], tinv[k:k + chunk]).sum((0, 1))  # (K, S, S)
+    r = (total / (targets.shape[0] * targets.shape[1])).flatten(1)  # (K, S·S) each fragment's motion at every pixel
+    member = (procedure.one_hot(frag.clamp_min(0)[None], K, r.dtype)[0] * (frag >= 0)).flatten(1)  # (K, S·S)
+    size = member.sum(1)  # (K,)
+    under = r @ member.T  # (K, K): [b, a] the residual of a's pixels under b's motion
+    extra = (under - under.diagonal()[None]) / size[None].clamp_min(1)  # [b, a] a's pixels under b's motion less their own
+    return extra + extra.T, size
+
+
+def touching(frag: torch.Tensor, K: int) -> torch.Tensor:
+    """`(K, K)` bool: fragments of `frag (S, S)` (-1 outside) with 4-neighbouring pixels."""
+    adj = torch.zeros(K, K, dtype=torch.bool, device=frag.device)
+    for a, b in ((frag[:, 1:], frag[:, :-1]), (frag[1:], frag[:-1])):
+        ok = (a >= 0) & (b >= 0) & (a != b)
+        adj[a[ok], b[ok]] = True
+        adj[b[ok], a[ok]] = True
+    return adj
+
+
+def agglomerate(cost: torch.Tensor, size: torch.Tensor, adjacent: torch.Tensor, clusters: int) -> torch.Tensor:
+    """Ward's clustering of K touching fragments down to `clusters`: merge the two touching clusters whose merge adds least
+    to the total cost, their fragments' `cost (K, K)` weighted by `|A||B| / (|A| + |B|)` of their pixels (`size (K,)`;
+    updated by the Lance-Williams formula), until `clusters` are left or none touch. Against the mean cost per pixel
+    (average linkage), Ward's weight lets a small fragment across a joint, whose motion is neither part's, join one of
+    them before two whole parts merge: on ten trained rigs, part mIoU 0.631 -> 0.675 (round 34). -> `(K,)` each
+    fragment's cluster, numbered from 0."""
+    K = len(cost)
+    size, adjacent = size.double().clone(), adjacent.clone()
+    d = cost.double() * (size[:, None] * size[None] / (size[:, None] + size[None]).clamp_min(1e-12))  # (K, K)
+    alive = torch.ones(K, dtype=torch.bool, device=cost.device)
+    cluster = torch.arange(K, device=cost.device)
+    for _ in range(K - clusters):
+        c = torch.where(adjacent & alive[None] & alive[:, None], d, torch.inf)
+        c.fill_diagonal_(torch.inf)
+        a, b = divmod(int(c.argmin()), K)
+        if not torch.isfinite(c[a, b]):
+            break
+        na, nb = size[a], size[b]
+        d[a] = ((na + size) * d[a] + (nb + size) * d[b] - size * d[a, b]) / (na + nb + size)  # Lance-Williams, Ward
+        d[:, a] = d[a]
+        adjacent[a] |= adjacent[b]
+        adjacent[:, a] = adjacent[a]
+        adjacent[a, a] = False
+        size[a] += nb
+        alive[b] = False
+        cluster[cluster == b] = a
+    return torch.unique(cluster, return_inverse=True)[1]
+
+
+def motion_clusters(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
+                    cell: float = CELL, steps: int = CLUSTER_STEPS, composite: str = "normalized", generator=None) -> tuple:
+    """Parts grouped by motion from fragments up: the rig's channels of `labels (1, S, S)` are cut into fragments of about
+    `cell` pixels (`fragments`), each fragment's motion in every pose is fitted on its own (`steps` of
+    `procedure.refine_transforms` on the fragments' hard weights, each starting from its channel's transforms, so the
+    rendered picture, holes and overlaps included, fixes even a fragment of one colour), and the fragments are merged
+    into m channels by how alike their motions are (`fragment_costs`, `agglomerate`): a channel that held two parts with
+    one compromise motion comes apart where its fragments' own motions differ. bind `(1, C, S, S)`, tinv `(N, n, m, 2, 3)`,
+    targets `(N, n, C, S, S)` -> `(labels (1, S, S)`, `origin (m,)` the channel each new channel's motion starts from:
+    the old channel holding most of its pixels, its own number where that is free). Background pixels keep their labels."""
+    inside = _inside(bind)[0]  # (S, S)
+    frag, parent = fragments(labels[0], inside, m, cell, generator=generator)  # (S, S), (K,)
+    K = len(parent)
+    hard = procedure.one_hot(frag.clamp_min(0)[None], K, bind.dtype) * inside  # (1, K, S, S)
+    t = procedure.refine_transforms(bind, hard, tinv[:, :, parent], targets, steps, composite=composite)  # (N, n, K, 2, 3)
+    with torch.no_grad():
+        cost, size = fragment_costs(bind, frag, t.detach(), targets)
+        cluster = agglomerate(cost, size, touching(frag, K), m)  # (K,)
+        C = int(cluster.max()) + 1
+        pixels = torch.zeros(C, m, dtype=size.dtype, device=size.device).index_put_((cluster, parent), size, accumulate=True)
+        channel, origin, free = torch.full((C,), -1, dtype=torch.long), torch.arange(m), set(range(m))
+        for c in torch.argsort(pixels.sum(1), descending=True).tolist():  # the largest cluster claims its old channel first
+            source = int(pixels[c].argmax())
+            channel[c] = source if source in free else min(free)
+            free.discard(int(channel[c]))
+            origin[channel[c]] = source
+        new = torch.where(inside, channel.to(frag.device)[cluster[frag.clamp_min(0)]], labels[0])[None]  # (1, S, S)
+    return new, origin
+
+
 def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
                steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
     """How well the motion of the layers `labels (1, S, S)` explains `targets (N, n, C, S, S)`: with each pose's transforms
@@ -253,7 +385,7 @@ def rig_start(rig, stack: torch.Tensor) -> tuple:
 
 
 def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,
-                   b_steps: int | None = None, time_left=None, say=None) -> dict:
+                   clusters: bool = False, b_steps: int | None = None, time_left=None, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
     labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
     training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the event reads batches `first`,
@@ -263,9 +395,11 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     Network A is taught them, Network B's rows of each split channel become its source's, then Network B is refitted
     (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). `time_left()`: the seconds the event may still take (None: no
     limit); the rounds of splits end early enough to leave time for the split's judging (as long as the rig's took) and
-    for the teaching and the refit (`CLOSING_SECONDS`). Returns what to log: each labelling's fit, whether one was kept
-    (`motion_kept`), the splits kept (`motion_splits`, (channel, source) pairs), how many pixels changed, the taught
-    agreement, the seconds, and with `time_left` the seconds it left (`motion_time_left`)."""
+    for the teaching and the refit (`CLOSING_SECONDS`), and with `clusters` for the last stage (`CLUSTER_SECONDS`): the
+    rig as the stages before left it regrouped from fragments by their motions (`_cluster_stage`). Returns what to log:
+    each labelling's fit, whether one was kept (`motion_kept`), the splits kept (`motion_splits`, (channel, source)
+    pairs), how many pixels changed, the taught agreement, the seconds, with `clusters` the last stage's
+    (`motion_clusters_*`), and with `time_left` the seconds it left (`motion_time_left`)."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
@@ -290,7 +424,7 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     origin = torch.arange(m)
     if splits:  # from the better fitting of the two; the splits' channels start from their sources' transforms
         start = (labels, t) if fit_after < fit_before else (before, tinv[fit_on])
-        until = None if time_left is None else time.perf_counter() + time_left() - t_fit - CLOSING_SECONDS
+        until = None if time_left is None else time.perf_counter() + time_left() - t_fit - CLOSING_SECONDS - CLUSTER_SECONDS * clusters
         split, _, split_origin = motion_splits(bind, *start, stack[fit_on, 1:], m, splits, composite=rig.composite, until=until,
                                                say=say)
         if (split_origin != torch.arange(m)).any():  # no split made (none dead, none gaining, or no time): nothing to judge
@@ -306,18 +440,68 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     out.update({"motion_fit_after": round(fit_after, 7), "motion_changed": round(float((labels[0] != before[0])[fg].float().mean()), 4),
                 "motion_kept": kept, "motion_splits": [(j, int(origin[j])) for j in moved] if kept else []})
     if kept:
-        use_kept_settings(rig)
-        out["motion_taught"] = round(teach(rig.net_a, bind, labels), 4)
-        if moved:  # Network B moves each split channel as its source did (the transforms its split started from)
-            reseeding.copy_joints(rig.net_b, None, moved, origin[moved].tolist())
-        b_steps = B_STEPS if b_steps is None else b_steps
-        if b_steps:
-            out["motion_b_loss"] = round(refit_network_b(rig, batch_stack, k, b_steps), 7)
+        out.update(_keep(rig, batch_stack, k, bind, labels, origin, b_steps))
     if say is not None:
         say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "
             f"{'kept' if out['motion_kept'] else 'not kept'}; {time.perf_counter() - t0:.0f} s")
+    if clusters:
+        out.update(_cluster_stage(rig, batch_stack, k, stack, b_steps, say, time_left, t_fit))
     out["motion_seconds"] = round(time.perf_counter() - t0, 2)
     if time_left is not None:
         out["motion_time_left"] = round(time_left(), 2)
     rig.train(was_training)
+    return out
+
+
+def _keep(rig, batch_stack, first: int, bind: torch.Tensor, labels: torch.Tensor, origin: torch.Tensor, b_steps) -> dict:
+    """Make `rig` the rig of `labels (1, S, S)`: its kept settings, Network A taught the labels, Network B moving each
+    channel whose `origin (m,)` is another as that one did (the transforms it started from), then refitted on batches
+    `first`, ... Returns what to log."""
+    use_kept_settings(rig)
+    out = {"motion_taught": round(teach(rig.net_a, bind, labels), 4)}
+    moved = (origin != torch.arange(len(origin))).nonzero()[:, 0].tolist()
+    if moved:
+        reseeding.copy_joints(rig.net_b, None, moved, origin[moved].tolist())
+    b_steps = B_STEPS if b_steps is None else b_steps
+    if b_steps:
+        out["motion_b_loss"] = round(refit_network_b(rig, batch_stack, first, b_steps), 7)
+    return out
+
+
+def _cluster_stage(rig, batch_stack, first: int, stack: torch.Tensor, b_steps, say, time_left=None, judging: float = 0.0) -> dict:
+    """The motion event's last stage: the rig as the event left it, its channels cut into fragments and regrouped by the
+    fragments' own motions (`motion_clusters`, on the first `CLUSTER_SAMPLES` of the event's samples `stack (N, n+1, C, S,
+    S)`), `CLUSTER_ROUNDS` times, each round from the last one's channels (a round's fragments are cut anew, so the
+    boundaries move); kept where the new labels fit the event's judging samples better (`motion_fit`). `time_left()`: the
+    seconds the stage may still take; a round starts only where one as long as the last still leaves `judging` seconds
+    for each of the two fits and `CLOSING_SECONDS` for the teaching and the refit. Returns what to log
+    (`motion_clusters_*`)."""
+    t0 = time.perf_counter()
+    bind = stack[:1, 0]
+    w, tinv = rig_start(rig, stack)  # (1, m, S, S), (N, n, m, 2, 3): the rig now, the first stages' labels taught
+    m = w.shape[1]
+    fit_on, check = slice(0, CLUSTER_SAMPLES), slice(SAMPLES, None)
+    now = procedure.labels(w)
+    new, t, origin, last, rounds = now, tinv, torch.arange(m), 0.0, 0
+    for k in range(CLUSTER_ROUNDS):
+        if time_left is not None and k and time_left() < last + 2 * judging + CLOSING_SECONDS:
+            break
+        t_round = time.perf_counter()
+        generator = torch.Generator(device=bind.device).manual_seed(first + k)
+        new, moved = motion_clusters(bind, new, t[fit_on], stack[fit_on, 1:], m, composite=rig.composite, generator=generator)
+        t, origin = t[:, :, moved], origin[moved]  # each channel's motion starts from the old channel it came from
+        last, rounds = time.perf_counter() - t_round, k + 1
+    fit_now = motion_fit(bind, now, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    fit_new = motion_fit(bind, new, t[check], stack[check, 1:], m, composite=rig.composite)
+    fg = _inside(bind)[0]
+    out = {"motion_clusters_fit_before": round(fit_now, 7), "motion_clusters_fit": round(fit_new, 7), "motion_clusters_rounds": rounds,
+           "motion_clusters_changed": round(float((new[0] != now[0])[fg].float().mean()), 4),
+           "motion_clusters_kept": fit_new < fit_now}
+    if out["motion_clusters_kept"]:
+        closing = _keep(rig, batch_stack, first, bind, new, origin, b_steps)  # motion_taught, motion_b_loss
+        out.update({k.replace("motion_", "motion_clusters_", 1): v for k, v in closing.items()})
+    out["motion_clusters_seconds"] = round(time.perf_counter() - t0, 2)
+    if say is not None:
+        say(f"  motion clusters: fit {fit_now:.6f} -> {fit_new:.6f}, {'kept' if out['motion_clusters_kept'] else 'not kept'}; "
+            f"{out['motion_clusters_seconds']:.0f} s")
     return out

@@ -160,10 +160,12 @@ def part_quality(weights: torch.Tensor, test: dict) -> dict:
 def event_reserve(cfg: recipes.TrainConfig) -> float:
     """Seconds a time budget (`max_minutes`, of a resolved config) keeps free for what follows training: the kept rig's closing
     evaluation and checkpoint (FINAL_EVAL_SECONDS) and the events after training where they are on
-    (`refinement.seconds_needed`); at most 15 % of the budget."""
+    (`refinement.seconds_needed`), at most 15 % of the budget; with the motion event's regrouping of fragments
+    (`events.clusters`) its `grouping.CLUSTER_SECONDS` more, at most 15 % of the budget again."""
     if cfg.max_minutes is None:
         return 0.0
-    return min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes)
+    clusters = min(grouping.CLUSTER_SECONDS, 9.0 * cfg.max_minutes) if cfg.events.motion and cfg.events.clusters else 0.0
+    return min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes) + clusters
 
 
 def dist_info() -> tuple:
@@ -477,13 +479,15 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
     if cfg.events.motion and data.one_character:  # a file of one character's poses: relabel its weights by them
         moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, iterations=cfg.events.motion,
+                                        clusters=bool(cfg.events.clusters),
                                         time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS), say=say)
         if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
             moved = first_ranks(moved)
-            if moved["motion_kept"]:
-                grouping.use_kept_settings(kept)
+        relabelled = moved["motion_kept"] or moved.get("motion_clusters_kept", False)
+        if distributed and relabelled:
+            grouping.use_kept_settings(kept)
         events.update(moved)
-        if moved["motion_kept"]:
+        if relabelled:
             final_model, final_from = kept.state_dict(), "motion relabelling"
     if final_model is not None or cfg.a_band or events:  # the figures of the rig kept and the events' log, where they are not the
         # last ones evaluated

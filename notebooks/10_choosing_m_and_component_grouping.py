@@ -191,12 +191,34 @@ print("motion_fit (x 1e3):", {k: round(v * 1e3, 2) for k, v in fits.items()})
 assert fits["true parts"] < 0.8 * fits["forearm merged"]
 
 # %% [markdown]
+# The split starts from the rig's channels and their one transform each. `grouping.motion_clusters` groups from the
+# bottom up: every channel is cut into fragments of ~18 pixels by position alone, each fragment's motion is fitted on its
+# own through the renderer, and the fragments are merged back into m channels (Ward's criterion over touching fragments)
+# by how much worse each fits under the other's motion. The merged channel's fragments on the forearm fit the forearm's
+# motion, so they come apart from the upper arm's. It always ends with exactly m channels, so where two true parts move
+# almost alike it may merge them and keep a fragment across a joint apart: the motion event keeps its labels only where
+# the judge says they fit better (on ten trained rigs, three rounds of it: part mIoU 0.50 -> 0.71; results, round 34).
+
+# %%
+clustered, corigin = grouping.motion_clusters(bind, merged, start, targets[:12], 15, generator=torch.Generator().manual_seed(0))
+upper = int(clustered[0][one["parts"][0] == 3].mode().values)
+away = float((clustered[0][forearm] != upper).float().mean())
+print(f"the forearm's pixels out of the upper arm's channel after the clustering: {away:.0%} "
+      f"(their channel starts from channel {int(corigin[int(clustered[0][forearm].mode().values)])}'s motion)")
+assert away > 0.5  # (merged: 0) the merged channel came apart where its fragments' motions differ
+fig, axs = viz.image_grid([viz.colorize_weights(procedure.one_hot(lab, 15)[0], bind[0, 3],
+                                                viz.matched_palette(procedure.one_hot(lab, 15)[0], one["parts"][0])[0])
+                           for lab in (merged, clustered)], ["forearm merged", "motion clusters"], size=2.6)
+plt.show()
+
+# %% [markdown]
 # ## Summary
 # - The sweep turns Fig. 5-2's qualitative procedure into numbers; the elbow rule needs no ground
 #   truth and is checked above against m* = 15.
 # - Channels that take disconnected parts are counted by `disconnected_channels`.
 # - Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5);
-#   a channel that holds two parts is split where the motion says so (`grouping.motion_splits`).
+#   a channel that holds two parts is split where the motion says so (`grouping.motion_splits`), or regrouped from
+#   fragments by their own motions (`grouping.motion_clusters`).
 #
 # ## Exercises
 # 1. Use "channels carrying mass at a large m" as the rule instead: what does it give here?

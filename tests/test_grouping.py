@@ -79,6 +79,105 @@ def test_relabel_gives_a_part_back_to_the_channel_whose_motion_it_follows(one_ch
     assert grouping.motion_fit(bind, parts.clamp_min(0), tinv, targets, m, steps=0) < grouping.motion_fit(bind, wrong, tinv, targets, m, steps=0)
 
 
+def test_fragments_cut_each_channel_into_compact_pieces_of_its_own_pixels(one_character):
+    labels = one_character["parts"][0].clamp_min(0)  # (S, S)
+    inside = grouping._inside(one_character["bind"][:1])[0]
+    frag, parent = grouping.fragments(labels, inside, 15, cell=18.0, generator=torch.Generator().manual_seed(0))
+    K = len(parent)
+    assert torch.equal(frag >= 0, inside) and int(frag.max()) == K - 1
+    size = torch.bincount(frag[inside], minlength=K)
+    assert int(size.min()) > 0  # every fragment holds pixels, numbered without gaps
+    assert all(bool((labels[frag == a] == parent[a]).all()) for a in range(K))  # each inside one channel
+    for j in range(15):  # a channel's pixels in round(|j| / cell) pieces of about cell pixels
+        assert int((parent == j).sum()) == max(1, round(int(((labels == j) & inside).sum()) / 18.0))
+    assert 12 < float(size.float().mean()) < 24
+    again, _ = grouping.fragments(labels, inside, 15, cell=18.0, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(again, frag)  # a seeded generator gives the same cut
+
+
+def test_fragment_costs_are_zero_within_one_motion_and_larger_across_parts(one_character):
+    bind, targets, tinv = _stack(one_character, slice(0, 8))
+    labels = one_character["parts"][0].clamp_min(0)
+    frag, parent = grouping.fragments(labels, grouping._inside(bind)[0], 15, generator=torch.Generator().manual_seed(0))
+    cost, size = grouping.fragment_costs(bind, frag, tinv[:, :, parent], targets)  # each fragment moves as its true part
+    touch = grouping.touching(frag, len(parent))
+    same = parent[:, None] == parent[None, :]
+    assert torch.allclose(cost, cost.T) and torch.equal(size, torch.bincount(frag[frag >= 0]).to(size.dtype))
+    assert float(cost[same].abs().max()) < 1e-6  # one motion: no fragment fits worse under its neighbour's
+    assert float(cost[touch & ~same].min()) > 0  # two parts' motions: every touching pair of fragments across them
+    assert float(cost[touch & ~same].mean()) > 1e-3
+    assert bool(touch.equal(touch.T)) and not bool(touch.diagonal().any())
+
+
+def test_agglomerate_merges_the_cheapest_touching_clusters_first_and_never_across_a_gap():
+    cost = torch.tensor([[0.0, 0.1, 5.0, 0.0], [0.1, 0.0, 1.0, 5.0], [5.0, 1.0, 0.0, 0.2], [0.0, 5.0, 0.2, 0.0]])
+    adjacent = torch.tensor([[0, 1, 0, 0], [1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0]], dtype=torch.bool)  # a chain 0-1-2-3
+    size = torch.ones(4)
+    assert grouping.agglomerate(cost, size, adjacent, 3).tolist() == [0, 0, 1, 2]
+    assert grouping.agglomerate(cost, size, adjacent, 2).tolist() == [0, 0, 1, 1]  # 0 and 3 cost nothing but do not touch
+    assert grouping.agglomerate(cost, size, adjacent, 1).tolist() == [0, 0, 0, 0]
+    apart = torch.zeros(4, 4, dtype=torch.bool)
+    assert grouping.agglomerate(cost, size, apart, 1).tolist() == [0, 1, 2, 3]  # nothing touches: nothing merges
+
+
+def test_motion_clusters_give_the_parts_of_a_merged_channel_channels_of_their_own(one_character):
+    bind, targets, tinv = _stack(one_character, slice(0, 16))
+    parts = one_character["parts"][:1]  # (1, S, S)
+    merged = torch.where(parts == 4, 3, parts).clamp_min(0)  # the left forearm given to the upper arm's channel; 4 dead
+    start = tinv.clone()
+    start[:, :, 4] = start[:, :, 3]  # and nothing tells the forearm's motion
+    m, part3, part4 = 15, parts[0] == 3, parts[0] == 4
+    labels, origin = grouping.motion_clusters(bind, merged, start, targets, m, generator=torch.Generator().manual_seed(0))
+    forearm, upper = int(labels[0][part4].mode().values), int(labels[0][part3].mode().values)
+    assert forearm != upper and origin[forearm] == origin[upper] == 3  # both start from the channel that held them
+    assert float((labels[0][part4] == upper).float().mean()) < 0.2  # the forearm has left the upper arm's channel
+    assert float((labels[0][part3] == upper).float().mean()) > 0.7  # (a fragment across the elbow moves as neither)
+    iou = lambda lab, j, part: float(((lab == j) & part).sum() / ((lab == j) | part).sum())
+    assert iou(labels[0], forearm, part4) > 0.4 > iou(merged[0], 4, part4) == 0
+    assert torch.equal(labels[0][parts[0] < 0], merged[0][parts[0] < 0])  # the background keeps its labels
+    assert sorted(set(labels[0][parts[0] >= 0].tolist())) == list(range(m))  # m channels, each with pixels
+    # (exactly m clusters also merges parts that move alike, so from labels this near the truth part mIoU can fall:
+    # the event keeps the regrouped labels only where they fit the motion better, next test)
+
+
+def test_the_motion_event_s_last_stage_keeps_the_regrouped_labels_only_where_they_fit_better(one_character, monkeypatch):
+    from deeprig_lite.model import RigModel
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("CLUSTER_SAMPLES", 4), ("TEACH_STEPS", 3), ("B_STEPS", 0)):
+        monkeypatch.setattr(grouping, name, value)  # cheap, and Network B not refitted afterwards
+    monkeypatch.setattr(grouping, "motion_splits", lambda bind, labels, tinv, targets, m, *a, **k: (labels, tinv, torch.arange(m)))
+    proposal = one_character["parts"][:1].clamp_min(0)
+    origin = torch.arange(15)
+    origin[4] = 3  # channel 4 starts from channel 3's motion
+    monkeypatch.setattr(grouping, "motion_clusters", lambda *a, **k: (proposal, origin))
+    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
+    for better in (True, False):
+        fits = lambda bind, labels, *a, **k: 1.0 - 0.5 * (torch.equal(labels, proposal) == better)  # the judge's verdict
+        monkeypatch.setattr(grouping, "motion_fit", fits)
+        torch.manual_seed(0)
+        rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=2.0, a_band=2).resolved())
+        with torch.no_grad():
+            b_before, a_before = rig.net_b(stack), {k: v.clone() for k, v in rig.net_a.state_dict().items()}
+        out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, clusters=True)
+        assert out["motion_kept"] is False and out["motion_clusters_kept"] is better
+        assert out["motion_clusters_fit"] < out["motion_clusters_fit_before"] if better else True
+        with torch.no_grad():
+            b_after = rig.net_b(stack)
+        if better:  # taught, the colour steps off, Network B moving channel 4 as channel 3 did
+            assert "motion_clusters_taught" in out and rig.band == 0 and rig.net_a.config.segments == 0.0
+            torch.testing.assert_close(b_after[:, :, 4], b_before[:, :, 3])
+            torch.testing.assert_close(b_after[:, :, :4], b_before[:, :, :4])
+        else:  # the rig as it was
+            assert "motion_clusters_taught" not in out and rig.band == 2
+            torch.testing.assert_close(b_after, b_before, rtol=0, atol=0)
+            torch.testing.assert_close(rig.net_a.state_dict(), a_before, rtol=0, atol=0)
+        assert out["motion_clusters_rounds"] == grouping.CLUSTER_ROUNDS > 1  # no time limit: every round
+    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, clusters=True, time_left=lambda: 0.0)
+    assert out["motion_clusters_rounds"] == 1  # out of time: the first round only
+    off = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1)
+    assert not any(k.startswith("motion_clusters") for k in off)  # clusters off: no last stage
+
+
 def test_motion_fit_is_the_residual_of_each_character_pixel_under_its_own_channel(one_character):
     bind, targets, tinv = _stack(one_character, slice(0, 6))
     labels = one_character["parts"][:1].clamp_min(0)  # (1, S, S)
@@ -244,10 +343,10 @@ def test_a_per_character_run_keeps_the_relabelled_rig_with_its_settings_where_it
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
     cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2,
-                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=1)})
+                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=1, clusters=0)})
     res = training.train(cfg, tmp_path / "run", quiet=True)
     last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
-    assert last["motion_kept"] is (margin < 0) and "motion_fit_after" in last
+    assert last["motion_kept"] is (margin < 0) and "motion_fit_after" in last and "motion_clusters_kept" not in last
     assert "motion_fit_split" in last and isinstance(last["motion_splits"], list)  # the splits were tried in the run
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     rig, c = runs.load_run(tmp_path / "run")
@@ -262,6 +361,42 @@ def test_a_per_character_run_keeps_the_relabelled_rig_with_its_settings_where_it
     else:
         assert ck["kept"]["from"] == "last step" and "settings" not in ck["kept"]
         assert rig.net_a.config.segments == 5.0 and rig.band == 2
+    torch.testing.assert_close(metrics.learned_weights(rig, test_bind), metrics.learned_weights(res["rig"].eval(), test_bind))
+
+
+@pytest.mark.parametrize("better", [True, False])
+def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the_judge_says(tmp_path, monkeypatch, better):
+    for name, value in (("MARGIN", 10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("CLUSTER_SAMPLES", 4), ("TEACH_STEPS", 5)):
+        monkeypatch.setattr(grouping, name, value)  # the first stages never kept
+    proposal = {}
+
+    def clusters(bind, labels, tinv, targets, m, **k):  # any other labelling, remembered
+        proposal["labels"] = (labels + 1) % m
+        return proposal["labels"], torch.arange(m).roll(1)
+
+    judge = grouping.motion_fit
+    monkeypatch.setattr(grouping, "motion_clusters", clusters)
+    verdict = 0.5 if better else 2.0  # the regrouped labels' fit against the rig's own
+    monkeypatch.setattr(grouping, "motion_fit", lambda bind, labels, *a, **k:
+                        judge(bind, labels, *a, **k) * (verdict if labels is proposal.get("labels") else 1.0))
+    data = tmp_path / "one.npz"
+    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
+    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
+    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2,
+                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=1)})
+    assert cfg.resolved().events.clusters == 1  # the recipe's on a file
+    res = training.train(cfg, tmp_path / "run", quiet=True)
+    last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
+    assert last["motion_kept"] is False and last["motion_clusters_kept"] is better
+    assert last["motion_clusters_rounds"] == grouping.CLUSTER_ROUNDS
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    rig, _ = runs.load_run(tmp_path / "run")
+    if better:
+        assert ck["kept"]["from"] == "motion relabelling" and ck["kept"]["settings"] == grouping.KEPT_SETTINGS
+        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_clusters_taught" in last
+    else:
+        assert ck["kept"]["from"] == "last step" and rig.net_a.config.segments == 5.0 and rig.band == 2
+    test_bind = training.Batches(cfg.resolved()).test["bind"]
     torch.testing.assert_close(metrics.learned_weights(rig, test_bind), metrics.learned_weights(res["rig"].eval(), test_bind))
 
 
@@ -285,28 +420,49 @@ def _one_character_run(tmp_path):
                    tmp_path / "run", quiet=True)
 
 
-def test_motion_event_benchmark_pairs_the_event_before_and_now_on_one_run_s_trained_rig(tmp_path, monkeypatch, capsys):
+def test_motion_event_benchmark_pairs_the_event_s_variants_on_one_run_s_trained_rig(tmp_path, monkeypatch, capsys):
     import importlib.util
 
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("GAIN_SAMPLES", 2)):
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("GAIN_SAMPLES", 2),
+                        ("CLUSTER_SAMPLES", 4), ("CLUSTER_STEPS", 2)):
         monkeypatch.setattr(grouping, name, value)
     _one_character_run(tmp_path)
     spec = importlib.util.spec_from_file_location("motion_event", ROOT / "benchmarks" / "motion_event.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    monkeypatch.setitem(module.VARIANTS, "now", dict(splits=1, b_steps=3))
-    module.main([str(tmp_path / "run"), "--figure", str(tmp_path / "w.png"), "--out", str(tmp_path / "rows.jsonl")])
+    monkeypatch.setitem(module.VARIANTS, "splits", dict(splits=1, b_steps=3))
+    monkeypatch.setitem(module.VARIANTS, "clusters", dict(splits=1, b_steps=3, clusters=True))
+    module.main([str(tmp_path / "run"), "--figure", str(tmp_path / "w.png"), "--out", str(tmp_path / "rows.jsonl"),
+                 "--variants", "before", "splits", "clusters"])
     row = json.loads(capsys.readouterr().out.splitlines()[0])
     assert row == json.loads((tmp_path / "rows.jsonl").read_text())
-    for k in ("trained", "before", "now"):
+    for k in ("trained", "before", "splits", "clusters"):
         assert row[k]["mse"] > 0 and 0 <= row[k]["part_miou"] <= 1 and "rig_psnr_gap" in row[k]
-    assert row["before"]["splits"] == [] and isinstance(row["now"]["kept"], bool)
+    assert row["before"]["splits"] == [] and isinstance(row["splits"]["kept"], bool)
+    assert isinstance(row["clusters"]["clusters_kept"], bool) and "clusters_kept" not in row["splits"] and "clusters alone" not in row
     assert grouping.B_STEPS == 3  # the variants leave the module's setting as they found it
     assert (tmp_path / "w.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="one character's file"):
         stream = tmp_path / "stream"
         training.train(recipes.TrainConfig(max_steps=2, **SMALL), stream, quiet=True)
         module.main([str(stream)])
+
+
+def test_motion_clusters_benchmark_scores_the_rig_and_each_round(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("CLUSTER_SAMPLES", 4), ("CLUSTER_STEPS", 2), ("CHECK_STEPS", 2)):
+        monkeypatch.setattr(grouping, name, value)
+    _one_character_run(tmp_path)
+    spec = importlib.util.spec_from_file_location("motion_clusters", ROOT / "benchmarks" / "motion_clusters.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main([str(tmp_path / "run"), "--rounds", "2", "--out", str(tmp_path / "rows.jsonl")])
+    row = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert row == json.loads((tmp_path / "rows.jsonl").read_text())
+    assert list(row)[-3:] == ["rig", "round 1", "round 2"]
+    for k in ("rig", "round 1", "round 2"):
+        assert 0 <= row[k]["part_miou"] <= 1 and row[k]["fit"] > 0
 
 
 def test_motion_judge_benchmark_scores_each_labelling_and_the_true_parts_by_both_fits(tmp_path, monkeypatch, capsys):

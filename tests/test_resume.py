@@ -12,7 +12,7 @@ from deeprig_lite.recipes import TrainConfig
 
 from helpers import SMALL, losses
 
-TIMES = ("seconds", "events_seconds", "motion_seconds")
+TIMES = ("seconds", "events_seconds", "motion_seconds", "motion_clusters_seconds")
 
 
 def history(run) -> list:
