@@ -226,13 +226,16 @@ else:
     plt.show()
 
 # %% [markdown]
-# What a rig learns from this clip (results/rig_quality.md, round 32; the event of commit 9bd5f53, judged in the bind image):
-# `deeprig-lite train --data` on 200 samples of it for 10 minutes (2,907 steps), then the motion event after training
-# (`grouping.after_training`), and `benchmarks/motion_event.py` on two more draws of its samples. In the run the split labels
-# (4 rounds of splits) and the relabelled ones both fitted held-out poses worse than the rig's own labels (62.0 and 63.1
-# against 60.0 × 10⁻³), and neither is kept in the two other draws: the event keeps the rig as trained, and its held-out
-# reconstruction MSE is 3.05 × 10⁻³ before and after. Each row: the bind frame, then the labels of the rig trained, after the
-# event as it was before round 28 (relabelling only), and as it ships (with motion splits).
+# What a rig learns from this clip (results/rig_quality.md, rounds 32 and 34): `deeprig-lite train --data` on 200 samples
+# of it for 10 minutes (2,907 steps, the recipe of round 32), then `benchmarks/motion_event.py` on the rig trained, on one
+# draw of its samples. The event without its last stage keeps the rig as trained (its splits and relabelled labels fit
+# held-out poses worse than the rig's own), held-out reconstruction MSE 3.05 × 10⁻³. The last stage
+# (`grouping.motion_clusters`, round 34) regroups the channels from fragments by their motions, and the judge keeps it: the
+# leg now has a thigh, a shin and a foot of their own. Its held-out reconstruction is worse, 4.20 × 10⁻³ (why is not yet
+# measured: Network B has 100 refit steps to learn the new channels' motions). This clip has no ground truth for the parts.
+# Each row:
+# the bind frame, then the labels of the rig trained, after the event without the clusters, with them after the splits,
+# and with them alone.
 
 # %%
 figure = Path(deeprig_lite.__file__).resolve().parent.parent / "results" / "own_character" / "pose2sim_motion_event.png"
