@@ -11,24 +11,28 @@ training samples and are judged on samples 32-47 (the event's layout: `grouping.
 """
 
 import argparse
-import json
+import functools
+import importlib.util
 import time
+from pathlib import Path
 
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import dataset, grouping, metrics, procedure, runs
+from deeprig_lite import grouping, metrics, procedure
+
+
+@functools.lru_cache(maxsize=1)
+def _motion_judge():
+    """benchmarks/motion_judge.py, loaded once: the event's samples of a run and the JSON lines."""
+    spec = importlib.util.spec_from_file_location("motion_judge", Path(__file__).with_name("motion_judge.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def rounds_on(run_dir, rounds: int) -> dict:
-    rig, cfg = runs.load_run(run_dir, trained=True)
-    arrays = dataset.load(cfg.data)
-    if "parts" not in arrays:
-        raise SystemExit(f"{run_dir}: its file has no ground-truth parts (Dataset A's files have)")
-    train_idx, _ = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
-    n_samples = grouping.SAMPLES + grouping.CHECK_SAMPLES
-    s = dataset.to_tensors(arrays, [train_idx[i % len(train_idx)] for i in range(n_samples)])
-    stack = torch.cat([s["bind"][:, None], s["targets"]], 1)  # (N, n+1, C, S, S)
+    rig, cfg, arrays, s, stack = _motion_judge().event_samples(run_dir)  # stack (N, n+1, C, S, S): the event's samples
     bind, parts = stack[:1, 0], s["parts"][0]
     w, tinv = grouping.rig_start(rig.eval(), stack)  # (1, m, S, S), (N, n, m, 2, 3)
     m = w.shape[1]
@@ -56,12 +60,9 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=grouping.CLUSTER_ROUNDS, help="rounds of motion_clusters")
     ap.add_argument("--out", help="append the JSON lines to this file too")
     args = ap.parse_args(argv)
+    emit = _motion_judge().emit
     for run in args.runs:
-        row = rounds_on(run, args.rounds)
-        print(json.dumps(row), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(row) + "\n")
+        emit(rounds_on(run, args.rounds), args.out)
 
 
 if __name__ == "__main__":

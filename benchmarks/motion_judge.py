@@ -29,7 +29,10 @@ def render_fit(bind, labels, tinv, targets, m, steps, composite):
         return float((skinning.render_eq32(bind, w, t, composite=composite) - targets).square().mean())
 
 
-def judge_run(run_dir, steps: list, first: int = 0) -> dict:
+def event_samples(run_dir, first: int = 0) -> tuple:
+    """A per-character run's trained rig (its last training step), its config, its file's arrays, and the samples its
+    motion event reads from training batch `first` on (`grouping.SAMPLES` + `grouping.CHECK_SAMPLES`) as tensors and as
+    an input stack `(N, n+1, C, S, S)`. The file must have ground-truth parts."""
     rig, cfg = runs.load_run(run_dir, trained=True)
     arrays = dataset.load(cfg.data)
     if "parts" not in arrays:
@@ -38,7 +41,19 @@ def judge_run(run_dir, steps: list, first: int = 0) -> dict:
     n_samples = grouping.SAMPLES + grouping.CHECK_SAMPLES
     idx = [train_idx[(first * cfg.batch_size + i) % len(train_idx)] for i in range(n_samples)]  # the event's samples
     s = dataset.to_tensors(arrays, idx)
-    stack = torch.cat([s["bind"][:, None], s["targets"]], 1)  # (N, n+1, C, S, S)
+    return rig, cfg, arrays, s, torch.cat([s["bind"][:, None], s["targets"]], 1)
+
+
+def emit(row: dict, out: str | None) -> None:
+    """Print `row` as a JSON line, and append it to the file `out` too where one is named."""
+    print(json.dumps(row), flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+def judge_run(run_dir, steps: list, first: int = 0) -> dict:
+    rig, cfg, arrays, s, stack = event_samples(run_dir, first)
     bind, targets, true_tinv = stack[:1, 0], stack[:, 1:], transforms.invert(s["target_transforms"])
     parts = s["parts"][:1]  # (1, S, S), -1 background
     w, tinv = grouping.rig_start(rig.eval(), stack)  # (1, m, S, S), (N, n, m, 2, 3) as the event starts
@@ -70,11 +85,7 @@ def main(argv=None):
     ap.add_argument("--out", help="append the JSON lines to this file too")
     args = ap.parse_args(argv)
     for run in args.runs:
-        row = judge_run(run, args.steps, args.first)
-        print(json.dumps(row), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(row) + "\n")
+        emit(judge_run(run, args.steps, args.first), args.out)
 
 
 if __name__ == "__main__":

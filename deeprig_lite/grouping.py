@@ -445,7 +445,8 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
         say(f"  motion relabelling: fit {fit_before:.6f} -> {fit_after:.6f} on {len(stack) - SAMPLES} other samples, "
             f"{'kept' if out['motion_kept'] else 'not kept'}; {time.perf_counter() - t0:.0f} s")
     if clusters:
-        out.update(_cluster_stage(rig, batch_stack, k, stack, b_steps, say, time_left, t_fit))
+        found = None if kept else (before, tinv, fit_before)  # the rig as the event found it: its start and fit stand
+        out.update(_cluster_stage(rig, batch_stack, k, stack, b_steps, say, time_left, t_fit, found))
     out["motion_seconds"] = round(time.perf_counter() - t0, 2)
     if time_left is not None:
         out["motion_time_left"] = round(time_left(), 2)
@@ -468,20 +469,25 @@ def _keep(rig, batch_stack, first: int, bind: torch.Tensor, labels: torch.Tensor
     return out
 
 
-def _cluster_stage(rig, batch_stack, first: int, stack: torch.Tensor, b_steps, say, time_left=None, judging: float = 0.0) -> dict:
+def _cluster_stage(rig, batch_stack, first: int, stack: torch.Tensor, b_steps, say, time_left=None, judging: float = 0.0,
+                   start: tuple | None = None) -> dict:
     """The motion event's last stage: the rig as the event left it, its channels cut into fragments and regrouped by the
     fragments' own motions (`motion_clusters`, on the first `CLUSTER_SAMPLES` of the event's samples `stack (N, n+1, C, S,
     S)`), `CLUSTER_ROUNDS` times, each round from the last one's channels (a round's fragments are cut anew, so the
     boundaries move); kept where the new labels fit the event's judging samples better (`motion_fit`). `time_left()`: the
     seconds the stage may still take; a round starts only where one as long as the last still leaves `judging` seconds
-    for each of the two fits and `CLOSING_SECONDS` for the teaching and the refit. Returns what to log
+    for each of the two fits and `CLOSING_SECONDS` for the teaching and the refit. `start`: `(labels, tinv, fit)` of the rig
+    now where the stages before already have them (they kept nothing); None: read from the rig. Returns what to log
     (`motion_clusters_*`)."""
     t0 = time.perf_counter()
     bind = stack[:1, 0]
-    w, tinv = rig_start(rig, stack)  # (1, m, S, S), (N, n, m, 2, 3): the rig now, the first stages' labels taught
-    m = w.shape[1]
     fit_on, check = slice(0, CLUSTER_SAMPLES), slice(SAMPLES, None)
-    now = procedure.labels(w)
+    if start is None:  # the rig now, the first stages' labels taught and Network B refitted
+        w, tinv = rig_start(rig, stack)  # (1, m, S, S), (N, n, m, 2, 3)
+        now, fit_now = procedure.labels(w), None
+    else:
+        now, tinv, fit_now = start
+    m = tinv.shape[2]
     new, t, origin, last, rounds = now, tinv, torch.arange(m), 0.0, 0
     for k in range(CLUSTER_ROUNDS):
         if time_left is not None and k and time_left() < last + 2 * judging + CLOSING_SECONDS:
@@ -491,7 +497,8 @@ def _cluster_stage(rig, batch_stack, first: int, stack: torch.Tensor, b_steps, s
         new, moved = motion_clusters(bind, new, t[fit_on], stack[fit_on, 1:], m, composite=rig.composite, generator=generator)
         t, origin = t[:, :, moved], origin[moved]  # each channel's motion starts from the old channel it came from
         last, rounds = time.perf_counter() - t_round, k + 1
-    fit_now = motion_fit(bind, now, tinv[check], stack[check, 1:], m, composite=rig.composite)
+    if fit_now is None:
+        fit_now = motion_fit(bind, now, tinv[check], stack[check, 1:], m, composite=rig.composite)
     fit_new = motion_fit(bind, new, t[check], stack[check, 1:], m, composite=rig.composite)
     fg = _inside(bind)[0]
     out = {"motion_clusters_fit_before": round(fit_now, 7), "motion_clusters_fit": round(fit_new, 7), "motion_clusters_rounds": rounds,
