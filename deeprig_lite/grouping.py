@@ -387,7 +387,8 @@ def rig_start(rig, stack: torch.Tensor) -> tuple:
 def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS, splits: int = SPLIT_ROUNDS,
                    clusters: bool = False, b_steps: int | None = None, time_left=None, say=None) -> dict:
     """The motion event on the rig a per-character run keeps (`model.RigModel`, changed in place where the event keeps its
-    labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none). `batch_stack(k)` gives
+    labels), in `iterations` rounds of `relabel`, then `splits` rounds of `motion_splits` (0: none; with both 0 only the
+    last stage, `clusters`, runs, on the rig's own labels). `batch_stack(k)` gives
     training batch k as an input stack `(B, n+1, C, S, S)` of the one character; the event reads batches `first`,
     `first + 1`, ... until it has `SAMPLES` samples to relabel on and `CHECK_SAMPLES` more to judge on (a file with fewer
     repeats some). The split labels replace the rig's where they fit the judging samples (`motion_fit`) better than the
@@ -415,10 +416,15 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     m = w.shape[1]
     fit_on, check = slice(0, SAMPLES), slice(SAMPLES, None)
     before = procedure.labels(w)  # (1, S, S)
-    labels, t = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
     t_fit = time.perf_counter()
     fit_before = motion_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
     t_fit = time.perf_counter() - t_fit  # one labelling's judging: the split's comes after the splits
+    if not (iterations or splits):  # the last stage alone, from the rig's labels and their fit
+        out = {"motion_fit_before": round(fit_before, 7), "motion_kept": False, "motion_splits": []}
+        if clusters:
+            out.update(_cluster_stage(rig, batch_stack, k, stack, b_steps, say, time_left, t_fit, (before, tinv, fit_before)))
+        return _closed(rig, was_training, out, t0, time_left)
+    labels, t = relabel(bind, before, tinv[fit_on], stack[fit_on, 1:], iterations, composite=rig.composite, say=say)
     fit_after = motion_fit(bind, labels, tinv[check], stack[check, 1:], m, composite=rig.composite)
     out = {"motion_fit_before": round(fit_before, 7), "motion_fit_relabelled": round(fit_after, 7)}
     origin = torch.arange(m)
@@ -447,6 +453,11 @@ def after_training(rig, batch_stack, first: int, *, iterations: int = ITERATIONS
     if clusters:
         found = None if kept else (before, tinv, fit_before)  # the rig as the event found it: its start and fit stand
         out.update(_cluster_stage(rig, batch_stack, k, stack, b_steps, say, time_left, t_fit, found))
+    return _closed(rig, was_training, out, t0, time_left)
+
+
+def _closed(rig, was_training: bool, out: dict, t0: float, time_left) -> dict:
+    """The motion event's log `out` with its seconds (since `t0`) and the seconds it left, `rig` back in its mode."""
     out["motion_seconds"] = round(time.perf_counter() - t0, 2)
     if time_left is not None:
         out["motion_time_left"] = round(time_left(), 2)

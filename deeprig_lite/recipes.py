@@ -42,7 +42,7 @@ class Events:
     motion: int | None = None  # a file of one character's poses: EM rounds of the motion relabelling (`grouping.after_training`;
     # 0 = off; a file of several characters skips it)
     clusters: int | None = None  # the motion event's last stage: the channels cut into fragments and regrouped by the
-    # fragments' own motions (`grouping.motion_clusters`; 1 = on, 0 = off; nothing without `motion`)
+    # fragments' own motions (`grouping.motion_clusters`; 1 = on, 0 = off; with `motion` 0 it runs alone, on a file)
 
 
 RECIPES = {
@@ -256,4 +256,7 @@ class TrainConfig:
                              "not the stream")
         if e.clusters not in (0, 1):
             raise ValueError(f"events.clusters (the motion event's regrouping of fragments) must be 0 or 1, got {e.clusters}")
+        if e.clusters and not self.data:
+            raise ValueError("events.clusters regroups one character's weights by its poses: it needs a dataset file (data), "
+                             "not the stream")
         return self

@@ -164,7 +164,7 @@ def event_reserve(cfg: recipes.TrainConfig) -> float:
     (`events.clusters`) its `grouping.CLUSTER_SECONDS` more, at most 15 % of the budget again."""
     if cfg.max_minutes is None:
         return 0.0
-    clusters = min(grouping.CLUSTER_SECONDS, 9.0 * cfg.max_minutes) if cfg.events.motion and cfg.events.clusters else 0.0
+    clusters = min(grouping.CLUSTER_SECONDS, 9.0 * cfg.max_minutes) if cfg.events.clusters else 0.0
     return min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes) + clusters
 
 
@@ -477,9 +477,10 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if events["final_splits"] or events["final_recuts"]:
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
-    if cfg.events.motion and data.one_character:  # a file of one character's poses: relabel its weights by them
+    if (cfg.events.motion or cfg.events.clusters) and data.one_character:  # a file of one character's poses: regroup its
+        # weights by them (with `motion` 0 the last stage alone)
         moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, iterations=cfg.events.motion,
-                                        clusters=bool(cfg.events.clusters),
+                                        splits=grouping.SPLIT_ROUNDS if cfg.events.motion else 0, clusters=bool(cfg.events.clusters),
                                         time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS), say=say)
         if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
             moved = first_ranks(moved)

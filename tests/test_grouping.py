@@ -176,6 +176,9 @@ def test_the_motion_event_s_last_stage_keeps_the_regrouped_labels_only_where_the
     assert out["motion_clusters_rounds"] == 1  # out of time: the first round only
     off = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1)
     assert not any(k.startswith("motion_clusters") for k in off)  # clusters off: no last stage
+    alone = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=0, splits=0, clusters=True)
+    assert "motion_fit_relabelled" not in alone and alone["motion_kept"] is False  # no EM, no splits: the last stage alone,
+    assert alone["motion_clusters_fit_before"] == alone["motion_fit_before"] and "motion_clusters_kept" in alone  # on the rig's fit
 
 
 def test_motion_fit_is_the_residual_of_each_character_pixel_under_its_own_channel(one_character):
@@ -364,8 +367,8 @@ def test_a_per_character_run_keeps_the_relabelled_rig_with_its_settings_where_it
     torch.testing.assert_close(metrics.learned_weights(rig, test_bind), metrics.learned_weights(res["rig"].eval(), test_bind))
 
 
-@pytest.mark.parametrize("better", [True, False])
-def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the_judge_says(tmp_path, monkeypatch, better):
+@pytest.mark.parametrize("better, motion", [(True, 1), (False, 1), (True, 0)])
+def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the_judge_says(tmp_path, monkeypatch, better, motion):
     for name, value in (("MARGIN", 10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("CLUSTER_SAMPLES", 4), ("TEACH_STEPS", 5)):
         monkeypatch.setattr(grouping, name, value)  # the first stages never kept
     proposal = {}
@@ -383,11 +386,12 @@ def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
     cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2,
-                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=1)})
+                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=motion)})
     assert cfg.resolved().events.clusters == 1  # the recipe's on a file
     res = training.train(cfg, tmp_path / "run", quiet=True)
     last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
     assert last["motion_kept"] is False and last["motion_clusters_kept"] is better
+    assert ("motion_fit_relabelled" in last) is bool(motion)  # motion 0: the last stage alone
     assert last["motion_clusters_rounds"] == grouping.CLUSTER_ROUNDS
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     rig, _ = runs.load_run(tmp_path / "run")

@@ -322,6 +322,8 @@ def test_a_time_budget_keeps_room_for_the_events_after_training():
     assert training.event_reserve(unclustered.resolved()) == 10.0 + grouping.SECONDS == 90.0
     assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(motion=2, clusters=0)).resolved()) == 10.0 + grouping.SECONDS / 2
     assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(motion=0, clusters=0)).resolved()) == 10.0
+    alone = dataclasses.replace(on_file, events=recipes.Events(motion=0))  # the last stage alone: its seconds only
+    assert training.event_reserve(alone.resolved()) == 10.0 + grouping.CLUSTER_SECONDS
     assert training.event_reserve(recipes.TrainConfig().resolved()) == 0.0  # no budget
 
 
