@@ -11,7 +11,7 @@ run on one character's file, that file's held-out poses (its own paint). Variant
 - `no events, no band`;
 - `no superpixels`: the kept rig with Network A's logits left per pixel (the superpixels are Felzenszwalb's colour graph;
   the network was trained pooled, so this reads what it learned before the pooling);
-- `no motion`: where the run kept the motion relabelling (`grouping`, one character's file), the rig before it (the last
+- `no motion`: where the run kept the motion event's rig (`grouping`, one character's file), the rig before it (the last
   step's, with the run's superpixels and band).
 Prints a table of part mIoU per variant and paint, and one JSON line.
 """

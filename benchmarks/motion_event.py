@@ -1,24 +1,21 @@
-"""The motion event after a per-character run, paired on the run's own trained rig: the relabelling alone (round 25),
-with `grouping.motion_splits` and Network B's refit (round 28), and with its last stage, the channels regrouped from
-fragments by their motions (`grouping.motion_clusters`, round 34), after those stages or alone.
+"""The motion event after a per-character run, on the run's own trained rig: the rig before and after the event
+(`grouping.after_training`, the channels regrouped from fragments by their motions).
 
     python benchmarks/motion_event.py RUN_DIR [RUN_DIR ...] [--figure weights.png] [--out rows.jsonl] [--first 0 40 80]
-                                      [--variants before splits clusters "clusters alone"]
 
 RUN_DIR is a run on one character's dataset file (`deeprig-lite train --data`, `benchmarks/rig_quality.py --out`). Its
-checkpoint's last training step (the rig before any event) gets the event twice, on the same samples. Each variant is
+checkpoint's last training step (the rig before any event) gets the event once per draw. The rig before and after is
 judged by the held-out reconstruction MSE of the run's test split (Network B through Eq. 3.2's renderer) and, where the
 file has ground-truth parts (Dataset A), by `benchmarks/rig_quality.py`'s figures: held-out part mIoU, grouped channels,
 the MSE over the true-parts ceiling, and the rig PSNR gap to idealised weights on 320 novel poses. Real footage (Dataset B)
-has no ground truth: its MSE and the weights figure (`--figure`: the bind image and each variant's labels) are what can
-be compared. One JSON line per run and draw: `--first` K starts the event's samples at training batch K (a draw of the
-event's own noise; the variants of one draw read the same samples).
+has no ground truth: its MSE and the weights figure (`--figure`: the bind image and the labels before and after) are
+what can be compared. One JSON line per run and draw: `--first` K starts the event's samples at training batch K (a draw
+of the event's own noise).
 """
 
 import argparse
 import copy
 import importlib.util
-import json
 import time
 from pathlib import Path
 
@@ -28,16 +25,16 @@ import torch
 from deeprig_lite import dataset, grouping, procedure, runs, viz
 
 
-def _rig_quality():
-    spec = importlib.util.spec_from_file_location("rig_quality", Path(__file__).with_name("rig_quality.py"))
+def _benchmark(name: str):
+    """benchmarks/NAME.py as a module."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-VARIANTS = {"before": dict(splits=0, b_steps=0), "splits": dict(splits=grouping.SPLIT_ROUNDS, b_steps=grouping.B_STEPS),
-            "clusters": dict(splits=grouping.SPLIT_ROUNDS, b_steps=grouping.B_STEPS, clusters=True),
-            "clusters alone": dict(iterations=0, splits=0, b_steps=grouping.B_STEPS, clusters=True)}
+def _rig_quality():
+    return _benchmark("rig_quality")
 
 
 def trained_rig(run_dir):
@@ -48,11 +45,9 @@ def trained_rig(run_dir):
     return rig, cfg, dataset.load(cfg.data)
 
 
-def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0, iterations: int | None = None, clusters: bool = False) -> tuple:
-    """A copy of `rig` after the motion event with `iterations` EM rounds of the relabelling (None: the run's), `splits`
-    rounds of splits, `b_steps` of Network B's refit and with `clusters` its last stage (`grouping.motion_clusters`), on
-    the run's training samples in order from batch `first` (batches of the run's size); returns the rig and the event's
-    log."""
+def event(rig, cfg, arrays, first: int = 0) -> tuple:
+    """A copy of `rig` after the motion event on the run's training samples in order from batch `first` (batches of the
+    run's size); returns the rig and the event's log."""
     train_idx, _ = dataset.split_indices(len(arrays["bind"]), cfg.test_fraction, seed=cfg.seed)
 
     def batch_stack(k):
@@ -60,8 +55,7 @@ def event(rig, cfg, arrays, splits: int, b_steps: int, first: int = 0, iteration
         return torch.cat([s["bind"][:, None], s["targets"]], 1)
 
     rig = copy.deepcopy(rig)
-    iterations = (cfg.events.motion or grouping.ITERATIONS) if iterations is None else iterations
-    out = grouping.after_training(rig, batch_stack, first, iterations=iterations, splits=splits, clusters=clusters, b_steps=b_steps)
+    out = grouping.after_training(rig, batch_stack, first)
     return rig.eval(), out
 
 
@@ -83,12 +77,11 @@ def figures(rig, cfg, arrays, rq) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="run directories on one character's file")
-    ap.add_argument("--figure", help="write the bind image and each variant's labels here (one row per run)")
+    ap.add_argument("--figure", help="write the bind image and the labels before and after here (one row per draw)")
     ap.add_argument("--out", help="append the JSON lines to this file too")
     ap.add_argument("--first", type=int, nargs="+", default=[0], help="training batches the event's samples start at (draws)")
-    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS), help="the event's variants to pair")
     args = ap.parse_args(argv)
-    rq = _rig_quality()
+    rq, emit = _rig_quality(), _benchmark("motion_judge").emit
     panels, titles = [], []
     for run in args.runs:
         rig, cfg, arrays = trained_rig(run)
@@ -98,23 +91,17 @@ def main(argv=None):
             trained_weights = rig.attachment_weights(bind)
         for first in args.first:
             row = {"run": str(run), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first, "trained": trained}
-            weights = {"trained": trained_weights}
-            for name in args.variants:
-                t0 = time.perf_counter()
-                moved, log = event(rig, cfg, arrays, **VARIANTS[name], first=first)
-                row[name] = {**figures(moved, cfg, arrays, rq), "kept": log["motion_kept"], "splits": log["motion_splits"],
-                             **({"clusters_kept": log["motion_clusters_kept"]} if "motion_clusters_kept" in log else {}),
-                             "seconds": round(time.perf_counter() - t0, 1)}
-                with torch.no_grad():
-                    weights[name] = moved.attachment_weights(bind)
-            print(json.dumps(row), flush=True)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+            t0 = time.perf_counter()
+            moved, log = event(rig, cfg, arrays, first=first)
+            row["event"] = {**figures(moved, cfg, arrays, rq), "kept": log["motion_kept"], "rounds": log["motion_rounds"],
+                            "changed": log["motion_changed"], "seconds": round(time.perf_counter() - t0, 1)}
+            with torch.no_grad():
+                weights = {"trained": trained_weights, "event": moved.attachment_weights(bind)}
+            emit(row, args.out)
             panels += [viz.to_display(bind[0])] + [viz.colorize_weights(procedure.hard_weights(w)[0], bind[0, 3]) for w in weights.values()]
             titles += [f"{Path(run).name} ({first})"] + [f"{k}: MSE {row[k]['mse'] * 1e3:.2f}e-3" for k in weights]
     if args.figure:
-        fig, _ = viz.image_grid(panels, titles, ncols=4, size=2.4)
+        fig, _ = viz.image_grid(panels, titles, ncols=3, size=2.4)
         fig.savefig(args.figure, dpi=100, bbox_inches="tight")
         print(f"wrote {args.figure}")
 

@@ -1,14 +1,17 @@
-"""Which judge of the motion event agrees with the true parts: on a per-character run's trained rig, each labelling the
-event weighs (the rig's own, the relabelled, the split) and the ground-truth parts, scored by part mIoU and by two fits on
-the event's judging samples, each with the labelling's transforms refitted (`procedure.refine_transforms`, `--steps`):
+"""The motion event's rounds and its judge against the true parts: on a per-character run's trained rig, the rig's own
+labels, each round of `grouping.motion_clusters` (each from the last one's channels, as `grouping.after_training` runs
+them) and the ground-truth parts, each scored by part mIoU and by two fits on the event's judging samples, each with the
+labelling's transforms refitted (`procedure.refine_transforms`, `--steps`):
 
 - render: the mean squared error of the rendered targets (Eq. 3.2 with the labels' hard weights; the judge before round 30);
-- bind: `grouping.motion_fit`, each character pixel's residual under its own channel's transform, in the bind image.
+- bind: `grouping.motion_fit`, each character pixel's residual under its own channel's transform, in the bind image
+  (the event's judge).
 
-    python benchmarks/motion_judge.py RUN_DIR [RUN_DIR ...] [--steps 20 60] [--first 0] [--out rows.jsonl]
+    python benchmarks/motion_judge.py RUN_DIR [RUN_DIR ...] [--rounds 3] [--steps 20 60] [--first 0] [--out rows.jsonl]
 
 A judge fit for the event ranks the true parts (with their true transforms) first and the labellings in their mIoU order.
-RUN_DIR is a run on one character's Dataset A file (`benchmarks/rig_quality.py --out`): the ground truth is read from it.
+RUN_DIR is a run on one character's Dataset A file (`benchmarks/rig_quality.py --out`): the ground truth is read from it;
+its checkpoint's last training step (the rig before any event after training) is what the rounds start from.
 """
 
 import argparse
@@ -52,28 +55,29 @@ def emit(row: dict, out: str | None) -> None:
             f.write(json.dumps(row) + "\n")
 
 
-def judge_run(run_dir, steps: list, first: int = 0) -> dict:
+def judge_run(run_dir, steps: list, rounds: int = grouping.ROUNDS, first: int = 0) -> dict:
     rig, cfg, arrays, s, stack = event_samples(run_dir, first)
     bind, targets, true_tinv = stack[:1, 0], stack[:, 1:], transforms.invert(s["target_transforms"])
     parts = s["parts"][:1]  # (1, S, S), -1 background
     w, tinv = grouping.rig_start(rig.eval(), stack)  # (1, m, S, S), (N, n, m, 2, 3) as the event starts
     m, P = w.shape[1], true_tinv.shape[2]
     fit_on, check = slice(0, grouping.SAMPLES), slice(grouping.SAMPLES, None)
-    t0 = time.perf_counter()
-    before = procedure.labels(w)
-    relabelled, t = grouping.relabel(bind, before, tinv[fit_on], targets[fit_on], cfg.events.motion or grouping.ITERATIONS,
-                                     composite=rig.composite)
-    split, _, origin = grouping.motion_splits(bind, relabelled, t, targets[fit_on], m, composite=rig.composite)
-    labellings = {"rig": (before, tinv, m), "relabelled": (relabelled, tinv, m), "split": (split, tinv[:, :, origin], m),
-                  "true parts": (parts.clamp_min(0), true_tinv, P)}
+    labels, t = procedure.labels(w), tinv
+    labellings = {"rig": (labels, tinv, m, 0.0)}
+    for k in range(rounds):  # as the event's rounds: each channel's motion from the old channel it came from
+        t0 = time.perf_counter()
+        labels, moved = grouping.motion_clusters(bind, labels, t[fit_on], targets[fit_on], m, composite=rig.composite,
+                                                 generator=torch.Generator().manual_seed(first + k))
+        t = t[:, :, moved]
+        labellings[f"round {k + 1}"] = (labels, t, m, time.perf_counter() - t0)
+    labellings["true parts"] = (parts.clamp_min(0), true_tinv, P, 0.0)
     row = {"run": str(run_dir), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first}
-    for name, (lab, start, k) in labellings.items():
+    for name, (lab, start, k, seconds) in labellings.items():
         r = {"part_miou": round(metrics.part_metrics(procedure.one_hot(lab, k)[0], parts[0])["part_miou"], 4)}
         for n in steps:
             r[f"render_{n}"] = round(render_fit(bind, lab, start[check], targets[check], k, n, rig.composite) * 1e3, 4)
             r[f"bind_{n}"] = round(grouping.motion_fit(bind, lab, start[check], targets[check], k, n, rig.composite) * 1e3, 4)
-        row[name] = r
-    row["seconds"] = round(time.perf_counter() - t0, 1)
+        row[name] = {**r, **({"seconds": round(seconds, 1)} if seconds else {})}
     return row
 
 
@@ -81,11 +85,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="run directories on one character's Dataset A file")
     ap.add_argument("--steps", type=int, nargs="+", default=[grouping.CHECK_STEPS], help="refinement steps of each fit")
+    ap.add_argument("--rounds", type=int, default=grouping.ROUNDS, help="rounds of grouping.motion_clusters")
     ap.add_argument("--first", type=int, default=0, help="the training batch the event's samples start at")
     ap.add_argument("--out", help="append the JSON lines to this file too")
     args = ap.parse_args(argv)
     for run in args.runs:
-        emit(judge_run(run, args.steps, args.first), args.out)
+        emit(judge_run(run, args.steps, args.rounds, args.first), args.out)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import numpy as np
 from deeprig_lite import characters, metrics, recipes, runs, training
 
 
-TIMES = ("seconds", "split_seconds", "events_seconds", "motion_seconds", "motion_clusters_seconds")  # wall times: not compared
+TIMES = ("seconds", "split_seconds", "events_seconds", "motion_seconds")  # wall times: not compared
 RETIRED = ("param/net_a.active",)  # recorded before the restructure: a buffer Network A no longer has (all true)
 
 

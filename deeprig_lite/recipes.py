@@ -39,10 +39,8 @@ class Events:
     # of one colour each (0 = only dead channels)
     merge_ratio: float | None = None  # with no channel dead or weak, one of two channels sharing a part is freed for a
     # channel whose best cut is this many times as two-coloured (0 = off)
-    motion: int | None = None  # a file of one character's poses: EM rounds of the motion relabelling (`grouping.after_training`;
-    # 0 = off; a file of several characters skips it)
-    clusters: int | None = None  # the motion event's last stage: the channels cut into fragments and regrouped by the
-    # fragments' own motions (`grouping.motion_clusters`; 1 = on, 0 = off; with `motion` 0 it runs alone, on a file)
+    motion: int | None = None  # a file of one character's poses: the motion event, the rig's channels regrouped from
+    # fragments by the fragments' own motions (`grouping.after_training`; 1 = on, 0 = off; a file of several characters skips it)
 
 
 RECIPES = {
@@ -51,7 +49,7 @@ RECIPES = {
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", b_design="regress", b_read_size=0,
                    composite="sum", a_segments=0.0, a_band=0, a_gate=0.0, small_size=0, small_until=0.0, ema=0.0,
                    reseed=dict(every=0, until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
-                   events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0, clusters=0)),
+                   events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0)),
     # ours (results/rig_quality.md's summary page has each step's measured gain): Network B finds a keypoint and an
     # orientation per joint (networks.KeypointNetworkB) reading the images pooled to 32², Adam at 1e-3, overlapping moved
     # layers average (the normalized composite), Network A's logits averaged over the bind image's superpixels, a 32²
@@ -62,17 +60,16 @@ RECIPES = {
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", b_design="keypoints", b_read_size=32,
                   composite="normalized", a_segments=5.0, a_band=4, a_gate=0.1, small_size=32, small_until=0.5, ema=0.98,
                   reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5, trial_from=0.5),
-                  events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5, motion=0, clusters=0)),
+                  events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5, motion=0)),
 }
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh characters:
 # no size curriculum, splits by blamed error (every event is at full size there), untaught, never undone, re-seeding
-# until half the run, no moving average, after training not the colour events but the motion relabelling, on a file of
-# one character's poses (`grouping`; results/rig_quality.md, round 25) with its last stage, the channels regrouped from
-# fragments by their motions (round 34), and no pooling gate (round 29: level there, the motion event decides which pixels
-# go together)
+# until half the run, no moving average, after training not the colour events but the motion event, on a file of one
+# character's poses: the channels regrouped from fragments by their motions (`grouping`; results/rig_quality.md, rounds
+# 34-35), and no pooling gate (round 29: level there, the motion event decides which pixels go together)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0, a_gate=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
-                           events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=4, clusters=1))}
+                           events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=1))}
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 # from the thesis's recipe to ours, one addition at a time (each row keeps the ones before it): the rungs notebook 06 and
 # `benchmarks/run_ablations.py --which ladder` train at one budget; the last rung is the `parts` recipe on the stream
@@ -249,14 +246,9 @@ class TrainConfig:
             raise ValueError(f"events.weak_share (a share of the pixels) must be in [0, 0.5), got {e.weak_share}")
         if e.merge_ratio < 0:
             raise ValueError(f"events.merge_ratio (a ratio of two colour contrasts) must be >= 0 (0 = off), got {e.merge_ratio}")
-        if e.motion < 0:
-            raise ValueError(f"events.motion (EM rounds of the motion relabelling) must be >= 0 (0 = off), got {e.motion}")
+        if e.motion not in (0, 1):
+            raise ValueError(f"events.motion (the motion event) must be 0 or 1, got {e.motion}")
         if e.motion and not self.data:
-            raise ValueError("events.motion relabels one character's weights by its poses: it needs a dataset file (data), "
-                             "not the stream")
-        if e.clusters not in (0, 1):
-            raise ValueError(f"events.clusters (the motion event's regrouping of fragments) must be 0 or 1, got {e.clusters}")
-        if e.clusters and not self.data:
-            raise ValueError("events.clusters regroups one character's weights by its poses: it needs a dataset file (data), "
+            raise ValueError("events.motion regroups one character's weights by its poses: it needs a dataset file (data), "
                              "not the stream")
         return self

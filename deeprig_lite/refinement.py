@@ -18,7 +18,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from . import grouping, procedure, reseeding
+from . import procedure, reseeding
 
 BATCHES = 8  # the events judge and teach on this many batches of fresh training characters (64 in the stream)
 TEACH_STEPS = 100  # teaching steps of a split's copy
@@ -31,13 +31,12 @@ BAND_MARGIN = 3e-3  # a band pixel moves only to a channel this much nearer in c
 
 
 def seconds_needed(cfg) -> float:
-    """Seconds a time budget keeps for the events after training of a resolved `recipes.TrainConfig`, the motion event's
-    (`grouping`) included (0 where they are off)."""
+    """Seconds a time budget keeps for the colour events after training of a resolved `recipes.TrainConfig` (0 where they
+    are off; the motion event's, on a file, are `grouping.SECONDS`: `training.event_reserve`)."""
     e = cfg.events
-    motion = grouping.SECONDS * e.motion / grouping.ITERATIONS if e.motion else 0.0
     if not (e.splits or e.recuts):
-        return motion
-    return SPLIT_SECONDS * bool(e.splits) + RECUT_SECONDS * bool(e.recuts) + ROUND_SECONDS * (ROUNDS - 1) + motion
+        return 0.0
+    return SPLIT_SECONDS * bool(e.splits) + RECUT_SECONDS * bool(e.recuts) + ROUND_SECONDS * (ROUNDS - 1)
 
 
 def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) -> dict:

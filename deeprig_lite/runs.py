@@ -25,7 +25,9 @@ import torch
 from .model import RigModel
 from .recipes import TrainConfig
 
-KEPT_FROM = ("motion relabelling", "events after training", "moving average", "last step")  # what `kept` can be, best first
+# what `kept` can be, best first ("motion relabelling": the rig the motion event of `grouping` regrouped, the name
+# checkpoints have carried since its first stage)
+KEPT_FROM = ("motion relabelling", "events after training", "moving average", "last step")
 
 
 class TrainingError(RuntimeError):
@@ -135,7 +137,7 @@ _FLAT = {"reseed_every": ("reseed", "every"), "reseed_share": ("reseed", "share"
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
 _BEFORE = dict(composite="sum", b_read_size=0, small_size=0, small_until=0.0, a_segments=0.0, ema=0.0, a_band=0, a_gate=0.0,
                reseed=dict(until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
-               events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0, clusters=0))
+               events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0))
 
 
 def read_config(run_dir) -> TrainConfig:
@@ -154,6 +156,10 @@ def read_config(run_dir) -> TrainConfig:
             groups[group][name] = saved[flat]
     if groups["reseed"].get("source") not in (None, "blame", "gain"):
         groups["reseed"]["source"] = "blame"  # retired in-training sources: the rig loads all the same
+    events = groups["events"]  # the motion event's retired stages (EM rounds in `motion`, `clusters` its last stage; their
+    # code last lived in commit a74860b): an older run's event is the one there is now
+    last_stage = events.pop("clusters", 0)
+    events["motion"] = int(bool(events.get("motion") or last_stage))
     return TrainConfig.from_dict({**_BEFORE, **saved, **groups})
 
 

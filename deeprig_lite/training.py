@@ -5,7 +5,7 @@ images and Network B's transforms (`model.RigModel`, Procedure A) → the Eq. 3.
 (Eq. 3.3) → backward → Adam's step. Around it: staggered training (§3.4.2, frozen parts get no update), the channel
 moves of `reseeding` after every step, the moving average of the weights, an evaluation on held-out data at every
 epoch's end, checkpoints (`runs`), and at the end the events after training (`refinement`; on one character's file the
-motion relabelling of `grouping`) on the rig the run keeps.
+motion event of `grouping`, the rig regrouped by motion) on the rig the run keeps.
 
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a stream of fresh
 Dataset A characters (an "epoch" is `steps_per_epoch` steps) with a fixed held-out set of characters the model never
@@ -160,12 +160,12 @@ def part_quality(weights: torch.Tensor, test: dict) -> dict:
 def event_reserve(cfg: recipes.TrainConfig) -> float:
     """Seconds a time budget (`max_minutes`, of a resolved config) keeps free for what follows training: the kept rig's closing
     evaluation and checkpoint (FINAL_EVAL_SECONDS) and the events after training where they are on
-    (`refinement.seconds_needed`), at most 15 % of the budget; with the motion event's regrouping of fragments
-    (`events.clusters`) its `grouping.CLUSTER_SECONDS` more, at most 15 % of the budget again."""
+    (`refinement.seconds_needed`), at most 15 % of the budget; with the motion event (`events.motion`, on a file) its
+    `grouping.SECONDS` more, at most 15 % of the budget again."""
     if cfg.max_minutes is None:
         return 0.0
-    clusters = min(grouping.CLUSTER_SECONDS, 9.0 * cfg.max_minutes) if cfg.events.clusters else 0.0
-    return min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes) + clusters
+    motion = min(grouping.SECONDS, 9.0 * cfg.max_minutes) if cfg.events.motion else 0.0
+    return min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes) + motion
 
 
 def dist_info() -> tuple:
@@ -252,7 +252,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     # so that the rig's state dict with these in place is the averaged rig's)
     ema = {k: v.clone() for k, v in ck["average"].items()} if ck and ck.get("average") else None
     final_model = None  # the rig kept after the events after training, where they changed it
-    final_from = "events after training"  # what made it (the motion relabelling's rig needs grouping.KEPT_SETTINGS)
+    final_from = "events after training"  # what made it (the motion event's rig needs grouping.KEPT_SETTINGS)
     after = []  # history records of the rig kept, after training
 
     if is_main:
@@ -477,18 +477,15 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if events["final_splits"] or events["final_recuts"]:
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
-    if (cfg.events.motion or cfg.events.clusters) and data.one_character:  # a file of one character's poses: regroup its
-        # weights by them (with `motion` 0 the last stage alone)
-        moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total, iterations=cfg.events.motion,
-                                        splits=grouping.SPLIT_ROUNDS if cfg.events.motion else 0, clusters=bool(cfg.events.clusters),
+    if cfg.events.motion and data.one_character:  # a file of one character's poses: regroup its weights by them
+        moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total,
                                         time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS), say=say)
-        if distributed:  # each rank relabelled on its own samples: all keep the first rank's rig
+        if distributed:  # each rank regrouped on its own samples: all keep the first rank's rig
             moved = first_ranks(moved)
-        relabelled = moved["motion_kept"] or moved.get("motion_clusters_kept", False)
-        if distributed and relabelled:
+        if distributed and moved["motion_kept"]:
             grouping.use_kept_settings(kept)
         events.update(moved)
-        if relabelled:
+        if moved["motion_kept"]:
             final_model, final_from = kept.state_dict(), "motion relabelling"
     if final_model is not None or cfg.a_band or events:  # the figures of the rig kept and the events' log, where they are not the
         # last ones evaluated

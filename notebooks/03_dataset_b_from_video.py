@@ -226,16 +226,14 @@ else:
     plt.show()
 
 # %% [markdown]
-# What a rig learns from this clip (results/rig_quality.md, rounds 32 and 34): `deeprig-lite train --data` on 200 samples
-# of it for 10 minutes (2,907 steps, the recipe of round 32), then `benchmarks/motion_event.py` on the rig trained, on one
-# draw of its samples. The event without its last stage keeps the rig as trained (its splits and relabelled labels fit
-# held-out poses worse than the rig's own), held-out reconstruction MSE 3.05 × 10⁻³. The last stage
-# (`grouping.motion_clusters`, round 34) regroups the channels from fragments by their motions, and the judge keeps it: the
-# leg now has a thigh, a shin and a foot of their own. Its held-out reconstruction is worse, 4.20 × 10⁻³ (why is not yet
-# measured: Network B has 100 refit steps to learn the new channels' motions). This clip has no ground truth for the parts.
-# Each row:
-# the bind frame, then the labels of the rig trained, after the event without the clusters, with them after the splits,
-# and with them alone.
+# What a rig learns from this clip (results/rig_quality.md, rounds 32, 34 and 35): `deeprig-lite train --data` on 200
+# samples of it for 10 minutes (2,907 steps, the recipe of round 32), then `benchmarks/motion_event.py` on the rig
+# trained, on one draw of its samples. The motion event (`grouping.motion_clusters`, three rounds) regroups the channels
+# from fragments by their motions, and the judge keeps it: the leg has a thigh, a shin and a foot of their own. Its
+# held-out reconstruction MSE is worse, 3.05 → 4.28 × 10⁻³, and round 35 found why: teaching Network A hard labels takes
+# away the trained rig's soft blend at the joints (the rig's own labels, so taught, give 4.06), and Network B's refit is
+# short (300 steps more: 3.78). This clip has no ground truth for the parts. Each row: the bind frame, then the labels of
+# the rig trained and after the event.
 
 # %%
 figure = Path(deeprig_lite.__file__).resolve().parent.parent / "results" / "own_character" / "pose2sim_motion_event.png"

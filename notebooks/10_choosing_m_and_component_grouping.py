@@ -43,7 +43,7 @@ RESULTS = Path("../results/ablations") if Path("../results/ablations").exists() 
 LIVE_MINUTES = 0.05 if SMOKE else 0.5  # budget of each live run
 LIVE_MS = [5, 15] if SMOKE else [5, 10, 15]  # the live sweep
 LIVE_OUT = viz.fig_dir() / "10_live"
-MOTION_SAMPLES = 12 if SMOKE else 48  # section 5: samples (of 4 poses each) of one character that vote
+MOTION_SAMPLES = 12 if SMOKE else 48  # section 5: samples (of 4 poses each) of one character
 
 # %% [markdown]
 # ## 1-2. The committed sweep and the rule
@@ -104,9 +104,8 @@ assert run_ablations.choose_m([5, 10, 15, 20], [1.0, 0.5, 0.3, 0.29]) == 15  # t
 # ## 5. Grouping by motion (`grouping`, our addition)
 # What moves together belongs together. Under channel j's transform for target t, bind pixel p lands at `T_tj p`; where
 # j is p's part, the target shows there what the bind image shows at p. `grouping.residuals` measures
-# `|bind(p) − target_t(T_tj p)|²` for every pixel, pose and channel; each pose then votes, at each pixel, for the channels
-# that explain it best (`grouping.votes`). Here one character painted in **one colour** (colour says nothing of its parts),
-# with the true transforms.
+# `|bind(p) − target_t(T_tj p)|²` for every pixel, pose and channel. Here one character painted in **one colour** (colour
+# says nothing of its parts), with the true transforms.
 
 # %%
 import torch  # noqa: E402
@@ -134,91 +133,70 @@ torch.testing.assert_close(torch.tensor(by_hand), e[0, 0, :, y, x], rtol=1e-4, a
 print(f"pixel ({x}, {y}) of the left upper arm in target 0: its own bone's transform {by_hand[3]:.5f}, the worst "
       f"(bone {max(range(15), key=by_hand.__getitem__)}) {max(by_hand):.5f}")
 
-# the votes of all poses, and each pixel's winner (its 3x3 neighbourhood's votes added up)
-v = grouping.votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))  # (15, S, S)
-labels = grouping.smooth(v[None]).argmax(1)[0]
+# every pose's residuals added up: the channel whose motion explains each pixel best
+r = grouping.residuals(bind, targets, tinv).sum((0, 1))  # (15, S, S)
+best = r.argmin(0)
 fg = one["parts"][0] >= 0
-agree = float((labels[fg] == one["parts"][0][fg]).float().mean())
-print(f"{len(targets) * 4} poses: {agree:.0%} of the pixels take their own part's channel")
-assert agree > 0.6  # inside a region of one colour every transform that stays inside it ties: the edges decide
-fig, axs = viz.image_grid([viz.to_display(bind[0]),
-                           viz.colorize_parts(one["parts"][0], bind[0, 3]),
-                           viz.colorize_weights(procedure.one_hot(labels[None], 15)[0], bind[0, 3],
-                                                viz.matched_palette(procedure.one_hot(labels[None], 15)[0], one["parts"][0])[0]),
-                           v.max(0).values.numpy()],
-                          ["bind (one colour)", "true parts", "labels from the votes", "the winner's vote share"], size=2.6)
+agree = float((best[fg] == one["parts"][0][fg]).float().mean())
+print(f"{len(targets) * 4} poses: {agree:.0%} of the pixels are explained best by their own part's motion")
+assert agree > 0.8  # (0.91 here) the misses: pixels near joints, and inside one colour where several motions fit alike
+fig, axs = viz.image_grid([viz.to_display(bind[0]), viz.colorize_parts(one["parts"][0], bind[0, 3]),
+                           viz.colorize_parts(torch.where(fg, best, -1), bind[0, 3])],
+                          ["bind (one colour)", "true parts", "best motion per pixel"], size=2.6)
 plt.show()
 
 # %% [markdown]
-# With a trained rig, the transforms are its channels', not the parts': `grouping.relabel` alternates the votes with
-# refitting each channel's transforms to the new labels (an EM of motion layers; results/rig_quality.md, round 25, commit
-# 853802a: true transforms label a character's parts at 0.83–0.90 on every paint, a trained rig's at 0.39–0.58).
-#
-# The EM only moves pixels between the channels the rig has. A rig that gave the forearm to the upper arm's channel (one
-# sleeve over both) has no transform that follows the forearm, so no pose votes for it. `grouping.motion_splits` gives a
-# dead channel the far half of the channel whose split most lowers the reconstruction error (`reseeding.split_gains`),
-# starts it with its source's transforms, and lets the EM refit both halves: the boundary moves to where the motion
-# changes. A per-character run keeps the split labels only where they explain poses they were not made on better than
-# the rig's and the relabelled labels (`grouping.after_training`), each pixel judged in the bind image by where its own
-# channel's transform takes it (`grouping.motion_fit`; round 30: the rendered picture's error ranked the true parts below
-# trained rigs' own labels). Below: the true labels with the forearm merged into the upper arm and channel 4 dead, its
-# transforms the upper arm's.
+# One pixel alone hardly fixes a motion. With a trained rig the transforms are moreover its channels', not the parts': a
+# rig that gave the forearm to the upper arm's channel (one sleeve over both) has one compromise transform for both, and
+# none that follows the forearm. `grouping.motion_clusters` groups from the bottom up: every channel is cut into
+# fragments of ~18 pixels by position alone, each fragment's motion is fitted on its own through the renderer, and the
+# fragments are merged back into m channels (Ward's criterion over touching fragments) by how much worse each fits under
+# the other's motion. The merged channel's fragments on the forearm fit the forearm's motion, so they come apart from the
+# upper arm's. Below: the true labels with the forearm merged into the upper arm and channel 4's transforms the upper
+# arm's.
 
 # %%
 merged = one["parts"][:1].clone()
 merged[one["parts"][:1] == 4] = 3  # the left forearm held by the upper arm's channel
 merged = merged.clamp_min(0)
 start = tinv[:12].clone()
-start[:, :, 4] = start[:, :, 3]  # channel 4 is dead: it moves as the upper arm does
-alone, _ = grouping.relabel(bind, merged, start, targets[:12], grouping.SPLIT_ITERATIONS)
-split, _, origin = grouping.motion_splits(bind, merged, start, targets[:12], 15, rounds=1)
+start[:, :, 4] = start[:, :, 3]  # channel 4 moves as the upper arm does: nothing tells the forearm's motion
 forearm = one["parts"][0] == 4
-share = lambda lab: float((lab[0][forearm] == 4).float().mean())
-print(f"the forearm's pixels in channel 4: merged {share(merged):.0%}, the EM alone {share(alone):.0%}, "
-      f"with the split {share(split):.0%} (channel 4 split off channel {int(origin[4])})")
-assert int(origin[4]) == 3 and share(split) > 0.5 and share(split) > share(alone) + 0.2  # the split, not the EM, gives it back
-fig, axs = viz.image_grid([viz.colorize_parts(one["parts"][0], bind[0, 3])]
-                          + [viz.colorize_weights(procedure.one_hot(lab, 15)[0], bind[0, 3],
-                                                  viz.matched_palette(procedure.one_hot(lab, 15)[0], one["parts"][0])[0])
-                             for lab in (merged, alone, split)],
-                          ["true parts", "forearm merged", "the EM alone", "motion split + EM"], size=2.6)
-plt.show()
-
-# the event's judge, in the bind image: with the true transforms, the true parts explain the poses best
-fits = {name: grouping.motion_fit(bind, lab, tinv[:12], targets[:12], 15, steps=0)
-        for name, lab in (("true parts", one["parts"][:1].clamp_min(0)), ("forearm merged", merged), ("motion split + EM", split))}
-print("motion_fit (x 1e3):", {k: round(v * 1e3, 2) for k, v in fits.items()})
-assert fits["true parts"] < 0.8 * fits["forearm merged"]
-
-# %% [markdown]
-# The split starts from the rig's channels and their one transform each. `grouping.motion_clusters` groups from the
-# bottom up: every channel is cut into fragments of ~18 pixels by position alone, each fragment's motion is fitted on its
-# own through the renderer, and the fragments are merged back into m channels (Ward's criterion over touching fragments)
-# by how much worse each fits under the other's motion. The merged channel's fragments on the forearm fit the forearm's
-# motion, so they come apart from the upper arm's. It always ends with exactly m channels, so where two true parts move
-# almost alike it may merge them and keep a fragment across a joint apart: the motion event keeps its labels only where
-# the judge says they fit better (on ten trained rigs, three rounds of it: part mIoU 0.50 -> 0.71; results, round 34).
-
-# %%
 clustered, corigin = grouping.motion_clusters(bind, merged, start, targets[:12], 15, generator=torch.Generator().manual_seed(0))
 upper = int(clustered[0][one["parts"][0] == 3].mode().values)
 away = float((clustered[0][forearm] != upper).float().mean())
 print(f"the forearm's pixels out of the upper arm's channel after the clustering: {away:.0%} "
       f"(their channel starts from channel {int(corigin[int(clustered[0][forearm].mode().values)])}'s motion)")
 assert away > 0.5  # (merged: 0) the merged channel came apart where its fragments' motions differ
-fig, axs = viz.image_grid([viz.colorize_weights(procedure.one_hot(lab, 15)[0], bind[0, 3],
-                                                viz.matched_palette(procedure.one_hot(lab, 15)[0], one["parts"][0])[0])
-                           for lab in (merged, clustered)], ["forearm merged", "motion clusters"], size=2.6)
+fig, axs = viz.image_grid([viz.colorize_parts(one["parts"][0], bind[0, 3])]
+                          + [viz.colorize_weights(procedure.one_hot(lab, 15)[0], bind[0, 3],
+                                                  viz.matched_palette(procedure.one_hot(lab, 15)[0], one["parts"][0])[0])
+                             for lab in (merged, clustered)], ["true parts", "forearm merged", "motion clusters"], size=2.6)
 plt.show()
+
+# %% [markdown]
+# It always ends with exactly m channels, so where two true parts move almost alike it may merge them and keep a fragment
+# across a joint apart. A per-character run's motion event (`grouping.after_training`) runs it three times, each round
+# from the last one's channels, and keeps the regrouped labels only where they explain poses they were not made on better
+# than the rig's own, each pixel judged in the bind image by where its own channel's transform takes it
+# (`grouping.motion_fit`; round 30: the rendered picture's error ranked the true parts below trained rigs' own labels).
+# On ten trained rigs three rounds took part mIoU from 0.50 to 0.71 (results/rig_quality.md, round 34).
+
+# %%
+# the event's judge, in the bind image: with the true transforms, the true parts explain the poses best
+fits = {name: grouping.motion_fit(bind, lab, tinv[:12], targets[:12], 15, steps=0)
+        for name, lab in (("true parts", one["parts"][:1].clamp_min(0)), ("forearm merged", merged))}
+print("motion_fit (x 1e3):", {k: round(v * 1e3, 2) for k, v in fits.items()})
+assert fits["true parts"] < 0.8 * fits["forearm merged"]
 
 # %% [markdown]
 # ## Summary
 # - The sweep turns Fig. 5-2's qualitative procedure into numbers; the elbow rule needs no ground
 #   truth and is checked above against m* = 15.
 # - Channels that take disconnected parts are counted by `disconnected_channels`.
-# - Motion groups pixels without colour: each pose votes for the channels whose transforms explain a pixel (section 5);
-#   a channel that holds two parts is split where the motion says so (`grouping.motion_splits`), or regrouped from
-#   fragments by their own motions (`grouping.motion_clusters`).
+# - Motion groups pixels without colour: a pixel belongs with the channel whose motion brings the target's colour back
+#   (section 5); a channel that holds two parts is regrouped from fragments by their own motions
+#   (`grouping.motion_clusters`), kept where it fits the character's motion better.
 #
 # ## Exercises
 # 1. Use "channels carrying mass at a large m" as the rule instead: what does it give here?

@@ -39,46 +39,6 @@ def test_residuals_are_zero_where_nothing_moved_and_shaped_per_pose_and_channel(
     assert float(moved.mean()) > 1e-3
 
 
-def test_the_true_transforms_explain_each_pixel_best_with_its_own_part_even_in_one_colour(one_character):
-    bind, targets, tinv = _stack(one_character)
-    v = grouping.votes(bind, targets.flatten(0, 1), tinv.flatten(0, 1))  # (15, S, S)
-    parts = one_character["parts"][0]
-    fg = parts >= 0
-    own = v.gather(0, parts.clamp_min(0)[None])[0]  # the vote share of each pixel's own part
-    assert v.shape == (15, 64, 64) and float(v.min()) >= 0 and float(v.sum(0).min()) >= 1 - 1e-6  # ties count for each
-    assert float(own[fg].mean()) > float(v[:, fg].mean()) + 0.2  # its own part's transform wins far more often than most
-    lab = grouping.smooth(v[None]).argmax(1)[0]
-    assert float((lab[fg] == parts[fg]).float().mean()) > 0.6  # a third of the pixels of one colour still tie (aperture)
-
-
-def test_votes_name_what_they_need():
-    bind = torch.zeros(2, 4, 8, 8)
-    with pytest.raises(ValueError, match="one character"):
-        grouping.votes(bind, torch.zeros(3, 4, 8, 8), transforms.identity(3, 2))
-    with pytest.raises(ValueError, match="same P poses"):
-        grouping.votes(bind[:1], torch.zeros(3, 4, 8, 8), transforms.identity(4, 2))
-
-
-def test_relabel_gives_a_part_back_to_the_channel_whose_motion_it_follows(one_character):
-    bind, targets, tinv = _stack(one_character)
-    parts = one_character["parts"][:1]  # (1, S, S)
-    wrong = parts.clone()
-    wrong[parts == 4] = 3  # the left forearm given to the upper arm's channel, as a rig that merged them
-    wrong = wrong.clamp_min(0)
-    m = 15
-    ideal = {k: v[:1] for k, v in one_character.items() if torch.is_tensor(v) and v.ndim > 1}
-    score = lambda lab: metrics.evaluate_weights(procedure.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
-    # the true transforms, kept; a firmer prior than the event's, whose start (a trained rig's labels) is further from the truth
-    labels, refit = grouping.relabel(bind, wrong, tinv, targets, iterations=1, steps=0, prior=0.2)
-    assert torch.equal(refit, tinv)
-    assert score(wrong) < score(labels)
-    fg, part4 = parts[0] >= 0, parts[0] == 4
-    assert float((labels[0][part4] == 4).float().mean()) > 0.4  # the forearm's far end: its elbow end ties (it moves least)
-    assert float((labels[0][fg] == parts[0][fg]).float().mean()) > 0.95 > float((wrong[0][fg] == parts[0][fg]).float().mean())
-    # motion_fit: the true labels' motion explains the poses better than the merged ones'
-    assert grouping.motion_fit(bind, parts.clamp_min(0), tinv, targets, m, steps=0) < grouping.motion_fit(bind, wrong, tinv, targets, m, steps=0)
-
-
 def test_fragments_cut_each_channel_into_compact_pieces_of_its_own_pixels(one_character):
     labels = one_character["parts"][0].clamp_min(0)  # (S, S)
     inside = grouping._inside(one_character["bind"][:1])[0]
@@ -140,16 +100,16 @@ def test_motion_clusters_give_the_parts_of_a_merged_channel_channels_of_their_ow
     # the event keeps the regrouped labels only where they fit the motion better, next test)
 
 
-def test_the_motion_event_s_last_stage_keeps_the_regrouped_labels_only_where_they_fit_better(one_character, monkeypatch):
+def test_the_motion_event_keeps_the_regrouped_labels_only_where_they_fit_better(one_character, monkeypatch):
     from deeprig_lite.model import RigModel
 
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("CLUSTER_SAMPLES", 4), ("TEACH_STEPS", 3), ("B_STEPS", 0)):
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 3), ("B_STEPS", 0)):
         monkeypatch.setattr(grouping, name, value)  # cheap, and Network B not refitted afterwards
-    monkeypatch.setattr(grouping, "motion_splits", lambda bind, labels, tinv, targets, m, *a, **k: (labels, tinv, torch.arange(m)))
     proposal = one_character["parts"][:1].clamp_min(0)
     origin = torch.arange(15)
     origin[4] = 3  # channel 4 starts from channel 3's motion
-    monkeypatch.setattr(grouping, "motion_clusters", lambda *a, **k: (proposal, origin))
+    rounds = []
+    monkeypatch.setattr(grouping, "motion_clusters", lambda *a, **k: rounds.append(a[1]) or (proposal, origin))
     stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
     for better in (True, False):
         fits = lambda bind, labels, *a, **k: 1.0 - 0.5 * (torch.equal(labels, proposal) == better)  # the judge's verdict
@@ -158,27 +118,44 @@ def test_the_motion_event_s_last_stage_keeps_the_regrouped_labels_only_where_the
         rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=2.0, a_band=2).resolved())
         with torch.no_grad():
             b_before, a_before = rig.net_b(stack), {k: v.clone() for k, v in rig.net_a.state_dict().items()}
-        out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, clusters=True)
-        assert out["motion_kept"] is False and out["motion_clusters_kept"] is better
-        assert out["motion_clusters_fit"] < out["motion_clusters_fit_before"] if better else True
+            own = procedure.labels(grouping.rig_weights(rig.eval(), stack[:1, 0]))  # the labels the event reads
+        rounds.clear()
+        out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0)
+        assert out["motion_kept"] is better and (out["motion_fit"] < out["motion_fit_before"]) is better
+        assert out["motion_rounds"] == len(rounds) == grouping.ROUNDS > 1  # no time limit: every round, ...
+        assert torch.equal(rounds[0], own) and all(r is proposal for r in rounds[1:])  # ... each from the last one's labels
         with torch.no_grad():
             b_after = rig.net_b(stack)
         if better:  # taught, the colour steps off, Network B moving channel 4 as channel 3 did
-            assert "motion_clusters_taught" in out and rig.band == 0 and rig.net_a.config.segments == 0.0
+            assert "motion_taught" in out and rig.band == 0 and rig.net_a.config.segments == 0.0
             torch.testing.assert_close(b_after[:, :, 4], b_before[:, :, 3])
             torch.testing.assert_close(b_after[:, :, :4], b_before[:, :, :4])
         else:  # the rig as it was
-            assert "motion_clusters_taught" not in out and rig.band == 2
+            assert "motion_taught" not in out and rig.band == 2
             torch.testing.assert_close(b_after, b_before, rtol=0, atol=0)
             torch.testing.assert_close(rig.net_a.state_dict(), a_before, rtol=0, atol=0)
-        assert out["motion_clusters_rounds"] == grouping.CLUSTER_ROUNDS > 1  # no time limit: every round
-    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, clusters=True, time_left=lambda: 0.0)
-    assert out["motion_clusters_rounds"] == 1  # out of time: the first round only
-    off = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1)
-    assert not any(k.startswith("motion_clusters") for k in off)  # clusters off: no last stage
-    alone = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=0, splits=0, clusters=True)
-    assert "motion_fit_relabelled" not in alone and alone["motion_kept"] is False  # no EM, no splits: the last stage alone,
-    assert alone["motion_clusters_fit_before"] == alone["motion_fit_before"] and "motion_clusters_kept" in alone  # on the rig's fit
+    with pytest.raises(ValueError, match="one character"):
+        two = stack.clone()
+        two[1, 0] = two[1, 0].flip(-1)  # another bind image
+        grouping.after_training(rig, lambda k: two[4 * k:4 * k + 4], 0)
+
+
+def test_the_motion_event_starts_no_round_it_cannot_end_in_time(one_character, monkeypatch):
+    from deeprig_lite.model import RigModel
+
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 2), ("B_STEPS", 0), ("CHECK_STEPS", 0)):
+        monkeypatch.setattr(grouping, name, value)
+    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
+    monkeypatch.setattr(grouping, "motion_clusters", lambda bind, labels, tinv, targets, m, **k: (labels, torch.arange(m)))
+    torch.manual_seed(0)
+    rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
+    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, time_left=lambda: 0.0)
+    assert out["motion_rounds"] == 1 and out["motion_time_left"] == 0.0  # out of time: the first round only
+    end = time.perf_counter() + 100.0
+    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, time_left=lambda: end - time.perf_counter())
+    assert out["motion_rounds"] == grouping.ROUNDS and 0 < out["motion_time_left"] < 100.0
+    assert out["motion_kept"] is False and out["motion_changed"] == 0.0  # the same labels: nothing to keep
+    assert "motion_time_left" not in grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, rounds=1)
 
 
 def test_motion_fit_is_the_residual_of_each_character_pixel_under_its_own_channel(one_character):
@@ -193,108 +170,6 @@ def test_motion_fit_is_the_residual_of_each_character_pixel_under_its_own_channe
     background = labels.clone()
     background[0][~inside] = 7  # the labels outside the character count for nothing
     assert grouping.motion_fit(bind, background, tinv, targets, 15, steps=0) == got
-
-
-def test_motion_splits_give_a_dead_channel_the_part_a_merged_channel_holds_without_its_motion(one_character):
-    bind, targets, tinv = _stack(one_character, slice(0, 12))
-    parts = one_character["parts"][:1]  # (1, S, S)
-    merged = parts.clone()
-    merged[parts == 4] = 3  # the left forearm given to the upper arm's channel; channel 4 wins nothing (dead)
-    merged = merged.clamp_min(0)
-    start = tinv.clone()
-    start[:, :, 4] = start[:, :, 3]  # and its transforms are the upper arm's: nothing tells the forearm's motion yet
-    m, part4 = 15, parts[0] == 4
-    labels, refit, origin = grouping.motion_splits(bind, merged, start, targets, m, rounds=1)
-    assert origin.tolist() == [3 if j == 4 else j for j in range(m)]  # channel 4 split off channel 3, no other split
-    assert float((labels[0][part4] == 4).float().mean()) > 0.5
-    ideal = {k: v[:1] for k, v in one_character.items() if torch.is_tensor(v) and v.ndim > 1}
-    score = lambda lab: metrics.evaluate_weights(procedure.one_hot(lab, m), {**one_character, **ideal}, poses=0)["part_miou"]
-    alone, _ = grouping.relabel(bind, merged, start, targets, grouping.SPLIT_ITERATIONS)  # the same EM without the split
-    assert float((labels[0][part4] == 4).float().mean()) > float((alone[0][part4] == 4).float().mean()) + 0.2
-    assert score(labels) > score(alone)  # (one colour: the EM also moves tied pixels elsewhere, with or without the split)
-    # its transforms were refitted to the forearm: they fit it better than the upper arm's it started from
-    err = grouping.residuals(bind, targets, refit)  # (N, n, m, S, S)
-    assert float(err[:, :, 4][..., part4].mean()) < float(err[:, :, 3][..., part4].mean())
-
-
-def test_motion_splits_leave_a_rig_without_dead_channels_as_it_is(one_character):
-    bind, targets, tinv = _stack(one_character, slice(0, 4))
-    labels = one_character["parts"][:1].clamp_min(0)
-    got, refit, origin = grouping.motion_splits(bind, labels, tinv, targets, 15)
-    assert torch.equal(got, labels) and torch.equal(refit, tinv) and torch.equal(origin, torch.arange(15))
-
-
-def test_motion_splits_start_no_round_they_cannot_end_in_time(one_character):
-    bind, targets, tinv = _stack(one_character, slice(0, 12))
-    parts = one_character["parts"][:1]
-    merged = torch.where(parts == 4, 3, parts).clamp_min(0)  # channel 4 dead: a split would give it the forearm
-    start = tinv.clone()
-    start[:, :, 4] = start[:, :, 3]
-    said = []
-    got, refit, origin = grouping.motion_splits(bind, merged, start, targets, 15, rounds=1, until=time.perf_counter() - 1, say=said.append)
-    assert torch.equal(got, merged) and torch.equal(refit, start) and torch.equal(origin, torch.arange(15))
-    assert said == ["  motion splits: out of time after 0 of 1 rounds"]
-    _, _, origin = grouping.motion_splits(bind, merged, start, targets, 15, rounds=1, until=time.perf_counter() + 600)
-    assert int(origin[4]) == 3  # with the time, the same call splits
-
-
-def test_the_motion_event_leaves_the_time_it_is_given(one_character, monkeypatch):
-    from deeprig_lite.model import RigModel
-
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 2), ("B_STEPS", 0), ("CHECK_STEPS", 0)):
-        monkeypatch.setattr(grouping, name, value)
-    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
-    calls = []
-    monkeypatch.setattr(grouping, "motion_splits", lambda *a, until=None, **k: calls.append(until) or (a[1], a[2], torch.arange(a[4])))
-    torch.manual_seed(0)
-    rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
-    end = time.perf_counter() + 100.0
-    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, time_left=lambda: end - time.perf_counter())
-    assert len(calls) == 1 and calls[0] < end - grouping.CLOSING_SECONDS  # the splits end early enough for what follows
-    assert 0 < out["motion_time_left"] < 100.0 and "motion_fit_split" not in out  # no split made: nothing judged
-    assert out["motion_kept"] is False
-    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1)
-    assert calls[-1] is None and "motion_time_left" not in out
-
-
-def test_the_motion_event_s_splits_give_network_b_each_split_channel_s_source_motion(one_character, monkeypatch):
-    from deeprig_lite.model import RigModel
-
-    for name, value in (("MARGIN", -10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 5), ("GAIN_SAMPLES", 2),
-                        ("GAIN_STEPS", 2), ("B_STEPS", 0)):
-        monkeypatch.setattr(grouping, name, value)  # always kept, cheap, and Network B not refitted afterwards
-    torch.manual_seed(0)
-    rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
-    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
-    with torch.no_grad():
-        before = rig.net_b(stack)  # (8, n, m, 2, 3)
-        dead = int((procedure.labels(rig.net_a(stack[:1, 0])) == torch.arange(15)[:, None, None]).sum((1, 2)).eq(0).sum())
-    out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, splits=1)
-    assert dead > 0 and out["motion_kept"] and "motion_fit_split" in out
-    pairs = out["motion_splits"]
-    assert pairs and all(0 <= j < 15 and 0 <= s < 15 and j != s for j, s in pairs)
-    with torch.no_grad():
-        after = rig.net_b(stack)
-    for j, s in pairs:  # a split channel moves as its source did, which moves as before
-        torch.testing.assert_close(after[:, :, j], before[:, :, s])
-        torch.testing.assert_close(after[:, :, s], before[:, :, s])
-    others = [k for k in range(15) if k not in {j for j, _ in pairs}]
-    torch.testing.assert_close(after[:, :, others], before[:, :, others])
-
-
-def test_the_motion_event_keeps_the_relabelled_labels_alone_only_without_splits(one_character, monkeypatch):
-    from deeprig_lite.model import RigModel
-
-    for name, value in (("MARGIN", -10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 4), ("TEACH_STEPS", 2), ("B_STEPS", 0), ("CHECK_STEPS", 0)):
-        monkeypatch.setattr(grouping, name, value)  # any labelling fits "better"; cheap
-    monkeypatch.setattr(grouping, "motion_splits", lambda bind, labels, tinv, targets, m, *a, **k: (labels, tinv, torch.arange(m)))
-    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
-    for splits, kept in ((1, False), (0, True)):  # no split found: the relabelling alone is kept only where splits are off
-        torch.manual_seed(0)
-        rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15, a_segments=0.0, a_band=0).resolved())
-        out = grouping.after_training(rig, lambda k: stack[4 * k:4 * k + 4], 0, iterations=1, splits=splits)
-        assert out["motion_kept"] is kept and out["motion_changed"] > 0 and out["motion_splits"] == []
-        assert ("motion_taught" in out) is kept
 
 
 def test_refit_network_b_fits_the_rig_s_weights_and_leaves_network_a_as_it_is():
@@ -329,48 +204,17 @@ def test_teach_makes_network_a_give_the_labels_pixel_by_pixel(one_character):
 
 def test_the_motion_event_needs_one_character_s_file():
     with pytest.raises(ValueError, match="needs a dataset file"):
-        recipes.TrainConfig(events=dict(motion=2)).resolved()
-    with pytest.raises(ValueError, match="events.motion"):
-        recipes.TrainConfig(data="x.npz", events=dict(motion=-1)).resolved()
-    assert recipes.TrainConfig(data="x.npz").resolved().events.motion == grouping.ITERATIONS  # the parts recipe, on a file
+        recipes.TrainConfig(events=dict(motion=1)).resolved()
+    with pytest.raises(ValueError, match=r"events.motion \(the motion event\) must be 0 or 1"):
+        recipes.TrainConfig(data="x.npz", events=dict(motion=4)).resolved()
+    assert recipes.TrainConfig(data="x.npz").resolved().events.motion == 1  # the parts recipe, on a file
     assert recipes.TrainConfig().resolved().events.motion == 0 and recipes.TrainConfig(recipe="thesis", data="x").resolved().events.motion == 0
 
 
-@pytest.mark.parametrize("margin", [-10.0, 10.0])  # always kept / never kept
-def test_a_per_character_run_keeps_the_relabelled_rig_with_its_settings_where_it_fits_better(tmp_path, monkeypatch, margin):
-    monkeypatch.setattr(grouping, "MARGIN", margin)
-    monkeypatch.setattr(grouping, "SAMPLES", 4)
-    monkeypatch.setattr(grouping, "CHECK_SAMPLES", 2)
-    monkeypatch.setattr(grouping, "TEACH_STEPS", 20)
-    data = tmp_path / "one.npz"
-    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
-    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
-    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2,
-                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=1, clusters=0)})
-    res = training.train(cfg, tmp_path / "run", quiet=True)
-    last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
-    assert last["motion_kept"] is (margin < 0) and "motion_fit_after" in last and "motion_clusters_kept" not in last
-    assert "motion_fit_split" in last and isinstance(last["motion_splits"], list)  # the splits were tried in the run
-    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
-    rig, c = runs.load_run(tmp_path / "run")
-    assert c.a_segments == 5.0 and c.a_band == 2  # the run's own config ...
-    test_bind = training.Batches(c).test["bind"]
-    if margin < 0:  # ... the kept rig made without superpixels and the band, and it gives what the run's rig gave
-        assert ck["kept"]["from"] == "motion relabelling" and ck["kept"]["settings"] == grouping.KEPT_SETTINGS
-        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_taught" in last and "motion_b_loss" in last
-        audit = _colour_audit().variants(tmp_path / "run")[0]  # the audit compares it with the rig trained
-        assert audit["no motion"].net_a.config.segments == 5.0 and audit["no motion"].band == 2
-        torch.testing.assert_close(audit["no motion"].state_dict(), {k: v for k, v in ck["model"].items()})
-    else:
-        assert ck["kept"]["from"] == "last step" and "settings" not in ck["kept"]
-        assert rig.net_a.config.segments == 5.0 and rig.band == 2
-    torch.testing.assert_close(metrics.learned_weights(rig, test_bind), metrics.learned_weights(res["rig"].eval(), test_bind))
-
-
-@pytest.mark.parametrize("better, motion", [(True, 1), (False, 1), (True, 0)])
-def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the_judge_says(tmp_path, monkeypatch, better, motion):
-    for name, value in (("MARGIN", 10.0), ("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("CLUSTER_SAMPLES", 4), ("TEACH_STEPS", 5)):
-        monkeypatch.setattr(grouping, name, value)  # the first stages never kept
+@pytest.mark.parametrize("better", [True, False])
+def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the_judge_says(tmp_path, monkeypatch, better):
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5)):
+        monkeypatch.setattr(grouping, name, value)
     proposal = {}
 
     def clusters(bind, labels, tinv, targets, m, **k):  # any other labelling, remembered
@@ -386,20 +230,23 @@ def test_a_per_character_run_keeps_the_regrouped_rig_with_its_settings_where_the
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
     cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2,
-                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0, motion=motion)})
-    assert cfg.resolved().events.clusters == 1  # the recipe's on a file
+                              **{**base, "a_segments": 5.0, "a_band": 2, "events": dict(splits=0, recuts=0)})
+    assert cfg.resolved().events.motion == 1  # the recipe's on a file
     res = training.train(cfg, tmp_path / "run", quiet=True)
     last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
-    assert last["motion_kept"] is False and last["motion_clusters_kept"] is better
-    assert ("motion_fit_relabelled" in last) is bool(motion)  # motion 0: the last stage alone
-    assert last["motion_clusters_rounds"] == grouping.CLUSTER_ROUNDS
+    assert last["motion_kept"] is better and last["motion_rounds"] == grouping.ROUNDS
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
-    rig, _ = runs.load_run(tmp_path / "run")
-    if better:
+    rig, c = runs.load_run(tmp_path / "run")
+    assert c.a_segments == 5.0 and c.a_band == 2  # the run's own config ...
+    if better:  # ... the kept rig made without superpixels and the band, and it gives what the run's rig gave
         assert ck["kept"]["from"] == "motion relabelling" and ck["kept"]["settings"] == grouping.KEPT_SETTINGS
-        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_clusters_taught" in last
+        assert rig.net_a.config.segments == 0 and rig.band == 0 and "motion_taught" in last and "motion_b_loss" in last
+        audit = _colour_audit().variants(tmp_path / "run")[0]  # the audit compares it with the rig trained
+        assert audit["no motion"].net_a.config.segments == 5.0 and audit["no motion"].band == 2
+        torch.testing.assert_close(audit["no motion"].state_dict(), {k: v for k, v in ck["model"].items()})
     else:
-        assert ck["kept"]["from"] == "last step" and rig.net_a.config.segments == 5.0 and rig.band == 2
+        assert ck["kept"]["from"] == "last step" and "settings" not in ck["kept"]
+        assert rig.net_a.config.segments == 5.0 and rig.band == 2
     test_bind = training.Batches(cfg.resolved()).test["bind"]
     torch.testing.assert_close(metrics.learned_weights(rig, test_bind), metrics.learned_weights(res["rig"].eval(), test_bind))
 
@@ -424,27 +271,25 @@ def _one_character_run(tmp_path):
                    tmp_path / "run", quiet=True)
 
 
-def test_motion_event_benchmark_pairs_the_event_s_variants_on_one_run_s_trained_rig(tmp_path, monkeypatch, capsys):
+def test_motion_event_benchmark_scores_the_rig_before_and_after_the_event(tmp_path, monkeypatch, capsys):
     import importlib.util
 
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("GAIN_SAMPLES", 2),
-                        ("CLUSTER_SAMPLES", 4), ("CLUSTER_STEPS", 2)):
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("STEPS", 2)):
         monkeypatch.setattr(grouping, name, value)
     _one_character_run(tmp_path)
     spec = importlib.util.spec_from_file_location("motion_event", ROOT / "benchmarks" / "motion_event.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    monkeypatch.setitem(module.VARIANTS, "splits", dict(splits=1, b_steps=3))
-    monkeypatch.setitem(module.VARIANTS, "clusters", dict(splits=1, b_steps=3, clusters=True))
-    module.main([str(tmp_path / "run"), "--figure", str(tmp_path / "w.png"), "--out", str(tmp_path / "rows.jsonl"),
-                 "--variants", "before", "splits", "clusters"])
-    row = json.loads(capsys.readouterr().out.splitlines()[0])
-    assert row == json.loads((tmp_path / "rows.jsonl").read_text())
-    for k in ("trained", "before", "splits", "clusters"):
-        assert row[k]["mse"] > 0 and 0 <= row[k]["part_miou"] <= 1 and "rig_psnr_gap" in row[k]
-    assert row["before"]["splits"] == [] and isinstance(row["splits"]["kept"], bool)
-    assert isinstance(row["clusters"]["clusters_kept"], bool) and "clusters_kept" not in row["splits"] and "clusters alone" not in row
-    assert grouping.B_STEPS == 3  # the variants leave the module's setting as they found it
+    module.main([str(tmp_path / "run"), "--figure", str(tmp_path / "w.png"), "--out", str(tmp_path / "rows.jsonl"), "--first", "0", "3"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()[:2]]
+    assert rows == [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
+    assert [r["first"] for r in rows] == [0, 3] and rows[0]["trained"] == rows[1]["trained"]  # two draws of one rig
+    for row in rows:
+        for k in ("trained", "event"):
+            assert row[k]["mse"] > 0 and 0 <= row[k]["part_miou"] <= 1 and "rig_psnr_gap" in row[k]
+        assert isinstance(row["event"]["kept"], bool) and row["event"]["rounds"] == grouping.ROUNDS
+        if not row["event"]["kept"]:  # nothing kept: the rig as it was
+            assert {k: row["event"][k] for k in row["trained"]} == row["trained"]
     assert (tmp_path / "w.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="one character's file"):
         stream = tmp_path / "stream"
@@ -452,36 +297,20 @@ def test_motion_event_benchmark_pairs_the_event_s_variants_on_one_run_s_trained_
         module.main([str(stream)])
 
 
-def test_motion_clusters_benchmark_scores_the_rig_and_each_round(tmp_path, monkeypatch, capsys):
+def test_motion_judge_benchmark_scores_the_rig_each_round_and_the_true_parts_by_both_fits(tmp_path, monkeypatch, capsys):
     import importlib.util
 
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("CLUSTER_SAMPLES", 4), ("CLUSTER_STEPS", 2), ("CHECK_STEPS", 2)):
-        monkeypatch.setattr(grouping, name, value)
-    _one_character_run(tmp_path)
-    spec = importlib.util.spec_from_file_location("motion_clusters", ROOT / "benchmarks" / "motion_clusters.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    module.main([str(tmp_path / "run"), "--rounds", "2", "--out", str(tmp_path / "rows.jsonl")])
-    row = json.loads(capsys.readouterr().out.splitlines()[0])
-    assert row == json.loads((tmp_path / "rows.jsonl").read_text())
-    assert list(row)[-3:] == ["rig", "round 1", "round 2"]
-    for k in ("rig", "round 1", "round 2"):
-        assert 0 <= row[k]["part_miou"] <= 1 and row[k]["fit"] > 0
-
-
-def test_motion_judge_benchmark_scores_each_labelling_and_the_true_parts_by_both_fits(tmp_path, monkeypatch, capsys):
-    import importlib.util
-
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("GAIN_SAMPLES", 2)):
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("STEPS", 2)):
         monkeypatch.setattr(grouping, name, value)
     _one_character_run(tmp_path)
     spec = importlib.util.spec_from_file_location("motion_judge", ROOT / "benchmarks" / "motion_judge.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    module.main([str(tmp_path / "run"), "--steps", "0", "2", "--out", str(tmp_path / "rows.jsonl")])
+    module.main([str(tmp_path / "run"), "--rounds", "2", "--steps", "0", "2", "--out", str(tmp_path / "rows.jsonl")])
     row = json.loads(capsys.readouterr().out.splitlines()[0])
     assert row == json.loads((tmp_path / "rows.jsonl").read_text())
+    assert list(row)[-4:] == ["rig", "round 1", "round 2", "true parts"]
     truth, rig = row["true parts"], row["rig"]
     assert truth["part_miou"] == 1.0 and set(truth) == {"part_miou", "render_0", "bind_0", "render_2", "bind_2"}
     assert truth["bind_0"] < rig["bind_0"] and truth["render_0"] < rig["render_0"]  # an untrained rig's labels against the truth
-    assert all(row[k]["bind_2"] > 0 for k in ("rig", "relabelled", "split"))
+    assert all(row[k]["bind_2"] > 0 and row[k]["seconds"] > 0 for k in ("round 1", "round 2"))

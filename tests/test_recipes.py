@@ -55,8 +55,8 @@ def test_a_config_and_its_groups_come_back_from_json():
     (dict(events=Events(splits=-1)), "events.splits and events.recuts must be >= 0"),
     (dict(events=Events(weak_share=0.6)), r"events.weak_share \(a share of the pixels\) must be in"),
     (dict(events=Events(merge_ratio=-1.0)), r"events.merge_ratio \(a ratio of two colour contrasts\) must be >= 0"),
-    (dict(events=Events(clusters=1)), "events.clusters regroups one character's weights by its poses: it needs a dataset file"),
-    (dict(data="x.npz", events=Events(clusters=2)), r"events.clusters \(the motion event's regrouping of fragments\) must be 0 or 1"),
+    (dict(events=Events(motion=1)), "events.motion regroups one character's weights by its poses: it needs a dataset file"),
+    (dict(data="x.npz", events=Events(motion=2)), r"events.motion \(the motion event\) must be 0 or 1"),
 ])
 def test_bad_values_are_clear_errors(change, msg):
     with pytest.raises(ValueError, match=msg):

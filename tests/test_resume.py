@@ -12,7 +12,7 @@ from deeprig_lite.recipes import TrainConfig
 
 from helpers import SMALL, losses
 
-TIMES = ("seconds", "events_seconds", "motion_seconds", "motion_clusters_seconds")
+TIMES = ("seconds", "events_seconds", "motion_seconds")
 
 
 def history(run) -> list:
@@ -44,8 +44,14 @@ def small_events(monkeypatch):
     monkeypatch.setattr(refinement, "BATCHES", 2)
     monkeypatch.setattr(refinement, "TEACH_STEPS", 5)
     monkeypatch.setattr(refinement, "ROUNDS", 2)
-    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 10), ("MARGIN", -10.0)):  # the motion event keeps
+    for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 10), ("STEPS", 2)):
         monkeypatch.setattr(grouping, name, value)
+    judge, calls = grouping.motion_fit, []
+
+    def kept(*a, **k):  # the motion event keeps: of its two fits (the rig's labels, then the regrouped ones) the second wins
+        calls.append(1)
+        return judge(*a, **k) * (1.0 if len(calls) % 2 else 0.5)
+    monkeypatch.setattr(grouping, "motion_fit", kept)
 
 
 def test_a_stream_run_resumed_to_a_larger_step_budget_is_the_straight_run(tmp_path, small_events):
@@ -64,7 +70,7 @@ def test_a_per_character_run_resumed_to_a_larger_step_budget_is_the_straight_run
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2, paint="mono"), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
 
-    def cfg(steps):  # re-seeding to half the run; after training the motion relabelling (kept: MARGIN < 0)
+    def cfg(steps):  # re-seeding to half the run; after training the motion event (kept: `small_events`)
         return recipes.TrainConfig(data=str(data), max_steps=steps, test_fraction=0.2,
                                    **{**base, "reseed": dict(every=2, until=0.5, share=0.2), "a_segments": 5.0, "a_band": 2,
                                       "events": dict(splits=0, recuts=0, motion=1)})

@@ -80,6 +80,9 @@ def test_runs_of_older_deeprig_lite_load_their_rig_but_do_not_resume(tmp_path):
         assert torch.equal(rig.state_dict()[k], v), k
     with pytest.raises(runs.TrainingError, match="older deeprig-lite: its rig loads"):
         training.train(recipes.TrainConfig(epochs=2, **{**SMALL, "ema": 0.5, "reseed": dict(every=0)}), run, resume=True, quiet=True)
+    for events, motion in ((dict(motion=4, clusters=1), 1), (dict(motion=0, clusters=1), 1), (dict(motion=4), 1), (dict(clusters=0), 0)):
+        (run / "config.json").write_text(json.dumps({**cfg, "events": {**cfg["events"], **events}}))  # the motion event's retired
+        assert runs.read_config(run).events.motion == motion  # stages (EM rounds, the last stage's switch): today's event
     (run / "config.json").write_text(json.dumps({**flat, "a_width": 32}))  # an option that changed the networks' shapes
     with pytest.raises(runs.TrainingError, match="a_width.*retired.*ba7c9b3"):
         runs.load_run(run)
