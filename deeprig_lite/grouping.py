@@ -225,7 +225,7 @@ def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_ST
 def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: float = B_LR) -> float:
     """`steps` Adam steps (an optimiser of its own) on Network B alone, on training batches `first`, `first + 1`, ... of
     one character (`batch_stack(k)` -> `(B, n+1, C, S, S)`), towards the reconstruction (Eq. 3.3) with the weights the rig
-    now gives held fixed: the kept labels' channels, a split one's among them, get motions fitted to their pixels.
+    now gives held fixed: the kept labels' channels, a new one's among them, get motions fitted to their pixels.
     Returns the last batch's loss."""
     net_b = rig.net_b
     opt = torch.optim.Adam(net_b.parameters(), lr=lr)
