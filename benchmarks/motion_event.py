@@ -33,10 +33,6 @@ def _benchmark(name: str):
     return module
 
 
-def _rig_quality():
-    return _benchmark("rig_quality")
-
-
 def trained_rig(run_dir):
     """The rig of a run's last training step (before any event after training), its config and the dataset arrays."""
     if not runs.read_config(run_dir).data:
@@ -81,7 +77,7 @@ def main(argv=None):
     ap.add_argument("--out", help="append the JSON lines to this file too")
     ap.add_argument("--first", type=int, nargs="+", default=[0], help="training batches the event's samples start at (draws)")
     args = ap.parse_args(argv)
-    rq, emit = _rig_quality(), _benchmark("motion_judge").emit
+    rq, emit = _benchmark("rig_quality"), _benchmark("motion_judge").emit
     panels, titles = [], []
     for run in args.runs:
         rig, cfg, arrays = trained_rig(run)

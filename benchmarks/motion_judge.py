@@ -62,13 +62,12 @@ def judge_run(run_dir, steps: list, rounds: int = grouping.ROUNDS, first: int = 
     w, tinv = grouping.rig_start(rig.eval(), stack)  # (1, m, S, S), (N, n, m, 2, 3) as the event starts
     m, P = w.shape[1], true_tinv.shape[2]
     fit_on, check = slice(0, grouping.SAMPLES), slice(grouping.SAMPLES, None)
-    labels, t = procedure.labels(w), tinv
+    labels = procedure.labels(w)
     labellings = {"rig": (labels, tinv, m, 0.0)}
-    for k in range(rounds):  # as the event's rounds: each channel's motion from the old channel it came from
+    regrouped = grouping.regroupings(bind, labels, tinv, targets[fit_on], m, seed=first, composite=rig.composite)  # the event's
+    for k in range(rounds):
         t0 = time.perf_counter()
-        labels, moved = grouping.motion_clusters(bind, labels, t[fit_on], targets[fit_on], m, composite=rig.composite,
-                                                 generator=torch.Generator().manual_seed(first + k))
-        t = t[:, :, moved]
+        labels, t, _ = next(regrouped)
         labellings[f"round {k + 1}"] = (labels, t, m, time.perf_counter() - t0)
     labellings["true parts"] = (parts.clamp_min(0), true_tinv, P, 0.0)
     row = {"run": str(run_dir), "paint": arrays["meta"].get("params", {}).get("paint"), "first": first}

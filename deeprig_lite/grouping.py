@@ -23,6 +23,7 @@ pixel by pixel, Network B moves each new channel as the old one it came from, re
 band's re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).
 """
 
+import itertools
 import time
 
 import torch
@@ -187,6 +188,20 @@ def motion_clusters(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor
     return new, origin
 
 
+def regroupings(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int, seed: int = 0,
+                composite: str = "normalized"):
+    """The motion event's rounds, one per `next`: `motion_clusters` from the last round's labels (the first from
+    `labels (1, S, S)`), its fragments cut with a generator seeded `seed` + the round, fitted on `targets (N, n, C, S, S)`,
+    the first N samples of `tinv (N', n, m, 2, 3)`. Yields `(labels (1, S, S), tinv (N', n, m, 2, 3), origin (m,))`: each
+    channel's transforms those of the old channel it came from, `origin` that channel of `labels`."""
+    origin = torch.arange(m)
+    for r in itertools.count():
+        generator = torch.Generator(device=bind.device).manual_seed(seed + r)
+        labels, moved = motion_clusters(bind, labels, tinv[:len(targets)], targets, m, composite=composite, generator=generator)
+        tinv, origin = tinv[:, :, moved], origin[moved]  # each channel's motion starts from the old channel it came from
+        yield labels, tinv, origin
+
+
 def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, targets: torch.Tensor, m: int,
                steps: int = CHECK_STEPS, composite: str = "normalized") -> float:
     """How well the motion of the layers `labels (1, S, S)` explains `targets (N, n, C, S, S)`: with each pose's transforms
@@ -292,13 +307,12 @@ def after_training(rig, batch_stack, first: int, *, rounds: int = ROUNDS, b_step
     fit_before = motion_fit(bind, before, tinv[check], stack[check, 1:], m, composite=rig.composite)
     t_fit = time.perf_counter() - t_fit  # one labelling's judging: the regrouped one's comes after the rounds
     new, t, origin, last, done = before, tinv, torch.arange(m), 0.0, 0
+    regrouped = regroupings(bind, before, tinv, stack[fit_on, 1:], m, seed=first, composite=rig.composite)
     for r in range(rounds):
         if time_left is not None and r and time_left() < last + t_fit + CLOSING_SECONDS:
             break
         t_round = time.perf_counter()
-        generator = torch.Generator(device=bind.device).manual_seed(first + r)
-        new, moved = motion_clusters(bind, new, t[fit_on], stack[fit_on, 1:], m, composite=rig.composite, generator=generator)
-        t, origin = t[:, :, moved], origin[moved]  # each channel's motion starts from the old channel it came from
+        new, t, origin = next(regrouped)
         last, done = time.perf_counter() - t_round, r + 1
         if say is not None:
             say(f"  motion event, round {done} of {rounds}")
