@@ -1,0 +1,48 @@
+# One-off screen script of round 36 (results/rig_quality.md, "Round 36"), run with the library at commit e53dc10 on
+# the pre-event checkpoints of per-character runs (motion_judge.event_samples). It patches grouping in place to try
+# variants; none of them was adopted, so none is in the library. One thread: DEEPRIG_THREADS=1 OMP_WAIT_POLICY=PASSIVE.
+# python round_votes.py OUT.jsonl RUN_DIR [...]
+"""The motion event's rounds voted: per-pixel majority of the labels of several rounds (channels aligned to the last
+round's by overlap), against the last round's labels alone. Part mIoU on trained rigs, two seeds."""
+import importlib.util, json, sys, time
+import deeprig_lite  # noqa
+import torch
+from scipy.optimize import linear_sum_assignment
+from deeprig_lite import grouping, metrics, procedure
+spec = importlib.util.spec_from_file_location("motion_judge", str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks" / "motion_judge.py"))
+mj = importlib.util.module_from_spec(spec); spec.loader.exec_module(mj)
+
+
+def align(lab, ref, m, inside):
+    """lab's channels renumbered to match ref's by the most overlapping pixels (Hungarian)."""
+    ov = torch.zeros(m, m).index_put_((lab[inside], ref[inside]), torch.ones(int(inside.sum())), accumulate=True)
+    r, c = linear_sum_assignment(-ov.numpy())
+    perm = torch.empty(m, dtype=torch.long); perm[torch.as_tensor(r)] = torch.as_tensor(c)
+    return torch.where(inside, perm[lab], lab)
+
+
+def vote(labs, m, inside):
+    ref = labs[-1]
+    counts = sum(procedure.one_hot(align(l, ref, m, inside)[None], m)[0] for l in labs)  # (m, S, S)
+    counts = counts + 0.5 * procedure.one_hot(ref[None], m)[0]  # ties go to the last round
+    return torch.where(inside, counts.argmax(0), ref)
+
+
+out = open(sys.argv[1], "a")
+for run in sys.argv[2:]:
+    rig, cfg, arrays, s, stack = mj.event_samples(run)
+    bind, parts = stack[:1, 0], s["parts"][0]
+    w, tinv = grouping.rig_start(rig.eval(), stack)
+    m = w.shape[1]
+    lab0 = procedure.labels(w)
+    inside = grouping._inside(bind)[0]
+    miou = lambda lab: round(metrics.part_metrics(procedure.one_hot(lab.reshape(1, *lab.shape[-2:]), m)[0], parts)["part_miou"], 4)
+    row = {"run": run, "paint": arrays["meta"]["params"].get("paint"), "rig": miou(lab0)}
+    for seed in (0, 10):
+        g = grouping.regroupings(bind, lab0, tinv, stack[:16, 1:], m, seed=seed, composite=rig.composite)
+        labs = [next(g)[0][0] for _ in range(5)]
+        row[f"seed{seed}"] = {"rounds": [miou(l) for l in labs], "vote123": miou(vote(labs[:3], m, inside)),
+                              "vote345": miou(vote(labs[2:], m, inside)), "vote12345": miou(vote(labs, m, inside)),
+                              "vote23": miou(vote(labs[1:3], m, inside))}
+    print(json.dumps(row), flush=True)
+    out.write(json.dumps(row) + "\n"); out.flush()
