@@ -4,13 +4,18 @@
 # python fragment_boundary_step.py CELL:MARGIN:REFITS:SAMPLES[,...] OUT.jsonl RUN_DIR [...]
 """A boundary step by motion after the event's rounds, at the fragment level: the final channels cut into small fragments,
 each moved to the touching channel whose refitted motion explains its pixels best. Part mIoU per variant."""
-import importlib.util, json, sys, time
+import importlib.util
+import json
+import sys
+import time
 import deeprig_lite  # noqa
 import torch
 import torch.nn.functional as F
 from deeprig_lite import grouping, metrics, procedure
-spec = importlib.util.spec_from_file_location("motion_judge", str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks" / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec); spec.loader.exec_module(mj)
+BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
+spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
+mj = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mj)
 grouping.SAMPLES, grouping.CHECK_SAMPLES = 32, 16
 
 
@@ -65,4 +70,5 @@ for run in sys.argv[3:]:
         row[name] = {"rounds": per, "changed": round(float((cur[0] != lab[0])[inside].float().mean()), 4)}
     row["seconds"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n"); out.flush()
+    out.write(json.dumps(row) + "\n")
+    out.flush()

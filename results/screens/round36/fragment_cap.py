@@ -2,7 +2,8 @@
 # ground truth alone, on eight fresh Dataset A characters. python fragment_cap.py (library at e53dc10).
 """The fragments' resolution cap from the ground truth alone: k-means cells of the character's pixels (by position, as
 grouping.fragments cuts them), each given its majority true part; part mIoU at 64² and 128²."""
-import json, statistics as st
+import json
+import statistics as st
 import deeprig_lite  # noqa
 import torch
 from deeprig_lite import characters, grouping, metrics, procedure

@@ -4,13 +4,18 @@
 # python pixel_boundary_step.py LAMBDA:REFITS:SAMPLES[,...] OUT.jsonl RUN_DIR [...]
 """A boundary step by motion after the event's rounds, on trained rigs: pixels near a channel boundary move to the touching
 channel whose refitted motion explains them best (Potts smoothing, ICM). Part mIoU per variant."""
-import importlib.util, json, sys, time
+import importlib.util
+import json
+import sys
+import time
 import deeprig_lite  # noqa
 import torch
 import torch.nn.functional as F
 from deeprig_lite import grouping, metrics, procedure
-spec = importlib.util.spec_from_file_location("motion_judge", str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks" / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec); spec.loader.exec_module(mj)
+BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
+spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
+mj = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mj)
 grouping.SAMPLES, grouping.CHECK_SAMPLES = 32, 16
 
 
@@ -56,7 +61,7 @@ for run in sys.argv[3:]:
         lam, outer = float(lam_s) * 1e-3, int(it_s)
         sl = {"fit": fit_on, "all": slice(0, 48)}[pool_s]
         cur, tc = lab, t
-        for o in range(outer):
+        for _ in range(outer):
             tc = procedure.refine_transforms(bind, procedure.one_hot(cur, m), tc[sl], stack[sl, 1:], 60, composite=rig.composite)
             with torch.no_grad():
                 r = grouping.residuals(bind, stack[sl, 1:], tc).mean((0, 1))  # (m, S, S)
@@ -65,4 +70,5 @@ for run in sys.argv[3:]:
         row[name] = {"miou": miou(cur), "changed": round(float((cur[0] != lab[0])[inside].float().mean()), 4)}
     row["seconds"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n"); out.flush()
+    out.write(json.dumps(row) + "\n")
+    out.flush()

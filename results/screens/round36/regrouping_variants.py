@@ -4,16 +4,22 @@
 # python round36_regrouping_variants.py VARIANT[,VARIANT...] OUT.jsonl RUN_DIR [RUN_DIR ...]
 """Rounds of motion_clusters with a schedule of fragment sizes, on trained rigs: part mIoU and the judge's fit per variant,
 plus the oracle ceiling of each cell size (each fragment of the rig's labels given its majority true part)."""
-import importlib.util, json, sys, time
+import importlib.util
+import json
+import sys
+import time
 import deeprig_lite  # noqa
 import torch
 from deeprig_lite import grouping, metrics, procedure
-spec = importlib.util.spec_from_file_location("motion_judge", str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks" / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec); spec.loader.exec_module(mj)
+BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
+spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
+mj = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mj)
 VARIANTS = {"18x3": ([18, 18, 18], 16, 30), "18-12-8": ([18, 12, 8], 16, 30), "18x5": ([18] * 5, 16, 30), "12x3": ([12, 12, 12], 16, 30),
             "26-18-12": ([26, 18, 12], 16, 30), "s32": ([18, 18, 18], 32, 30), "st60": ([18, 18, 18], 16, 60), "s8": ([18, 18, 18], 8, 30),
             "18-18-8": ([18, 18, 8], 16, 30), "18-12-8-8": ([18, 12, 8, 8], 16, 30)}
-VARIANTS.update({"f18x3": ([-18, -18, -18], 16, 30), "18-f12-f8": ([18, -12, -8], 16, 30), "f12x3": ([-12, -12, -12], 16, 30), "18x3s": ([18, 18, 18], 16, 30), "st60s": ([18, 18, 18], 16, 60), "st100": ([18, 18, 18], 16, 100)})
+VARIANTS.update({"f18x3": ([-18, -18, -18], 16, 30), "18-f12-f8": ([18, -12, -8], 16, 30), "f12x3": ([-12, -12, -12], 16, 30),
+                 "18x3s": ([18, 18, 18], 16, 30), "st60s": ([18, 18, 18], 16, 60), "st100": ([18, 18, 18], 16, 100)})
 _fragments = grouping.fragments
 
 
@@ -27,9 +33,10 @@ def free_fragments(labels, inside, m, cell, iterations=15, generator=None):
     return frag, votes.argmax(1)
 
 
-VARIANTS.update({"bi18x3": ([18, 18, 18], 16, 30), "bi-st60": ([18, 18, 18], 16, 60), "bit18x3": ([18, 18, 18], 16, 30), "bi18x3s": ([18, 18, 18], 16, 30), "18x3t": ([18, 18, 18], 16, 30), "bi18x3t": ([18, 18, 18], 16, 30)})
-import torch.nn.functional as F
-from deeprig_lite import procedure as _p
+VARIANTS.update({"bi18x3": ([18, 18, 18], 16, 30), "bi-st60": ([18, 18, 18], 16, 60), "bit18x3": ([18, 18, 18], 16, 30),
+                 "bi18x3s": ([18, 18, 18], 16, 30), "18x3t": ([18, 18, 18], 16, 30), "bi18x3t": ([18, 18, 18], 16, 30)})
+import torch.nn.functional as F  # noqa: E402
+from deeprig_lite import procedure as _p  # noqa: E402
 _refine = _p.refine_transforms
 STATE = {}
 
@@ -56,7 +63,7 @@ def best_init_refine(bind, hard, tinv_k, targets, steps, composite="normalized",
 
 
 VARIANTS.update({"geo18x3": ([18, 18, 18], 16, 30), "mix18x3": ([18, 18, 18], 16, 30)})
-from deeprig_lite import transforms as _tr
+from deeprig_lite import transforms as _tr  # noqa: E402
 _costs = grouping.fragment_costs
 
 
@@ -102,7 +109,8 @@ for run in sys.argv[3:]:
     for cell in (18, 12, 8):
         frag, parent = _fragments(lab0[0], inside, m, cell, generator=torch.Generator().manual_seed(0))
         K = len(parent)
-        votes = torch.zeros(K, P + 1).index_put_((frag[inside], parts[inside].clamp_min(-1) + 1), torch.ones(int(inside.sum())), accumulate=True)
+        ones = torch.ones(int(inside.sum()))
+        votes = torch.zeros(K, P + 1).index_put_((frag[inside], parts[inside].clamp_min(-1) + 1), ones, accumulate=True)
         maj = votes[:, 1:].argmax(1)
         lab = torch.where(inside, maj[frag.clamp_min(0)], torch.zeros_like(frag))[None]
         row[f"oracle{cell}"] = round(metrics.part_metrics(procedure.one_hot(lab, P)[0], parts)["part_miou"], 4)
@@ -113,16 +121,19 @@ for run in sys.argv[3:]:
         fit_on = slice(0, samples)
         for k, cell in enumerate(cells):
             grouping.fragments = free_fragments if cell < 0 else _fragments
-            grouping.fragment_costs = (lambda *a, **k: geo_costs(*a, **k, mix=name.startswith("mix"))) if name[:3] in ("geo", "mix") else _costs
+            geo = lambda *a, **kw: geo_costs(*a, **kw, mix=name.startswith("mix"))  # noqa: E731
+            grouping.fragment_costs = geo if name[:3] in ("geo", "mix") else _costs
             STATE.update(t=t[fit_on], lab=lab, touching=name.startswith("bit"))
             grouping.procedure.refine_transforms = best_init_refine if name.startswith("bi") else _refine
             cell = abs(cell)
-            lab, moved = grouping.motion_clusters(bind, lab, t[fit_on], stack[fit_on, 1:], m, cell=cell, steps=steps, composite=rig.composite,
-                                                  generator=torch.Generator().manual_seed(k + {"s": 10, "t": 20}.get(name[-1], 0)))
+            seed = k + {"s": 10, "t": 20}.get(name[-1], 0)  # the fragments' seeds: 0, 1, 2 or 10, 11, 12 or 20, 21, 22
+            lab, moved = grouping.motion_clusters(bind, lab, t[fit_on], stack[fit_on, 1:], m, cell=cell, steps=steps,
+                                                  composite=rig.composite, generator=torch.Generator().manual_seed(seed))
             t = t[:, :, moved]
             per.append(miou(lab))
         grouping.procedure.refine_transforms = _refine
         fit = grouping.motion_fit(bind, lab, t[check], stack[check, 1:], m, composite=rig.composite)
         row[name] = {"rounds": per, "fit": round(fit * 1e3, 4), "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n"); out.flush()
+    out.write(json.dumps(row) + "\n")
+    out.flush()

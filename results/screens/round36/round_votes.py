@@ -4,20 +4,25 @@
 # python round_votes.py OUT.jsonl RUN_DIR [...]
 """The motion event's rounds voted: per-pixel majority of the labels of several rounds (channels aligned to the last
 round's by overlap), against the last round's labels alone. Part mIoU on trained rigs, two seeds."""
-import importlib.util, json, sys, time
+import importlib.util
+import json
+import sys
 import deeprig_lite  # noqa
 import torch
 from scipy.optimize import linear_sum_assignment
 from deeprig_lite import grouping, metrics, procedure
-spec = importlib.util.spec_from_file_location("motion_judge", str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks" / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec); spec.loader.exec_module(mj)
+BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
+spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
+mj = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mj)
 
 
 def align(lab, ref, m, inside):
     """lab's channels renumbered to match ref's by the most overlapping pixels (Hungarian)."""
     ov = torch.zeros(m, m).index_put_((lab[inside], ref[inside]), torch.ones(int(inside.sum())), accumulate=True)
     r, c = linear_sum_assignment(-ov.numpy())
-    perm = torch.empty(m, dtype=torch.long); perm[torch.as_tensor(r)] = torch.as_tensor(c)
+    perm = torch.empty(m, dtype=torch.long)
+    perm[torch.as_tensor(r)] = torch.as_tensor(c)
     return torch.where(inside, perm[lab], lab)
 
 
@@ -45,4 +50,5 @@ for run in sys.argv[2:]:
                               "vote345": miou(vote(labs[2:], m, inside)), "vote12345": miou(vote(labs, m, inside)),
                               "vote23": miou(vote(labs[1:3], m, inside))}
     print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n"); out.flush()
+    out.write(json.dumps(row) + "\n")
+    out.flush()

@@ -2,9 +2,9 @@
 # on the per-character runs' held-out characters, against their own rigs. python stream_prior.py RUN_DIR [...] (library at 65e25fc).
 """The stream's rig (round 29, seed 0: trained on many Dataset A characters) on the per-character benchmark's characters,
 never trained on them, against their own per-character rigs (after the event)."""
-import sys, json
+import sys
+import json
 import deeprig_lite  # noqa
-import torch
 from deeprig_lite import runs, metrics
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"))
 import motion_event as me
