@@ -165,7 +165,8 @@ def main(argv=None):
             key = f"{prefix(paint)}streaming"
             res.update({f"{key}_part_miou": round(fig["part_miou"], 4), f"{key}_grouped": round(fig["grouped"], 3),
                         f"{key}_split": round(fig["split"], 3), f"{key}_largest_share": round(fig["largest_share"], 4),
-                        **{f"{key}_{k}": round(fig[k], 2) for k in RIG_KEYS}, f"{key}_rig_psnr_gap": round(fig["ideal_psnr"] - fig["rig_psnr"], 2)})
+                        **{f"{key}_{k}": round(fig[k], 2) for k in RIG_KEYS},
+                        f"{key}_rig_psnr_gap": round(fig["ideal_psnr"] - fig["rig_psnr"], 2)})
             print(f"streaming ({args.train_paint} in training), {paint} held out: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, "
                   f"grouped {fig['grouped']:.2f}, largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB "
                   f"(cut-out {fig['rig_psnr_hard']:.2f}, idealised {fig['ideal_psnr']:.2f})", flush=True)
@@ -194,7 +195,8 @@ def main(argv=None):
                       f"{rigf['rig_psnr']:.2f} dB (cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
             mean = lambda k: sum(row[k] for row in rows) / len(rows)
             key = "mocap_character" if poses == "mocap" else f"{prefix(paint)}character"
-            res.update({f"{key}_part_miou": round(mean("part_miou"), 4), f"{key}_part_miou_worst": round(min(r["part_miou"] for r in rows), 4),
+            res.update({f"{key}_part_miou": round(mean("part_miou"), 4),
+                        f"{key}_part_miou_worst": round(min(r["part_miou"] for r in rows), 4),
                         f"{key}_part_mious": [round(r["part_miou"], 4) for r in rows], f"{key}_mse": round(mean("mse"), 6),
                         f"{key}_ceiling_mse": round(mean("ceiling_mse"), 6),
                         f"{key}_mse_ratio": round(sum(r["mse"] / r["ceiling_mse"] for r in rows) / len(rows), 2),

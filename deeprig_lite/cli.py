@@ -166,8 +166,6 @@ def _cmd_train(args) -> int:
     fields = dict(recipe=args.recipe, data=args.data, m=args.m, size=args.size, n=args.n, max_minutes=args.max_minutes,
                   max_steps=args.max_steps, seed=args.seed, epochs=args.epochs, mask=args.mask,
                   lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs)
-    if args.start_from:
-        fields["start_from"] = args.start_from
     for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling", "paint", "poses"):
         if getattr(args, k) is not None:
             fields[k] = getattr(args, k)
@@ -358,8 +356,6 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true",
                    help="continue the run in --out (killed, stopped or finished) to the budget given now; with the same budget a "
                         "finished run is kept as it is")
-    t.add_argument("--start-from", metavar="RUN_DIR",
-                   help="start the networks from the rig another run keeps (e.g. runs/demo/run, trained on many characters)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
 

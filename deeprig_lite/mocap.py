@@ -8,9 +8,10 @@ humanoid.urdf`) is y-up, faces +x, its right side +z; in its rest pose the arms 
 
 A pose is seen by a camera on the horizontal circle around the character, `view` radians from its front (its root's
 heading), and each of our parts gets the 2D angle that turns its bind-pose direction (`characters`: a T-pose, arms out,
-legs down) into its bone's projected direction (`retarget`; a bone that points at the camera keeps its parent's). The character's right side is the
-image's left, as a person seen from the front. Hands follow their forearms (the humanoid's wrists are fixed); a foot,
-whose bone points at the camera from the front, takes the ankle's rotation about the view axis.
+legs down) into its bone's projected direction (`retarget`; a bone that points at the camera keeps its parent's). The
+character's right side is the image's left, as a person seen from the front. Hands follow their forearms (the
+humanoid's wrists are fixed); a foot, whose bone points at the camera from the front, takes the ankle's rotation about
+the view axis.
 """
 
 import json

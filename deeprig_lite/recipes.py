@@ -145,8 +145,6 @@ class TrainConfig:
     max_steps: int | None = None  # stop after this many steps (a clean stop with a checkpoint)
     max_minutes: float | None = None  # stop after this much time in all (a resumed run's earlier time and the events included)
     seed: int = 0  # everything random derives from it
-    start_from: str | None = None  # a run directory: its kept rig's networks start this run's (Adam starts afresh); None:
-    # Network A and Network B start from their initialisation
     lock_b_epochs: int = 0  # staggered training (§3.4.2): Network B frozen for the first h epochs
     lock_mask_epochs: int = 0  # staggered training: the mask head frozen for the first k epochs
     small_size: int | None = None  # size curriculum: images larger than this side train at it first ... (0 = off)

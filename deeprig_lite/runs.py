@@ -190,22 +190,3 @@ def load_run(run_dir, device="cpu", trained: bool = False) -> tuple:
         first = str(e).strip().splitlines()
         raise TrainingError(f"{run_dir}: the checkpoint does not fit the run's config.json ({first[-1].strip() if first else e})") from e
     return rig.to(device).eval(), cfg
-
-
-def starting_state(run_dir, rig) -> dict:
-    """The state dict of the rig that `run_dir` keeps (`kept`), as the start of a new run's `rig` (`TrainConfig.start_from`):
-    the two runs' networks must have the same shapes (m, the image's channels, the networks' designs); a clear error
-    where they differ."""
-    run_dir = Path(run_dir)
-    if not (run_dir / "checkpoints" / "last.pt").exists():
-        raise TrainingError(f"start_from: {run_dir} holds no trained run (no checkpoints/last.pt)")
-    state = kept(_read(run_dir / "checkpoints" / "last.pt"))[0]
-    own = rig.state_dict()
-    missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
-    differ = [k for k in own if k in state and own[k].shape != state[k].shape]
-    if missing or extra or differ:
-        src = read_config(run_dir)
-        raise TrainingError(f"start_from: {run_dir}'s networks do not fit this run's (that run: m = {src.m}, Network B "
-                            f"{src.b_design!r}; {len(missing)} parameters missing, {len(extra)} unexpected, "
-                            f"{len(differ)} of other shapes{', e.g. ' + differ[0] if differ else ''})")
-    return state

@@ -235,8 +235,6 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
     step, history, epoch_losses, seconds_before, last_seconds = 0, [], [], 0.0, 0.0
     crossed = {}  # schedule point -> (the step whose progress first reached it, the seconds before that step and at it)
-    if ck is None and cfg.start_from:  # a run's kept networks as this one's start (`runs.starting_state`)
-        rig.load_state_dict(runs.starting_state(cfg.start_from, rig))
     if ck is not None:
         rig.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])

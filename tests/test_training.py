@@ -345,21 +345,3 @@ def test_training_learns_a_tiny_fixed_problem(tmp_path):
     assert sum(steps[-10:]) / 10 < steps[0] / 2.5
     assert epochs[-1]["test_loss"] < epochs[0]["test_loss"] / 2
     assert epochs[-1]["part_miou"] > max(0.15, 5 * epochs[0]["part_miou"])
-
-
-def test_a_run_starts_from_another_runs_kept_networks(tmp_path):
-    first = training.train(recipes.TrainConfig(epochs=2, **SMALL), tmp_path / "first", quiet=True)["rig"]
-    kept = runs.load_run(tmp_path / "first")[0].state_dict()
-    assert all(torch.equal(v, kept[k]) for k, v in first.state_dict().items())
-    # a learning rate too small to move them: the second run's networks are the first's, not a fresh initialisation
-    cfg = recipes.TrainConfig(epochs=1, max_steps=1, lr=1e-12, start_from=str(tmp_path / "first"), **{**SMALL, "seed": 5})
-    second = training.train(cfg, tmp_path / "second", quiet=True)["rig"].state_dict()
-    fresh = RigModel(recipes.TrainConfig(**{**SMALL, "seed": 5}).resolved()).state_dict()
-    floats = [k for k, v in kept.items() if v.is_floating_point() and v.numel() > 1]
-    assert all(torch.allclose(second[k], kept[k], atol=1e-6) for k in floats)
-    assert not all(torch.allclose(fresh[k], kept[k], atol=1e-3) for k in floats)
-    with pytest.raises(runs.TrainingError, match="do not fit this run's .*m = 4"):
-        training.train(recipes.TrainConfig(epochs=1, start_from=str(tmp_path / "first"), **{**SMALL, "m": 5}), tmp_path / "m5",
-                       quiet=True)
-    with pytest.raises(runs.TrainingError, match="holds no trained run"):
-        training.train(recipes.TrainConfig(epochs=1, start_from=str(tmp_path / "nothing"), **SMALL), tmp_path / "none", quiet=True)
