@@ -76,7 +76,7 @@ def judge_run(run_dir, steps: list, rounds: int = grouping.ROUNDS, first: int = 
         for n in steps:
             r[f"render_{n}"] = round(render_fit(bind, lab, start[check], targets[check], k, n, rig.composite) * 1e3, 4)
             r[f"bind_{n}"] = round(grouping.motion_fit(bind, lab, start[check], targets[check], k, n, rig.composite) * 1e3, 4)
-        row[name] = {**r, **({"seconds": round(seconds, 1)} if seconds else {})}
+        row[name] = {**r, **({"seconds": round(seconds, 3)} if seconds else {})}  # ms: a tiny round takes < 0.05 s
     return row
 
 
