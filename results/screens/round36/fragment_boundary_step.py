@@ -4,18 +4,13 @@
 # python fragment_boundary_step.py CELL:MARGIN:REFITS:SAMPLES[,...] OUT.jsonl RUN_DIR [...]
 """A boundary step by motion after the event's rounds, at the fragment level: the final channels cut into small fragments,
 each moved to the touching channel whose refitted motion explains its pixels best. Part mIoU per variant."""
-import importlib.util
-import json
 import sys
 import time
 import deeprig_lite  # noqa
 import torch
 import torch.nn.functional as F
-from deeprig_lite import grouping, metrics, procedure
-BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
-spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(mj)
+from deeprig_lite import grouping, procedure
+from common import event_start, mj  # beside this script
 grouping.SAMPLES, grouping.CHECK_SAMPLES = 32, 16
 
 
@@ -38,17 +33,10 @@ def frag_step(lab, r, inside, m, cell, margin, gen):
 
 
 names = sys.argv[1].split(",")
-out = open(sys.argv[2], "a")
+out = sys.argv[2]
 for run in sys.argv[3:]:
-    rig, cfg, arrays, s, stack = mj.event_samples(run)
-    bind, parts = stack[:1, 0], s["parts"][0]
-    w, tinv = grouping.rig_start(rig.eval(), stack)
-    m = w.shape[1]
+    rig, arrays, stack, bind, parts, tinv, m, lab0, inside, miou, row = event_start(run)
     fit_on = slice(0, 16)
-    lab0 = procedure.labels(w)
-    miou = lambda lab: round(metrics.part_metrics(procedure.one_hot(lab, m)[0], parts)["part_miou"], 4)
-    inside = grouping._inside(bind)[0]
-    row = {"run": run, "paint": arrays["meta"]["params"].get("paint"), "rig": miou(lab0)}
     g = grouping.regroupings(bind, lab0, tinv, stack[fit_on, 1:], m, seed=0, composite=rig.composite)
     for _ in range(3):
         lab, t, _ = next(g)
@@ -69,6 +57,4 @@ for run in sys.argv[3:]:
             per.append(miou(cur))
         row[name] = {"rounds": per, "changed": round(float((cur[0] != lab[0])[inside].float().mean()), 4)}
     row["seconds"] = round(time.perf_counter() - t0, 1)
-    print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n")
-    out.flush()
+    mj.emit(row, out)

@@ -4,17 +4,12 @@
 # python round36_regrouping_variants.py VARIANT[,VARIANT...] OUT.jsonl RUN_DIR [RUN_DIR ...]
 """Rounds of motion_clusters with a schedule of fragment sizes, on trained rigs: part mIoU and the judge's fit per variant,
 plus the oracle ceiling of each cell size (each fragment of the rig's labels given its majority true part)."""
-import importlib.util
-import json
 import sys
 import time
 import deeprig_lite  # noqa
 import torch
 from deeprig_lite import grouping, metrics, procedure
-BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
-spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(mj)
+from common import event_start, mj  # beside this script
 VARIANTS = {"18x3": ([18, 18, 18], 16, 30), "18-12-8": ([18, 12, 8], 16, 30), "18x5": ([18] * 5, 16, 30), "12x3": ([12, 12, 12], 16, 30),
             "26-18-12": ([26, 18, 12], 16, 30), "s32": ([18, 18, 18], 32, 30), "st60": ([18, 18, 18], 16, 60), "s8": ([18, 18, 18], 8, 30),
             "18-18-8": ([18, 18, 8], 16, 30), "18-12-8-8": ([18, 12, 8, 8], 16, 30)}
@@ -94,18 +89,11 @@ def geo_costs(bind, frag, tinv, targets, chunk=8, mix=False):
 
 names = sys.argv[1].split(",")
 grouping.SAMPLES, grouping.CHECK_SAMPLES = 32, 16
-out = open(sys.argv[2], "a")
+out = sys.argv[2]
 for run in sys.argv[3:]:
-    rig, cfg, arrays, s, stack = mj.event_samples(run)
-    bind, parts = stack[:1, 0], s["parts"][0]
-    w, tinv = grouping.rig_start(rig.eval(), stack)
-    m = w.shape[1]
+    rig, arrays, stack, bind, parts, tinv, m, lab0, inside, miou, row = event_start(run)
     check = slice(32, 48)
-    lab0 = procedure.labels(w)
-    miou = lambda lab: round(metrics.part_metrics(procedure.one_hot(lab, m)[0], parts)["part_miou"], 4)
-    inside = grouping._inside(bind)[0]
     P = int(parts.max()) + 1
-    row = {"run": run, "paint": arrays["meta"]["params"].get("paint"), "rig": miou(lab0)}
     for cell in (18, 12, 8):
         frag, parent = _fragments(lab0[0], inside, m, cell, generator=torch.Generator().manual_seed(0))
         K = len(parent)
@@ -134,6 +122,4 @@ for run in sys.argv[3:]:
         grouping.procedure.refine_transforms = _refine
         fit = grouping.motion_fit(bind, lab, t[check], stack[check, 1:], m, composite=rig.composite)
         row[name] = {"rounds": per, "fit": round(fit * 1e3, 4), "seconds": round(time.perf_counter() - t0, 1)}
-    print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n")
-    out.flush()
+    mj.emit(row, out)

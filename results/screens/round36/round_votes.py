@@ -4,17 +4,12 @@
 # python round_votes.py OUT.jsonl RUN_DIR [...]
 """The motion event's rounds voted: per-pixel majority of the labels of several rounds (channels aligned to the last
 round's by overlap), against the last round's labels alone. Part mIoU on trained rigs, two seeds."""
-import importlib.util
-import json
 import sys
 import deeprig_lite  # noqa
 import torch
 from scipy.optimize import linear_sum_assignment
-from deeprig_lite import grouping, metrics, procedure
-BENCHMARKS = __import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"
-spec = importlib.util.spec_from_file_location("motion_judge", str(BENCHMARKS / "motion_judge.py"))
-mj = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(mj)
+from deeprig_lite import grouping, procedure
+from common import event_start, mj  # beside this script
 
 
 def align(lab, ref, m, inside):
@@ -33,22 +28,13 @@ def vote(labs, m, inside):
     return torch.where(inside, counts.argmax(0), ref)
 
 
-out = open(sys.argv[1], "a")
+out = sys.argv[1]
 for run in sys.argv[2:]:
-    rig, cfg, arrays, s, stack = mj.event_samples(run)
-    bind, parts = stack[:1, 0], s["parts"][0]
-    w, tinv = grouping.rig_start(rig.eval(), stack)
-    m = w.shape[1]
-    lab0 = procedure.labels(w)
-    inside = grouping._inside(bind)[0]
-    miou = lambda lab: round(metrics.part_metrics(procedure.one_hot(lab.reshape(1, *lab.shape[-2:]), m)[0], parts)["part_miou"], 4)
-    row = {"run": run, "paint": arrays["meta"]["params"].get("paint"), "rig": miou(lab0)}
+    rig, arrays, stack, bind, parts, tinv, m, lab0, inside, miou, row = event_start(run)
     for seed in (0, 10):
         g = grouping.regroupings(bind, lab0, tinv, stack[:16, 1:], m, seed=seed, composite=rig.composite)
         labs = [next(g)[0][0] for _ in range(5)]
         row[f"seed{seed}"] = {"rounds": [miou(l) for l in labs], "vote123": miou(vote(labs[:3], m, inside)),
                               "vote345": miou(vote(labs[2:], m, inside)), "vote12345": miou(vote(labs, m, inside)),
                               "vote23": miou(vote(labs[1:3], m, inside))}
-    print(json.dumps(row), flush=True)
-    out.write(json.dumps(row) + "\n")
-    out.flush()
+    mj.emit(row, out)
