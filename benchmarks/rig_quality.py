@@ -12,7 +12,8 @@ that do not (`characters.PAINTS`).
 2. Per character: `--characters` Dataset A characters (seeds seed + 7, + 8, ...), 300 samples of each (10 % held out), each
    painted in each of `--character-paints` and trained for `--minutes`: part mIoU of its weights, and the reconstruction MSE
    of its held-out poses against the true-parts ceiling (idealised weights and ground-truth transforms through the same
-   renderer as the rig). The mean over the characters, and the worst.
+   renderer as the rig), and what motion alone labels with the true transforms (`motion_ceiling`: the reference for part
+   mIoU, `*_motion_ceiling_part_miou`). The mean over the characters, and the worst.
 In both, the rig PSNR on novel poses (`metrics.rig_error`): the learned weights (soft, and as a cut-out rig of their labels)
 and the idealised weights, each by exact LBS against the ground-truth render; `*_rig_psnr_gap` is idealised minus learned.
 Ends with one JSON line: `streaming_part_miou`, `clothed_streaming_part_miou`, `mono_streaming_part_miou`, ...,
@@ -33,7 +34,7 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import characters, dataset, metrics, procedure, recipes, skinning, training, transforms
+from deeprig_lite import characters, dataset, grouping, metrics, procedure, recipes, skinning, training, transforms
 from deeprig_lite.config import SMOKE
 
 
@@ -101,6 +102,24 @@ def character_figures(rig, test: dict) -> dict:
                                   poses=0)
     return {"part_miou": ev["part_miou"], "grouped": ev["grouped_channels"], "mse": float(procedure.l2(out.output, test["targets"])),
             "ceiling_mse": float(ceiling)}
+
+
+def motion_ceiling(data, test_fraction: float, seed: int, chunk: int = 16) -> tuple:
+    """What motion alone can label on a character, given its true transforms: each bind pixel goes to the part whose true
+    motion carries it to its own colour in the training poses (the mean over poses of `grouping.residuals`, the bind-image
+    judge's data term; no smoothing: a 3x3 or 5x5 mean of it lowered the figure on six characters, round 38). A rig's
+    transforms are learned and worse, so its motion cannot label better than this; the per-character regime's reference
+    for part mIoU, as the idealised weights are for the MSE. -> (labels `(S, S)`, part mIoU)."""
+    arrays = dataset.load(data)
+    train_idx, _ = dataset.split_indices(len(arrays["bind"]), test_fraction, seed=seed)
+    t = dataset.to_tensors(arrays, train_idx)
+    bind, targets, tinv = t["bind"][:1], t["targets"], transforms.invert(t["target_transforms"])  # one character in every sample
+    with torch.no_grad():
+        cost = sum(grouping.residuals(bind, targets[i:i + chunk], tinv[i:i + chunk]).sum((0, 1))
+                   for i in range(0, len(targets), chunk))  # (P, S, S)
+    labels = cost.argmin(0)
+    hard = torch.nn.functional.one_hot(labels, cost.shape[0]).permute(2, 0, 1)[None].float()  # (1, P, S, S)
+    return labels, metrics.part_metrics(hard[0], t["parts"][0], P=len(t["parents"]))["part_miou"]
 
 
 def character_rig_figures(rig, size: int, seed: int, poses: int, paint: str = "parts") -> dict:
@@ -188,17 +207,20 @@ def main(argv=None):
                 r = training.train(cfg, run, quiet=True)
                 t_train = time.perf_counter() - t0
                 fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
+                fig["motion_ceiling"] = motion_ceiling(data, cfg.test_fraction, args.seed)[1]
                 rigf = character_rig_figures(r["rig"], S, seed, 32 * args.poses, paint)
                 rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train})
                 print(f"per character {c} (seed {seed}), {name}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
-                      f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}); rig PSNR "
-                      f"{rigf['rig_psnr']:.2f} dB (cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
+                      f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}), "
+                      f"motion with the true transforms labels {fig['motion_ceiling']:.3f}; rig PSNR {rigf['rig_psnr']:.2f} dB "
+                      f"(cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
             mean = lambda k: sum(row[k] for row in rows) / len(rows)
             key = "mocap_character" if poses == "mocap" else f"{prefix(paint)}character"
             res.update({f"{key}_part_miou": round(mean("part_miou"), 4),
                         f"{key}_part_miou_worst": round(min(r["part_miou"] for r in rows), 4),
                         f"{key}_part_mious": [round(r["part_miou"], 4) for r in rows], f"{key}_mse": round(mean("mse"), 6),
                         f"{key}_ceiling_mse": round(mean("ceiling_mse"), 6),
+                        f"{key}_motion_ceiling_part_miou": round(mean("motion_ceiling"), 4),
                         f"{key}_mse_ratio": round(sum(r["mse"] / r["ceiling_mse"] for r in rows) / len(rows), 2),
                         f"{key}_grouped": round(mean("grouped"), 2), **{f"{key}_{k}": round(mean(k), 2) for k in RIG_KEYS},
                         f"{key}_rig_psnr_gap": round(mean("ideal_psnr") - mean("rig_psnr"), 2),

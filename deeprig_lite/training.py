@@ -4,7 +4,7 @@ One step reads as the method does (Fig. 3-13): a batch of input stacks → Netwo
 images and Network B's transforms (`model.RigModel`, Procedure A) → the Eq. 3.2 renderer's output stack → the L2 loss
 (Eq. 3.3) → backward → Adam's step. Around it: staggered training (§3.4.2, frozen parts get no update), the channel
 moves of `reseeding` after every step, the moving average of the weights, an evaluation on held-out data at every
-epoch's end, checkpoints (`runs`), and at the end the events after training (`refinement`; on one character's file the
+epoch's end (at most every `EVAL_EVERY_S` under a time budget), checkpoints (`runs`), and at the end the events after training (`refinement`; on one character's file the
 motion event of `grouping`, the rig regrouped by motion) on the rig the run keeps.
 
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a stream of fresh
@@ -49,6 +49,8 @@ from .runs import TrainingError
 FINAL_EVAL_SECONDS = 10.0  # a time budget ends training this much earlier for the kept rig's closing evaluation and checkpoint
 phase = torch.profiler.record_function  # names a part of the step for torch.profiler (benchmarks/profile_step.py); ~1 µs
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at an epoch's end at most this often (and at the run's end): a plot costs ~0.5 s
+EVAL_EVERY_S = 15.0  # a run with a time budget evaluates the held-out set at an epoch's end at most this often (and at its first
+# epoch and its end): per character an epoch is ~34 steps and its evaluation ~0.36 s, ~9 % of the loop (results/benchmarks.md)
 
 
 class Batches:
@@ -176,7 +178,7 @@ def dist_info() -> tuple:
 def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool = False, evaluate_fn=None) -> dict:
     """Train a rig; returns `{"history": [...], "run_dir": path, "step": last step, "stopped": why, "rig": the rig kept}`.
 
-    `evaluate_fn(weights, test_batch) -> dict` adds metrics of the held-out weights `(N, m, S, S)` to every epoch's
+    `evaluate_fn(weights, test_batch) -> dict` adds metrics of the held-out weights `(N, m, S, S)` to every evaluated epoch's
     record (default `part_quality` when the data has ground truth)."""
     from tqdm.auto import tqdm
 
@@ -342,7 +344,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     time_bound = cfg.max_minutes is not None and cfg.max_steps is None and total > 100_000
     bar = tqdm(total=None if time_bound else total, initial=step, desc="train", unit="step",
                disable=quiet or not is_main, dynamic_ncols=True)
-    stopped, last_good, last_plot, trained = "done", step, -math.inf, False
+    stopped, last_good, last_plot, last_eval, trained = "done", step, -math.inf, -math.inf, False
     no_time = cfg.max_minutes is not None and seconds_before >= 60 * cfg.max_minutes - reserve  # a resumed run with none left
     if no_time:
         stopped = f"max_minutes={cfg.max_minutes} reached"
@@ -407,7 +409,11 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             out_of_time = bool(flag.item())
         end_of_epoch = step % spe == 0 or step == total or out_of_time
-        if end_of_epoch:
+        # (every rank of a distributed run evaluates at every epoch's end: they must agree on when)
+        evaluate = end_of_epoch and (cfg.max_minutes is None or distributed or not history or out_of_time or step >= total
+                                     or time.perf_counter() - last_eval >= EVAL_EVERY_S)
+        if evaluate:
+            last_eval = time.perf_counter()
             with phase("epoch end"):
                 rec, out = evaluated(averaged().eval())  # what the run would keep if it stopped now
                 history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)), **rec,

@@ -150,7 +150,8 @@ for label, w in (("after 1 epoch", w1), ("after training", wn)):
 # %% [markdown]
 # ## 5. What the history holds
 #
-# Every epoch's record in `history.jsonl`: losses, the collapse metric (the largest channel's share
+# Every evaluated epoch's record in `history.jsonl` (under a time budget at most one every `training.EVAL_EVERY_S`
+# = 15 s, its train loss the mean since the last record): losses, the collapse metric (the largest channel's share
 # of the character's weight mass, and the channels holding ≥ 2 % of it) and the part metrics.
 
 # %%

@@ -6,10 +6,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
-from deeprig_lite import characters, metrics, networks, procedure, recipes, runs, training, viz
+from deeprig_lite import characters, dataset, metrics, networks, procedure, recipes, runs, training, viz
 from deeprig_lite.model import RigModel
 
 from helpers import ROOT, SMALL, losses
@@ -49,6 +50,28 @@ def test_the_loss_plot_and_snapshots_are_drawn_at_most_every_plot_every_s_and_at
     training.train(recipes.TrainConfig(epochs=3, **{**SMALL, "snapshot": True}), tmp_path / "every", quiet=True)
     assert drawn == [1, 2, 3]
     assert len(list((tmp_path / "every" / "snapshots").iterdir())) == 3
+
+
+def test_a_run_with_a_time_budget_evaluates_at_most_every_eval_every_s_and_trains_alike(tmp_path, monkeypatch):
+    # a time budget (the benchmark, `train --minutes`) skips the evaluation of epochs ending within EVAL_EVERY_S of the last
+    # one (it is ~9 % of a per-character loop); the first and the last epoch are always evaluated, and training is unchanged
+    cfg = recipes.TrainConfig(epochs=4, max_minutes=60.0, **SMALL)
+    monkeypatch.setattr(training, "EVAL_EVERY_S", 1e9)
+    sparse = training.train(cfg, tmp_path / "sparse", quiet=True)
+    monkeypatch.setattr(training, "EVAL_EVERY_S", 0.0)
+    every = training.train(cfg, tmp_path / "every", quiet=True)
+    assert [h["epoch"] for h in every["history"] if "train_loss" in h] == [1, 2, 3, 4]
+    assert [h["epoch"] for h in sparse["history"] if "train_loss" in h] == [1, 4]
+    assert sparse["step"] == every["step"] == 16
+    for a, b in zip(sparse["rig"].state_dict().values(), every["rig"].state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    last = [h for h in sparse["history"] if "train_loss" in h][-1]  # the mean loss of all the steps since the first record
+    assert last["train_loss"] == pytest.approx(np.mean([h["train_loss"] for h in every["history"] if h.get("epoch", 0) > 1]))
+    assert last["test_loss"] == pytest.approx([h for h in every["history"] if "train_loss" in h][-1]["test_loss"])
+    # without a time budget, every epoch is evaluated whatever EVAL_EVERY_S says
+    monkeypatch.setattr(training, "EVAL_EVERY_S", 1e9)
+    epochs = training.train(recipes.TrainConfig(epochs=3, **SMALL), tmp_path / "epochs", quiet=True)
+    assert [h["epoch"] for h in epochs["history"] if "train_loss" in h] == [1, 2, 3]
 
 
 def test_the_test_sets_superpixels_are_found_once_per_run(tmp_path, monkeypatch):
@@ -328,9 +351,43 @@ def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_wi
         assert len(mious) == 2 and res[f"{key}_part_miou"] == pytest.approx(sum(mious) / 2, abs=1e-4)
         assert res[f"{key}_part_miou_worst"] == min(mious) and len(res[f"{key}_steps"]) == 2
     assert (tmp_path / "character_1_mono.npz").exists() and "clothed_character_part_miou" not in res
+    frac = recipes.TrainConfig().test_fraction  # each character's motion ceiling, from its own file: their mean is reported
+    ceilings = [bench.motion_ceiling(tmp_path / f"character_{c}_mono.npz", frac, 0)[1] for c in (0, 1)]
+    assert res["mono_character_motion_ceiling_part_miou"] == pytest.approx(sum(ceilings) / 2, abs=1e-4)
     assert bench.parse_overrides(["reseed.every=0", "composite=sum"]) == {"reseed": {"every": 0}, "composite": "sum"}
     with pytest.raises(SystemExit, match="--set takes FIELD=VALUE"):
         bench.parse_overrides(["no_such_field=1"])
+
+
+def test_the_motion_ceiling_labels_a_character_by_its_true_motion(tmp_path):
+    # the per-character reference for part mIoU: each bind pixel to the part whose true motion carries it to its colour.
+    # On a one-colour character (colour cannot tell the parts) it must label each part's interior (one erosion) as that
+    # part, and score well above a labelling by position alone (measured: 0.83 / 0.82 at 64² with 18 poses, 0.77-0.84 on
+    # six characters with 270; the interior agreement 0.99 / 0.95)
+    import importlib.util
+
+    from scipy.ndimage import binary_erosion
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rig_quality.py"
+    spec = importlib.util.spec_from_file_location("rig_quality", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    data = tmp_path / "mono.npz"
+    characters.make_dataset_a(data, 20, characters.CharacterConfig(size=64, paint="mono"), quiet=True, same_character=True, seed=3)
+    labels, miou = bench.motion_ceiling(data, 0.1, 0)
+    parts = dataset.load(data)["parts"][0]
+    assert labels.shape == parts.shape
+    inner = np.zeros(parts.shape, bool)
+    for p in range(characters.P):
+        inner |= binary_erosion(parts == p, iterations=1)
+    assert inner.sum() > 100 and (labels.numpy() == parts)[inner].mean() > 0.9
+    assert miou > 0.7
+    # the same bind image labelled by each pixel's nearest true joint scores far lower: the figure is the motion's
+    joints = torch.as_tensor(dataset.load(data)["joints"][0])  # (P, 2) pivots, (x, y)
+    yy, xx = torch.meshgrid(torch.arange(64) + 0.5, torch.arange(64) + 0.5, indexing="ij")
+    nearest = ((torch.stack([xx, yy], -1)[:, :, None] - joints).norm(dim=-1)).argmin(-1)  # (S, S)
+    hard = torch.nn.functional.one_hot(nearest, characters.P).permute(2, 0, 1).float()
+    assert metrics.part_metrics(hard, torch.as_tensor(parts), P=characters.P)["part_miou"] < miou - 0.2
 
 
 def test_training_learns_a_tiny_fixed_problem(tmp_path):
