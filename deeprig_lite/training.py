@@ -4,8 +4,9 @@ One step reads as the method does (Fig. 3-13): a batch of input stacks → Netwo
 images and Network B's transforms (`model.RigModel`, Procedure A) → the Eq. 3.2 renderer's output stack → the L2 loss
 (Eq. 3.3) → backward → Adam's step. Around it: staggered training (§3.4.2, frozen parts get no update), the channel
 moves of `reseeding` after every step, the moving average of the weights, an evaluation on held-out data at every
-epoch's end (at most every `EVAL_EVERY_S` under a time budget), checkpoints (`runs`), and at the end the events after training (`refinement`; on one character's file the
-motion event of `grouping`, the rig regrouped by motion) on the rig the run keeps.
+epoch's end (at most every `EVAL_EVERY_S` under a time budget), checkpoints (`runs`), and at the end the events after
+training (`refinement`; on one character's file the motion event of `grouping`, the rig regrouped by motion) on the rig
+the run keeps.
 
 Data: a dataset file with a seeded train/test split (the thesis: epochs over ~500 samples), or a stream of fresh
 Dataset A characters (an "epoch" is `steps_per_epoch` steps) with a fixed held-out set of characters the model never
