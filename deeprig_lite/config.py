@@ -1,8 +1,7 @@
 """Run-time configuration read once: the smoke switch, the thread policy and the device.
 
 `SMOKE` comes from the environment variable `DEEPRIG_SMOKE=1` (reduced sizes for CI); notebooks and
-scripts pick their sizes from it in one place. `KERNEL` (`DEEPRIG_KERNEL=0` turns it off) lets the renderer use its fused CPU
-kernel (`warp_kernel`). Importing this module before torch also applies the
+scripts pick their sizes from it in one place. Importing this module before torch also applies the
 CPU thread policy measured on the 2-core development machine (see `benchmarks/bench_threads.py`):
 
 - `OMP_WAIT_POLICY=PASSIVE`: with 2 threads on a busy machine OpenMP's busy-waiting made training
@@ -31,8 +30,6 @@ def _flag(name: str) -> bool:
 
 
 SMOKE: bool = _flag("DEEPRIG_SMOKE")  # reduced sizes everywhere (CI, quick looks)
-KERNEL: bool = os.environ.get("DEEPRIG_KERNEL", "1").strip().lower() not in ("0", "false", "no", "off")  # the fused Eq. 3.2
-# CPU kernel (`warp_kernel`); DEEPRIG_KERNEL=0 renders with grid_sample
 
 
 def available_cores() -> int:

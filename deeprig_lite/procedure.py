@@ -113,7 +113,7 @@ def refine_transforms(bind: torch.Tensor, weights: torch.Tensor, tinv: torch.Ten
     return transforms.compose(correction(delta.detach()), tinv)
 
 
-def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "fused",
+def procedure_a(net_a, net_b, stack: torch.Tensor, hints: torch.Tensor | None = None, layout: str = "stacked",
                 composite: str = "sum") -> ProcedureOutput:
     """Procedure A (Fig. 3-12): `stack (B, n+1, C, S, S)` (bind image first, premultiplied) ->
     output stack `(B, n, C, S, S)`, weights `(B, m, S, S)`, tinv, and the mask if any.

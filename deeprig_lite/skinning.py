@@ -18,7 +18,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from . import transforms, warp_kernel
+from . import transforms
 
 # --------------------------------------------------------------------------------------------------
 # input checks: errors name the offending shape or value
@@ -115,7 +115,7 @@ def dqs_points(points: torch.Tensor, weights: torch.Tensor, T: torch.Tensor) -> 
 # Eq. 3.2: the differentiable approximation used for training (Fig. 3-11)
 
 COMPOSITES = ("sum", "normalized")
-EQ32_LAYOUTS = ("fused", "stacked", "loop", "replicated")
+EQ32_LAYOUTS = ("loop", "stacked", "replicated")
 
 
 @functools.lru_cache(maxsize=16)
@@ -142,7 +142,7 @@ def render_eq32(
     bind: torch.Tensor,
     weights: torch.Tensor,
     tinv: torch.Tensor,
-    layout: str = "fused",
+    layout: str = "stacked",
     weights_at: str = "source",
     check: bool = True,
     composite: str = "sum",
@@ -160,9 +160,7 @@ def render_eq32(
     with B·n poses.
 
     layout (same result, different speed; see benchmarks/bench_skinning.py):
-      "fused"      (default) the stacked layout's samples and sum in one CPU kernel (`warp_kernel`: one character's 32
-                   poses at 64², fwd+bwd 30 against 55 ms); "stacked" where it cannot run (no compiler, a GPU, not RGBA);
-      "stacked"    one grid_sample over the B·m layers, poses stacked along the grid's height
+      "stacked"    (default) one grid_sample over the B·m layers, poses stacked along the grid's height
                    (a training step at 64², 2 threads: 193-221 ms against 244-246 ms with "loop" on
                    a stream of characters, 139-146 ms against 160-186 ms per character);
       "loop"       a Python loop over the m joints, one grid_sample of B layers each (the leanest: in two
@@ -230,14 +228,11 @@ def _eq32_sum(bind, weights, tinv, layout, weights_at):
         return warped.sum(2)
 
     # poses stacked along the grid's height: one grid per (B, m) covering n images
-    if layout in ("fused", "stacked"):
-        layers = bind[:, None] * weights[:, :, None]  # (B, m, C, H, W)
-        grid = sampling_grid(theta.transpose(1, 2).reshape(B * m * n, 2, 3), H, W).view(B, m, n * H, W, 2)  # joints outer
-        if layout == "fused" and warp_kernel.usable(layers):
-            out = warp_kernel.warp_sum(layers, grid).view(B, C, n, H, W)  # the sum over the joints inside the kernel
-        else:
-            warped = F.grid_sample(layers.view(B * m, C, H, W), grid.view(B * m, n * H, W, 2), align_corners=False)  # (B*m, C, n*H, W)
-            out = warped.view(B, m, C, n, H, W).sum(1)  # (B, C, n, H, W)
+    if layout == "stacked":
+        grid = sampling_grid(theta.transpose(1, 2).reshape(B * m * n, 2, 3), H, W).view(B * m, n * H, W, 2)  # joints outer
+        layers = (bind[:, None] * weights[:, :, None]).reshape(B * m, C, H, W)  # (B*m, C, H, W)
+        warped = F.grid_sample(layers, grid, align_corners=False)  # (B*m, C, n*H, W)
+        out = warped.view(B, m, C, n, H, W).sum(1)  # (B, C, n, H, W)
     else:  # loop over joints
         grids = sampling_grid(theta.permute(2, 0, 1, 3, 4).reshape(m * B * n, 2, 3), H, W).view(m, B, n * H, W, 2)
         out = None
