@@ -25,3 +25,29 @@ def miou(lab: np.ndarray, parts: np.ndarray, m: int, P: int = 15) -> tuple:
     iou = C / np.maximum(C.sum(1)[:, None] + C.sum(0)[None] - C, 1)
     r, c = linear_sum_assignment(-iou)
     return float(iou[r, c].mean()), dict(zip(r.tolist(), c.tolist()))
+
+
+def training_poses(name: str) -> dict:
+    """A rig's character file, its training split (the run's own: 10 % held out, seeded by the run's seed): `bind (1, 4, S, S)`,
+    `targets (N, n, 4, S, S)`, the true inverse transforms `tinv (N, n, P, 2, 3)`, the true `parts (S, S)` (numpy), and the
+    run's `paint`, `seed`, `run_dir`, `data`."""
+    import torch  # noqa: F401  (after deeprig_lite, which the scripts import first)
+    from deeprig_lite import dataset, transforms
+
+    paint, seed, run_dir, data = rig_paths(name)
+    arr = dataset.load(data)
+    train_idx, _ = dataset.split_indices(len(arr["bind"]), 0.1, seed=seed)
+    t = dataset.to_tensors(arr, train_idx)
+    return {"bind": t["bind"][:1], "targets": t["targets"], "tinv": transforms.invert(t["target_transforms"]),
+            "parts": t["parts"][0].numpy(), "paint": paint, "seed": seed, "run_dir": run_dir, "data": data, "split": t}
+
+
+def motion_cost(bind, targets, tinv, chunk: int = 16):
+    """The mean over the poses of `grouping.residuals`: `(m, S, S)`, how badly each channel's motion explains each bind pixel."""
+    import torch
+
+    from deeprig_lite import grouping
+
+    with torch.no_grad():
+        cost = [grouping.residuals(bind, targets[k:k + chunk], tinv[k:k + chunk]) for k in range(0, len(targets), chunk)]
+        return torch.cat(cost).mean((0, 1))  # (m, S, S)

@@ -10,20 +10,14 @@ import torch
 import torch.nn.functional as F
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import common
-from deeprig_lite import dataset, grouping, skinning, transforms, characters, procedure
+from deeprig_lite import grouping, skinning, characters, procedure
 
 torch.set_num_threads(1)
 
 
 name = sys.argv[1]
-paint, seed, run_dir, data = common.rig_paths(name)
-arr = dataset.load(data)
-tr, te = dataset.split_indices(300, 0.1, seed=seed)
-t = dataset.to_tensors(arr, tr)
-bind = t["bind"][:1]
-parts = t["parts"][0].numpy()
-tinv = transforms.invert(t["target_transforms"])
-T = t["targets"]
+c = common.training_poses(name)
+bind, parts, tinv, T, t = c["bind"], c["parts"], c["tinv"], c["targets"], c["split"]
 N, P = len(T), 15
 inside = grouping._inside(bind)[0]
 out = {"rig": name}

@@ -7,21 +7,13 @@ import numpy as np
 import torch
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import common
-from deeprig_lite import dataset, grouping, transforms, characters
+from deeprig_lite import characters
 
 torch.set_num_threads(1)
 for name in sys.argv[1:] or common.RUNS:
-    paint, seed, run_dir, data = common.rig_paths(name)
-    arr = dataset.load(data)
-    tr, te = dataset.split_indices(300, 0.1, seed=seed)
-    t = dataset.to_tensors(arr, tr)
-    bind = t["bind"][:1]
-    parts = t["parts"][0].numpy()
-    T = t["targets"]
-    N = len(T)
-    with torch.no_grad():
-        tinv = transforms.invert(t["target_transforms"])
-        D = torch.cat([grouping.residuals(bind, T[k : k + 16], tinv[k : k + 16]) for k in range(0, N, 16)]).mean((0, 1))
+    c = common.training_poses(name)
+    parts = c["parts"]
+    D = common.motion_cost(c["bind"], c["targets"], c["tinv"])
     lab = D.argmin(0).numpy()
     fg = parts >= 0
     res = {}

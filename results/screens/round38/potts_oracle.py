@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import common
-from deeprig_lite import dataset, grouping, transforms
+from deeprig_lite import grouping
 
 torch.set_num_threads(1)
 
@@ -26,20 +26,12 @@ def potts(D, inside, lam, beta, iters=30, init=None):  # D (m,S,S)
 
 
 name = sys.argv[1]
-paint, seed, run_dir, data = common.rig_paths(name)
-arr = dataset.load(data)
-tr, te = dataset.split_indices(300, 0.1, seed=seed)
-t = dataset.to_tensors(arr, tr)
-bind = t["bind"][:1]
-parts = t["parts"][0].numpy()
-T = t["targets"]
-N = len(T)
+c = common.training_poses(name)
+bind, parts = c["bind"], c["parts"]
 inside = grouping._inside(bind)[0]
 out = {"rig": name}
 with torch.no_grad():
-    tinv = transforms.invert(t["target_transforms"])
-    r = torch.cat([grouping.residuals(bind, T[k : k + 16], tinv[k : k + 16]) for k in range(0, N, 16)])
-    D = r.mean((0, 1))
+    D = common.motion_cost(bind, c["targets"], c["tinv"])
     out["true_T_per_pixel"] = round(common.miou(D.argmin(0).numpy(), parts, 15)[0], 3)
     for beta in (0.01, 0.03):
         for lam in (0.5, 1.0, 2.0, 4.0):

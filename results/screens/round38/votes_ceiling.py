@@ -7,16 +7,13 @@ import torch
 import torch.nn.functional as F
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import common
-from deeprig_lite import dataset, grouping, transforms, metrics
+from deeprig_lite import grouping, metrics
 
 torch.set_num_threads(1)
 for name in sys.argv[1:] or common.RUNS:
-    paint, seed, run_dir, data = common.rig_paths(name)
-    arr = dataset.load(data)
-    tr, _ = dataset.split_indices(300, 0.1, seed=seed)
-    t = dataset.to_tensors(arr, tr)
-    bind, T, tinv = t["bind"][:1], t["targets"], transforms.invert(t["target_transforms"])
-    parts = torch.as_tensor(t["parts"][0])
+    c = common.training_poses(name)
+    bind, T, tinv = c["bind"], c["targets"], c["tinv"]
+    parts = torch.as_tensor(c["parts"])
     row = {"rig": name}
     with torch.no_grad():
         mean, v = 0, {tie: 0 for tie in (1e-4, 1e-3, 1e-2)}
