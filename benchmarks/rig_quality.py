@@ -118,8 +118,8 @@ def motion_ceiling(data, test_fraction: float, seed: int, chunk: int = 16) -> tu
         cost = sum(grouping.residuals(bind, targets[i:i + chunk], tinv[i:i + chunk]).sum((0, 1))
                    for i in range(0, len(targets), chunk))  # (P, S, S)
     labels = cost.argmin(0)
-    hard = torch.nn.functional.one_hot(labels, cost.shape[0]).permute(2, 0, 1)[None].float()  # (1, P, S, S)
-    return labels, metrics.part_metrics(hard[0], t["parts"][0], P=len(t["parents"]))["part_miou"]
+    hard = torch.nn.functional.one_hot(labels, cost.shape[0]).permute(2, 0, 1).float()  # (P, S, S)
+    return labels, metrics.part_metrics(hard, t["parts"][0], P=len(t["parents"]))["part_miou"]
 
 
 def character_rig_figures(rig, size: int, seed: int, poses: int, paint: str = "parts") -> dict:

@@ -1,6 +1,8 @@
 """What several test modules share: a tiny training configuration, a run's per-step log, a character as a picture file holds it."""
 
+import importlib.util
 import json
+import sys
 from pathlib import Path
 
 from deeprig_lite.images import straight_rgba  # noqa: F401  (the tests' pictures of characters)
@@ -16,3 +18,16 @@ def losses(run) -> list:
     """The records of a run's `steps.jsonl`."""
     return [json.loads(line) for line in (Path(run) / "steps.jsonl").read_text().splitlines()]
 
+
+
+def benchmark(name: str):
+    """The script `benchmarks/NAME.py` as a module (with benchmarks/ on the path while it loads, for its own imports)."""
+    folder = str(ROOT / "benchmarks")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, folder)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(folder)
+    return module

@@ -6,7 +6,7 @@ import torch
 
 from deeprig_lite import characters, grouping, metrics, procedure, recipes, runs, training, transforms
 
-from helpers import ROOT, SMALL
+from helpers import SMALL, benchmark
 
 
 @pytest.fixture(scope="module")
@@ -17,12 +17,7 @@ def one_character():
 
 
 def _colour_audit():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("colour_audit", ROOT / "benchmarks" / "colour_audit.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark("colour_audit")
 
 
 def _stack(sample, k=slice(None)):
@@ -272,14 +267,10 @@ def _one_character_run(tmp_path):
 
 
 def test_motion_event_benchmark_scores_the_rig_before_and_after_the_event(tmp_path, monkeypatch, capsys):
-    import importlib.util
-
     for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("TEACH_STEPS", 5), ("B_STEPS", 3), ("STEPS", 2)):
         monkeypatch.setattr(grouping, name, value)
     _one_character_run(tmp_path)
-    spec = importlib.util.spec_from_file_location("motion_event", ROOT / "benchmarks" / "motion_event.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = benchmark("motion_event")
     module.main([str(tmp_path / "run"), "--figure", str(tmp_path / "w.png"), "--out", str(tmp_path / "rows.jsonl"), "--first", "0", "3"])
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()[:2]]
     assert rows == [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
@@ -298,14 +289,10 @@ def test_motion_event_benchmark_scores_the_rig_before_and_after_the_event(tmp_pa
 
 
 def test_motion_judge_benchmark_scores_the_rig_each_round_and_the_true_parts_by_both_fits(tmp_path, monkeypatch, capsys):
-    import importlib.util
-
     for name, value in (("SAMPLES", 4), ("CHECK_SAMPLES", 2), ("STEPS", 2)):
         monkeypatch.setattr(grouping, name, value)
     _one_character_run(tmp_path)
-    spec = importlib.util.spec_from_file_location("motion_judge", ROOT / "benchmarks" / "motion_judge.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = benchmark("motion_judge")
     module.main([str(tmp_path / "run"), "--rounds", "2", "--steps", "0", "2", "--out", str(tmp_path / "rows.jsonl")])
     row = json.loads(capsys.readouterr().out.splitlines()[0])
     assert row == json.loads((tmp_path / "rows.jsonl").read_text())

@@ -2,7 +2,6 @@ import copy
 import dataclasses
 import json
 import time
-from pathlib import Path
 
 import pytest
 import torch
@@ -10,7 +9,7 @@ import torch
 from deeprig_lite import characters, grouping, metrics, procedure, recipes, refinement, reseeding, runs, training
 from deeprig_lite.model import RigModel
 
-from helpers import SMALL
+from helpers import SMALL, benchmark
 
 
 class _PartsNetworkA(torch.nn.Module):
@@ -446,12 +445,7 @@ def test_the_rig_re_cuts_its_band_in_eval_mode_only_and_where_asked():
 
 
 def test_the_colour_audit_judges_a_rig_with_and_without_each_colour_step(tmp_path, capsys):
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "colour_audit.py"
-    spec = importlib.util.spec_from_file_location("colour_audit", path)
-    audit = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(audit)
+    audit = benchmark("colour_audit")
     cfg = recipes.TrainConfig(epochs=2, **{**SMALL, "size": 32, "m": 6, "a_segments": 5.0, "a_band": 2, "ema": 0.5,
                                            "reseed": dict(every=0), "events": dict(splits=3, recuts=0)})
     training.train(cfg, tmp_path / "run", quiet=True)
@@ -468,17 +462,7 @@ def test_the_colour_audit_judges_a_rig_with_and_without_each_colour_step(tmp_pat
 
 
 def test_the_pooling_ceiling_is_the_best_labelling_whole_superpixels_allow():
-    import importlib.util
-    import sys
-
-    bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    sys.path.insert(0, str(bench))
-    try:
-        spec = importlib.util.spec_from_file_location("superpixel_pooling", bench / "superpixel_pooling.py")
-        pooling = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(pooling)
-    finally:
-        sys.path.remove(str(bench))
+    pooling = benchmark("superpixel_pooling")
     bind = _two_colour_bind(16, boundary=8)  # red left, blue right
     parts = torch.zeros(1, 16, 16, dtype=torch.long)
     parts[0, :, 8:] = 1

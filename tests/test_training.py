@@ -4,7 +4,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ import torch
 from deeprig_lite import characters, dataset, metrics, networks, procedure, recipes, runs, training, viz
 from deeprig_lite.model import RigModel
 
-from helpers import ROOT, SMALL, losses
+from helpers import ROOT, SMALL, benchmark, losses
 
 RUN = """
 import sys, deeprig_lite
@@ -327,12 +326,7 @@ def test_the_rig_kept_is_the_moving_average_of_the_weights_from_the_end_of_re_se
 
 
 def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_with(tmp_path, capsys):
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rig_quality.py"
-    spec = importlib.util.spec_from_file_location("rig_quality", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = benchmark("rig_quality")
     threads = torch.get_num_threads()
     try:
         bench.main(["--regimes", "streaming", "character", "--minutes", "0.01", "--size", "32", "--held-out", "2", "--samples", "12",
@@ -364,14 +358,9 @@ def test_the_motion_ceiling_labels_a_character_by_its_true_motion(tmp_path):
     # On a one-colour character (colour cannot tell the parts) it must label each part's interior (one erosion) as that
     # part, and score well above a labelling by position alone (measured: 0.83 / 0.82 at 64² with 18 poses, 0.77-0.84 on
     # six characters with 270; the interior agreement 0.99 / 0.95)
-    import importlib.util
-
     from scipy.ndimage import binary_erosion
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rig_quality.py"
-    spec = importlib.util.spec_from_file_location("rig_quality", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = benchmark("rig_quality")
     data = tmp_path / "mono.npz"
     characters.make_dataset_a(data, 20, characters.CharacterConfig(size=64, paint="mono"), quiet=True, same_character=True, seed=3)
     labels, miou = bench.motion_ceiling(data, 0.1, 0)
