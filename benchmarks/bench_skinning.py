@@ -3,10 +3,14 @@ of this machine's memory bandwidth the Eq. 3.2 renderer reaches.
 
     python benchmarks/bench_skinning.py [--repeats 10] [--sizes 64 128]
 
-Batch B=8, n=4 targets, m=15 joints, RGBA. The bandwidth is measured in the same run by a large
-tensor copy (bytes read + bytes written per second). The "fused bound" is the time a single pass
-would need that reads the bind image and weights once and writes the n outputs once; the fraction
-reported is bound / measured forward time of the default layout. Ends with one JSON line.
+Batch B=8, n=4 targets, m=15 joints, RGBA. The layouts are timed on random opaque images (where the "sparse" layout
+renders "stacked": every layer-pixel counts) and on Dataset A characters on their transparent canvas, as training meets
+them: with uniform weights (the start of training) and with weights as sharp as a trained rig's (each pixel's part's
+channel, blurred over one pixel, through a softmax: 1-3 % of the layer-pixels above `skinning.SPARSE_BELOW`, where
+Network A in a per-character run gives 6-12 %). The bandwidth is measured in the same run by a large tensor copy (bytes
+read + bytes written per second). The "fused bound" is the time a single pass would need that reads the bind image and
+weights once and writes the n outputs once; the fraction reported is bound / measured forward time of the default layout
+on the opaque images (and, as `bandwidth_fraction_S_sparse`, of the sparse layout on the characters). Ends with one JSON line.
 """
 
 import argparse
@@ -15,7 +19,7 @@ import json
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import skinning, transforms
+from deeprig_lite import characters, skinning, transforms
 from timing import median_ms as timeit
 
 
@@ -39,6 +43,15 @@ def make_inputs(S: int, B=8, n=4, m=15, C=4, requires_grad=False, seed=0):
         bind.requires_grad_(True)
         weights.requires_grad_(True)
     return bind, weights, T
+
+
+def character_inputs(S: int, B=8, seed=0) -> tuple:
+    """B Dataset A characters `(bind (B, 4, S, S), tinv (B, 4, 15, 2, 3))` and their weights at the start of training
+    (uniform) and as sharp as a trained rig's, each `(B, 15, S, S)`."""
+    d = characters.generate(B, characters.CharacterConfig(size=S), seed=seed)
+    ideal = characters.idealised_weights(d["parts"])  # (B, P, S, S) one-hot, the background its nearest part's
+    sharp = torch.softmax(12 * torch.nn.functional.avg_pool2d(ideal, 3, 1, 1, count_include_pad=False), 1)
+    return d["bind"], transforms.invert(d["target_transforms"]), torch.full_like(ideal, 1 / ideal.shape[1]), sharp
 
 
 def main(argv=None):
@@ -67,6 +80,22 @@ def main(argv=None):
                 print(f"S={S:4d} Eq. 3.2 {layout:10s} fwd+bwd {ms:8.2f} ms" + (" (one bind image shared by the batch)" if shared else ""))
                 if layout == "stacked":  # the default
                     result[f"eq32_fwdbwd_ms_{S}" + ("_shared" if shared else "")] = round(ms, 2)
+        bind_c, tinv_c, uniform, sharp = character_inputs(S, B)
+        for name, w0 in (("uniform", uniform), ("sharp", sharp)):
+            fill = float((bind_c[:, None] * w0[:, :, None]).abs().amax(2).gt(skinning.SPARSE_BELOW).float().mean())
+            for shared in (False, True):
+                w = (w0[:1] if shared else w0).clone().requires_grad_(True)
+                b = bind_c[:1] if shared else bind_c
+                t = tinv_c.clone().requires_grad_(True)
+                for layout in ("stacked", "sparse"):
+
+                    def fwdbwd():
+                        skinning.render_eq32(b, w, t, layout=layout, composite="normalized").square().mean().backward()
+
+                    ms = timeit(fwdbwd, args.repeats)
+                    print(f"S={S:4d} Eq. 3.2 {layout:10s} fwd+bwd {ms:8.2f} ms, Dataset A characters, {name} weights "
+                          f"({100 * fill:.1f} % of the layer-pixels above {skinning.SPARSE_BELOW:g})" + (", one shared" if shared else ""))
+                    result[f"eq32_fwdbwd_ms_{S}_{name}_{layout}" + ("_shared" if shared else "")] = round(ms, 2)
         with torch.no_grad():
             fwd = timeit(lambda: skinning.render_eq32(bind, weights, tinv, check=False), args.repeats)
             lbs = timeit(lambda: skinning.render_lbs(bind, weights, T, supersample=1), args.repeats)
@@ -84,7 +113,13 @@ def main(argv=None):
         result[f"exact_lbs_auto_ms_{S}"] = round(lbs_auto, 2)
         result[f"dqs_ms_{S}"] = round(dqs, 2)
         result[f"bandwidth_fraction_{S}"] = round(frac, 4)
-    result["bandwidth_fraction"] = max(v for k, v in result.items() if k.startswith("bandwidth_fraction_"))
+        with torch.no_grad():  # the sparse layout's forward on the characters with sharp weights, against the same bound
+            fwd_sparse = timeit(lambda: skinning.render_eq32(bind_c, sharp, tinv_c, layout="sparse", check=False), args.repeats)
+        print(f"S={S:4d} Eq. 3.2 sparse forward only, Dataset A characters, sharp weights {fwd_sparse:8.2f} ms "
+              f"-> {100 * bound_ms / fwd_sparse:.2f} % of bandwidth")
+        result[f"eq32_fwd_ms_{S}_sharp_sparse"] = round(fwd_sparse, 3)
+        result[f"bandwidth_fraction_{S}_sparse"] = round(bound_ms / fwd_sparse, 4)
+    result["bandwidth_fraction"] = max(v for k, v in result.items() if k.startswith("bandwidth_fraction_") and k[-1].isdigit())
     print(json.dumps(result))
 
 

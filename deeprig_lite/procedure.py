@@ -183,30 +183,33 @@ def bind_foreground(stack: torch.Tensor) -> torch.Tensor:
 
 
 def training_loss(net_a, net_b, stack: torch.Tensor, regularizer: str = "none", hints=None, generator=None,
-                  composite: str = "sum") -> tuple:
+                  composite: str = "sum", layout: str = "sparse") -> tuple:
     """The loss of one training iteration (Fig. 3-13, Eq. 3.3): the L2 of Procedure A's output stack against the targets,
     with the regularisation of §3.3.5 in the reading `regularizer` (module docstring; "identity" and "equivariance" add
-    their term with weight 1; `generator` draws the equivariance's small motions).
+    their term with weight 1; `generator` draws the equivariance's small motions). `layout`: the renderer's
+    (`skinning.render_eq32`); training renders "sparse", skipping layer values below `skinning.SPARSE_BELOW` (per
+    character 1.8x the steps a minute at one thread, 1.3x at two; results/benchmarks.md), while evaluation and the events
+    render exactly.
 
     Returns `(loss, terms, out)`: the scalar to backpropagate, a dict of float terms
     (`recon`, `reg`), and the ProcedureOutput of the input stack."""
     if regularizer not in REGULARIZERS:
         raise ValueError(f"regularizer must be one of {REGULARIZERS}, got {regularizer!r}")
-    out = procedure_a(net_a, net_b, stack, hints, composite=composite)
+    out = procedure_a(net_a, net_b, stack, hints, layout, composite)
     targets = stack[:, 1:]
     recon = l2(out.output, targets)
     reg = torch.zeros((), device=stack.device)
     loss = recon
     if regularizer == "thesis":
         copies = stack[:, :1].expand_as(stack)  # n+1 copies of the bind image
-        out_b = procedure_a(net_a, net_b, copies, hints, composite=composite)
+        out_b = procedure_a(net_a, net_b, copies, hints, layout, composite)
         reg = l2(out.weights, out_b.weights)  # Weights A against Weights B
         # Stack A ⊕ Weights A against the reference stack ⊕ Weights B, one L2, as Fig. 3-13 draws it
         loss = l2(torch.cat([out.output.flatten(1), out.weights.flatten(1)], 1),
                   torch.cat([targets.flatten(1), out_b.weights.flatten(1)], 1))
     elif regularizer == "identity":
         copies = stack[:, :1].expand_as(stack)
-        out_b = procedure_a(net_a, net_b, copies, hints, composite=composite)
+        out_b = procedure_a(net_a, net_b, copies, hints, layout, composite)
         reg = l2(out_b.output, copies[:, 1:])
     elif regularizer == "equivariance":
         S = stack.shape[-1]

@@ -115,7 +115,9 @@ def dqs_points(points: torch.Tensor, weights: torch.Tensor, T: torch.Tensor) -> 
 # Eq. 3.2: the differentiable approximation used for training (Fig. 3-11)
 
 COMPOSITES = ("sum", "normalized")
-EQ32_LAYOUTS = ("loop", "stacked", "replicated")
+EQ32_LAYOUTS = ("loop", "stacked", "replicated", "sparse")
+SPARSE_BELOW = 1e-3  # the "sparse" layout skips a layer where none of its pixels near a sample exceeds this
+SPARSE_MAX_FILL = 0.3  # ... and renders "stacked" where more of the layers' pixels than this exceed it (as fast there)
 
 
 @functools.lru_cache(maxsize=16)
@@ -147,6 +149,7 @@ def render_eq32(
     check: bool = True,
     composite: str = "sum",
     rest: torch.Tensor | None = None,
+    sparse_below: float = SPARSE_BELOW,
 ) -> torch.Tensor:
     """Eq. 3.2 as the pipeline of Fig. 3-11 computes it: mask the bind image by each weight channel,
     warp each masked layer by `T_j⁻¹` with `grid_sample` (bilinear, zero outside), sum the layers.
@@ -165,7 +168,12 @@ def render_eq32(
                    a stream of characters, 139-146 ms against 160-186 ms per character);
       "loop"       a Python loop over the m joints, one grid_sample of B layers each (the leanest: in two
                    one-thread processes at once, per character, 146-156 ms against 185-194 ms with "stacked");
-      "replicated" one grid_sample over B·n·m replicated layers (the most memory).
+      "replicated" one grid_sample over B·n·m replicated layers (the most memory);
+      "sparse"     each layer sampled only at the output pixels whose bilinear footprint in it holds a pixel of
+                   |layer| > `sparse_below` (`_eq32_sparse`): with `sparse_below` 0 the same picture, the same
+                   gradient for tinv, and for the weights wherever they are not 0 (softmax weights never are);
+                   otherwise less the skipped layer values, each below `sparse_below`. Its gradient for bind
+                   would be incomplete: a bind image that requires one is rendered "stacked".
     weights_at:
       "source"     (default, Fig. 3-11) the weights mask the bind image before warping, so each
                    weight channel moves with its part;
@@ -194,10 +202,14 @@ def render_eq32(
         raise ValueError(f"composite='normalized' needs premultiplied RGBA images (4 channels), got {bind.shape[1]}")
     B, n, m = tinv.shape[:3]
     C, H, W = bind.shape[1:]
+    if layout == "sparse" and (weights_at == "target" or bind.requires_grad):
+        layout = "stacked"
+    render = functools.partial(_eq32_sparse, below=sparse_below) if layout == "sparse" else \
+        functools.partial(_eq32_sum, layout=layout, weights_at=weights_at)
     if bind.shape[0] == 1 and weights.shape[0] == 1:  # one character for all B samples: a batch of 1 with B·n poses
-        out = _eq32_sum(bind, weights, tinv.reshape(1, B * n, m, 2, 3), layout, weights_at).view(B, n, C, H, W)
+        out = render(bind, weights, tinv.reshape(1, B * n, m, 2, 3)).view(B, n, C, H, W)
     else:
-        out = _eq32_sum(bind.expand(B, C, H, W), weights.expand(B, m, H, W), tinv, layout, weights_at)  # (B, n, C, H, W)
+        out = render(bind.expand(B, C, H, W), weights.expand(B, m, H, W), tinv)  # (B, n, C, H, W)
     if rest is not None:
         out = out + rest
     if composite == "normalized":
@@ -242,6 +254,79 @@ def _eq32_sum(bind, weights, tinv, layout, weights_at):
             out = warped if out is None else out + warped
         out = out.view(B, C, n, H, W)
     return out.permute(0, 2, 1, 3, 4)  # (B, n, C, H, W)
+
+
+_GAP = 2  # zero pixels about each layer in the sparse renderer's atlas: a sample that touches a layer reads no other
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_base(H: int, W: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """`(3, H·W)`: every pixel centre's `(x, y, 1)` in pixel coordinates (`transforms.pixel_grid`)."""
+    y, x = torch.meshgrid(torch.arange(H, dtype=dtype, device=device), torch.arange(W, dtype=dtype, device=device), indexing="ij")
+    return torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(H * W, dtype=dtype, device=device)])
+
+
+def _eq32_sparse(bind, weights, tinv, below):
+    """Eq. 3.2's sum over the layers, each layer sampled only where it can add something: bind `(B, C, H, W)`, weights
+    `(B, m, H, W)`, tinv `(B, n, m, 2, 3)` -> `(B, n, C, H, W)`.
+
+    Late in training most of a layer is ~0 (a pixel holds one or two channels): the dense layouts sample all B·m·n·H·W
+    layer-pixels, here only the K whose bilinear footprint (the 2x2 pixels about the sample) holds a pixel of
+    |layer| > `below`. Which they are is found without gradients by a nearest-pixel lookup in each layer's support,
+    dilated by one pixel (a footprint lies within one pixel of its nearest pixel). The layers are laid out as tiles of one
+    atlas image, with a zero gap of `_GAP` pixels between tiles, so that one `grid_sample` takes all K samples (split into
+    as many rows as torch has threads: its CPU kernel works a row per thread); `index_add` sums them into their output
+    pixels. Where more than `SPARSE_MAX_FILL` of the layers' pixels exceed `below` it renders "stacked": at a quarter of
+    them (a Dataset A character's share of its image, early in training) both take as long."""
+    bind, weights = bind.contiguous(), weights.contiguous()
+    B, C, H, W = bind.shape
+    n, m = tinv.shape[1], tinv.shape[2]
+    tinv = tinv.to(bind.dtype)
+    base = _pixel_base(H, W, bind.dtype, bind.device)  # (3, H·W)
+    layers = bind[:, None] * weights[:, :, None]  # (B, m, C, H, W)
+    L = B * m
+    cols = math.ceil(math.sqrt(L))
+    rows = math.ceil(L / cols)
+    Ht, Wt = H + 2 * _GAP, W + 2 * _GAP
+    Ha, Wa = rows * Ht, cols * Wt
+    tinv_jn = tinv.transpose(1, 2).reshape(L * n, 2, 3)  # (B·m·n, 2, 3): joints outer, each layer's n poses together
+    with torch.no_grad():
+        support = layers.abs().amax(2) > below  # (B, m, H, W)
+    if support.float().mean() > SPARSE_MAX_FILL:  # (opaque images, early weights on a large character)
+        return _eq32_sum(bind, weights, tinv, "stacked", "source")
+    with torch.no_grad():
+        near = F.max_pool2d(F.pad(support.to(bind.dtype), (2, 2, 2, 2)), 3, 1).view(L, 1, H + 2, W + 2)  # pixel -1..H
+        s = torch.tensor([2 / (W + 2), 2 / (H + 2)], dtype=bind.dtype, device=bind.device)
+        th = tinv_jn * s[:, None]  # pixel -> the padded support's normalised coordinates
+        th[..., 2] += 1.5 * s - 1
+        grid = torch.mm(th.view(-1, 3), base).view(L, n, 2, H * W).transpose(2, 3).reshape(L, n * H, W, 2)
+        hit = F.grid_sample(near, grid, mode="nearest", align_corners=False)  # (B·m, 1, n·H, W): 1 where a sample adds
+        idx = hit.view(-1).nonzero().squeeze(1)  # (K,) over (B, m, n, H·W)
+        v = idx % (H * W)
+        ljn = idx // (H * W)  # (b·m + j)·n + pose
+        out_at = (ljn // (m * n) * n + ljn % n) * (H * W) + v  # the output pixel, over (B, n, H·W)
+        x, y = base[0, v], base[1, v]
+        tile = torch.arange(L * n, device=bind.device) // n
+        origin = torch.stack([tile % cols * Wt + _GAP, tile // cols * Ht + _GAP], 1).to(bind.dtype)  # (B·m·n, 2)
+    sc = torch.tensor([2 / Wa, 2 / Ha], dtype=bind.dtype, device=bind.device)
+    A = tinv_jn * sc[:, None]  # pixel -> the atlas's normalised coordinates (align_corners=False), with gradient
+    A = torch.cat([A[..., :2], (A[..., 2] + origin * sc + sc / 2 - 1)[..., None]], -1)  # (B·m·n, 2, 3)
+    a = A.view(-1, 6).T.index_select(1, ljn)  # (6, K): one contiguous row per coefficient
+    gx = torch.addcmul(torch.addcmul(a[2], a[0], x), a[1], y)  # (K,)
+    gy = torch.addcmul(torch.addcmul(a[5], a[3], x), a[4], y)
+    atlas = F.pad(layers.reshape(L, C, H, W), (_GAP,) * 4)  # (B·m, C, Ht, Wt)
+    if rows * cols > L:
+        atlas = torch.cat([atlas, atlas.new_zeros(rows * cols - L, C, Ht, Wt)])
+    atlas = atlas.view(rows, cols, C, Ht, Wt).permute(2, 0, 3, 1, 4).reshape(1, C, Ha, Wa)
+    K, r = idx.numel(), max(1, torch.get_num_threads())
+    k = -(-K // r)
+    g = torch.stack([gx, gy], -1)  # (K, 2)
+    if k * r > K:
+        g = torch.cat([g, g.new_full((k * r - K, 2), -2.0)])  # outside the atlas: zero
+    samples = F.grid_sample(atlas.expand(r, -1, -1, -1), g.view(r, 1, k, 2), align_corners=False)  # (r, C, 1, k)
+    samples = samples.permute(1, 0, 2, 3).reshape(C, r * k)[:, :K]  # (C, K)
+    out = samples.new_zeros(C, B * n * H * W).index_add(1, out_at, samples)
+    return out.view(C, B, n, H, W).permute(1, 2, 0, 3, 4)  # (B, n, C, H, W)
 
 
 # --------------------------------------------------------------------------------------------------

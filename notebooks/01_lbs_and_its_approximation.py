@@ -264,6 +264,34 @@ plt.show()
 # (compare the two numbers above), and a fraction of Eq. 3.2's forward + backward. What Eq. 3.2 buys
 # is a simple, smooth gradient through `grid_sample` to both weights and transforms — which is what
 # training needs. `benchmarks/bench_skinning.py` prints the same figures at 64² and 128².
+#
+# **Where the work goes, and what training renders instead.** Eq. 3.2 as written samples every layer
+# at every output pixel: B·m·n·H·W bilinear samples. But a character covers a fraction of its image
+# (its layers are zero on the transparent canvas), and once the weights are sharp a pixel carries one
+# or two of the m channels. The `"sparse"` layout samples a layer only at the output pixels whose
+# 2×2 footprint in it holds a value above `skinning.SPARSE_BELOW` (found by a cheap nearest-pixel
+# lookup without gradients), and sums them with `index_add`. Training renders it; evaluation renders
+# the exact `"stacked"` layout. Below, Dataset A characters with weights as sharp as a trained rig's:
+# the two layouts agree to less than m × `SPARSE_BELOW` (exactly with the threshold at 0), and the
+# sparse one does a small fraction of the samples.
+
+# %%
+chars = characters.generate(B, characters.CharacterConfig(size=S), seed=1)
+sharp = torch.softmax(12 * F.avg_pool2d(characters.idealised_weights(chars["parts"]), 3, 1, 1, count_include_pad=False), 1)
+tinv_c = transforms.invert(chars["target_transforms"])  # (B, n, 15, 2, 3)
+with torch.no_grad():
+    dense = skinning.render_eq32(chars["bind"], sharp, tinv_c, layout="stacked")
+    sparse = skinning.render_eq32(chars["bind"], sharp, tinv_c, layout="sparse")
+    exact = skinning.render_eq32(chars["bind"], sharp, tinv_c, layout="sparse", sparse_below=0.0)
+kept = (chars["bind"][:, None] * sharp[:, :, None]).abs().amax(2).gt(skinning.SPARSE_BELOW).float().mean()
+print(f"layer-pixels above {skinning.SPARSE_BELOW:g}: {100 * float(kept):.1f} %;  max |sparse - stacked| = "
+      f"{float((sparse - dense).abs().max()):.1e} (threshold 0: {float((exact - dense).abs().max()):.1e})")
+assert float((sparse - dense).abs().max()) < sharp.shape[1] * skinning.SPARSE_BELOW  # check: the library's sparse renderer
+assert float((exact - dense).abs().max()) < 1e-4 and kept < 0.3
+wc = sharp.clone().requires_grad_()
+fb = {layout: median_ms(lambda: skinning.render_eq32(chars["bind"][:1], wc[:1], tinv_c, layout=layout).square().mean().backward())
+      for layout in ("stacked", "sparse")}
+print("one character, its B·n poses, forward + backward: " + ", ".join(f"{k} {v:.1f} ms" for k, v in fb.items()))
 
 # %% [markdown]
 # ## 4. Buckling: LBS vs dual-quaternion skinning on a bent limb (Fig. 2-1)
@@ -303,10 +331,13 @@ plt.show()
 #   normalizing the overlap lowers the true parts' error and makes a wrong grouping stand out more.
 # - Per-pixel spatial transformers are hopeless, as the thesis says; but on this CPU exact LBS by
 #   splatting is about as cheap as Eq. 3.2's forward pass — Eq. 3.2's real advantage is its gradient.
+# - Most of Eq. 3.2's samples read zeros: training renders only a layer's samples that touch its
+#   non-negligible values (`layout="sparse"`), the same picture to within m × `SPARSE_BELOW`.
 # - LBS collapses a joint bent by θ to cos(θ/2) of its width; dual-quaternion skinning does not.
 #
 # ## Exercises
 # 1. Change `angle` in section 4 to 170°. What width does LBS keep? Check it against cos(θ/2).
 # 2. In section 2, make the weights harder (`smooth=S / 200`) and watch the mean difference shrink.
 # 3. Time `skinning.render_eq32(..., layout="replicated")` and `layout="loop"` against the default stacked layout at 128².
+#    Then time `"sparse"` on the characters of section 3 with uniform weights (the start of training) instead of sharp ones.
 # 4. Why does Eq. 3.2 need $T^{-1}$ while exact LBS uses $T$? (Hint: who samples, who scatters?)

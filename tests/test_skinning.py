@@ -40,20 +40,68 @@ def test_layouts_agree():
     weights = torch.softmax(torch.randn(2, 4, 16, 16, generator=g), 1)
     tinv = tf.rigid(torch.randn(2, 3, 4, generator=g), 3 * torch.randn(2, 3, 4, generator=g), 3 * torch.randn(2, 3, 4, generator=g))
     ref = sk.render_eq32(bind, weights, tinv, layout="replicated")
-    for layout in ("loop", "stacked"):
+    for layout in ("loop", "stacked", "sparse"):
         torch.testing.assert_close(sk.render_eq32(bind, weights, tinv, layout=layout), ref, atol=1e-5, rtol=0)
+
+
+def test_the_sparse_layout_is_eq32_where_its_layers_vanish_and_skips_only_values_below_its_threshold(monkeypatch):
+    # a character on a transparent canvas, some channels one-hot (exact zeros), others soft; layers moved partly
+    # out of the frame: with sparse_below=0 the same picture, the same gradient for the transforms, and for the weights
+    # wherever they are not 0 (the renderer's softmax weights never are)
+    g = torch.Generator().manual_seed(7)
+    B, m, n, H, W = 2, 6, 3, 22, 18
+    bind = torch.rand(B, 4, H, W, generator=g, dtype=torch.float64)
+    bind = bind * ((tf.pixel_grid(H, W, dtype=torch.float64) - torch.tensor([8.0, 11.0], dtype=torch.float64)).norm(dim=-1) < 5)
+    logits = 3 * torch.randn(B, m, H, W, generator=g, dtype=torch.float64)
+    hard = F.one_hot(logits[:, :3].argmax(1), 3).permute(0, 3, 1, 2).to(torch.float64)
+    weights = torch.cat([0.5 * hard, 0.5 * torch.softmax(logits[:, 3:], 1)], 1)  # (B, m, H, W), a partition of unity
+    tinv = tf.rigid(0.5 * torch.randn(B, n, m, generator=g), 6 * torch.randn(B, n, m, generator=g),
+                    6 * torch.randn(B, n, m, generator=g)).to(torch.float64)
+    target = torch.rand(B, n, 4, H, W, generator=g, dtype=torch.float64)
+
+    dense = []  # the calls that rendered densely
+    monkeypatch.setattr(sk, "_eq32_sum", lambda *a, f=sk._eq32_sum, **k: dense.append(k.get("layout", a[3:4])) or f(*a, **k))
+
+    def run(layout, below=0.0, bind_grad=False, image=bind):
+        w, t, b = weights.clone().requires_grad_(), tinv.clone().requires_grad_(), image.clone().requires_grad_(bind_grad)
+        out = sk.render_eq32(b, w, t, layout=layout, composite="normalized", sparse_below=below)
+        (out - target).square().sum().backward()
+        return out.detach(), w.grad, t.grad, b.grad
+
+    ref, got = run("stacked"), run("sparse")
+    assert dense == ["stacked"]  # the reference only
+    torch.testing.assert_close(got[0], ref[0], atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(got[2], ref[2], atol=1e-10, rtol=1e-10)
+    live = weights > 0
+    assert 0.3 < live.double().mean() < 0.7
+    torch.testing.assert_close(got[1][live], ref[1][live], atol=1e-10, rtol=1e-10)
+    assert ref[2].abs().sum() > 0 and ref[1][live].abs().sum() > 0
+    # the default threshold skips soft values below 1e-3 only: the picture moves by less than m · 1e-3
+    coarse = run("sparse", below=1e-3)[0]
+    assert 0 < (coarse - ref[0]).abs().max() < m * 1e-3
+    # a bind image that needs a gradient is rendered densely: the same gradient for it
+    dense.clear()
+    torch.testing.assert_close(run("sparse", bind_grad=True)[3], run("stacked", bind_grad=True)[3])
+    assert len(dense) == 2
+    # so is an opaque one (every layer-pixel counts: as fast)
+    dense.clear()
+    torch.testing.assert_close(run("sparse", image=bind + 0.1)[0], run("stacked", image=bind + 0.1)[0])
+    assert len(dense) == 2
 
 
 @pytest.mark.parametrize("layout", sk.EQ32_LAYOUTS)
 def test_a_shared_bind_image_renders_and_backpropagates_as_its_copies(layout):
     # one character in every sample (the per-character regime): bind and weights of batch 1 are
     # sampled from once, with the same output and the same gradients as B copies of them
+    # (the sparse layout's samples carry ~1e-5 px of float32 rounding from their place in its atlas, which differs with the
+    # batch: near a pixel boundary that moves a sample's cell, so it is compared in float64)
     g = torch.Generator().manual_seed(3)
-    bind = torch.rand(1, 4, 16, 12, generator=g)
-    w1 = torch.softmax(torch.randn(1, 5, 16, 12, generator=g), 1).requires_grad_(True)
+    dt = torch.float64 if layout == "sparse" else torch.float32
+    bind = torch.rand(1, 4, 16, 12, generator=g, dtype=dt)
+    w1 = torch.softmax(torch.randn(1, 5, 16, 12, generator=g, dtype=dt), 1).requires_grad_(True)
     tinv = tf.rigid(torch.randn(3, 2, 5, generator=g), 3 * torch.randn(3, 2, 5, generator=g),
-                    3 * torch.randn(3, 2, 5, generator=g)).requires_grad_(True)
-    target = torch.rand(3, 2, 4, 16, 12, generator=g)
+                    3 * torch.randn(3, 2, 5, generator=g)).to(dt).requires_grad_(True)
+    target = torch.rand(3, 2, 4, 16, 12, generator=g, dtype=dt)
     outs, grads = [], []
     for b, w in ((bind, w1), (bind.expand(3, -1, -1, -1), w1.expand(3, -1, -1, -1))):
         out = sk.render_eq32(b, w, tinv, layout=layout, composite="normalized")
