@@ -275,9 +275,10 @@ def _eq32_sparse(bind, weights, tinv, below):
     |layer| > `below`. Which they are is found without gradients by a nearest-pixel lookup in each layer's support,
     dilated by one pixel (a footprint lies within one pixel of its nearest pixel). The layers are laid out as tiles of one
     atlas image, with a zero gap of `_GAP` pixels between tiles, so that one `grid_sample` takes all K samples (split into
-    as many rows as torch has threads: its CPU kernel works a row per thread); `index_add` sums them into their output
-    pixels. Where more than `SPARSE_MAX_FILL` of the layers' pixels exceed `below` it renders "stacked": at a quarter of
-    them (a Dataset A character's share of its image, early in training) both take as long."""
+    as many batch rows as torch has threads: as one row they ran on one core, 86 against 69 ms at two threads); `index_add`
+    sums them into their output pixels (in float32 a sample's place in the atlas rounds to ~1e-5 px for one character at
+    64², ~1e-4 px for eight at 128²). Where more than `SPARSE_MAX_FILL` of the layers' pixels exceed `below` it renders
+    "stacked": at a quarter of them (a Dataset A character's share of its image, early in training) both take as long."""
     bind, weights = bind.contiguous(), weights.contiguous()
     B, C, H, W = bind.shape
     n, m = tinv.shape[1], tinv.shape[2]

@@ -272,8 +272,8 @@ plt.show()
 # 2×2 footprint in it holds a value above `skinning.SPARSE_BELOW` (found by a cheap nearest-pixel
 # lookup without gradients), and sums them with `index_add`. Training renders it; evaluation renders
 # the exact `"stacked"` layout. Below, Dataset A characters with weights as sharp as a trained rig's:
-# the two layouts agree to less than m × `SPARSE_BELOW` (exactly with the threshold at 0), and the
-# sparse one does a small fraction of the samples.
+# the two layouts agree to less than m × `SPARSE_BELOW` (with the threshold at 0, to float32's rounding of the
+# sampling positions in the atlas), and the sparse one does a small fraction of the samples.
 
 # %%
 chars = characters.generate(B, characters.CharacterConfig(size=S), seed=1)
@@ -287,7 +287,7 @@ kept = (chars["bind"][:, None] * sharp[:, :, None]).abs().amax(2).gt(skinning.SP
 print(f"layer-pixels above {skinning.SPARSE_BELOW:g}: {100 * float(kept):.1f} %;  max |sparse - stacked| = "
       f"{float((sparse - dense).abs().max()):.1e} (threshold 0: {float((exact - dense).abs().max()):.1e})")
 assert float((sparse - dense).abs().max()) < sharp.shape[1] * skinning.SPARSE_BELOW  # check: the library's sparse renderer
-assert float((exact - dense).abs().max()) < 1e-4 and kept < 0.3
+assert float((exact - dense).abs().max()) < 1e-3 and kept < 0.3  # (float32: the atlas's coordinates round to ~1e-4 px)
 wc = sharp.clone().requires_grad_()
 fb = {layout: median_ms(lambda: skinning.render_eq32(chars["bind"][:1], wc[:1], tinv_c, layout=layout).square().mean().backward())
       for layout in ("stacked", "sparse")}
