@@ -82,7 +82,7 @@ def main(argv=None):
                     result[f"eq32_fwdbwd_ms_{S}" + ("_shared" if shared else "")] = round(ms, 2)
         bind_c, tinv_c, uniform, sharp = character_inputs(S, B)
         for name, w0 in (("uniform", uniform), ("sharp", sharp)):
-            fill = float((bind_c[:, None] * w0[:, :, None]).abs().amax(2).gt(skinning.SPARSE_BELOW).float().mean())
+            fill = float(skinning.sparse_support(bind_c, w0).float().mean())
             for shared in (False, True):
                 w = (w0[:1] if shared else w0).clone().requires_grad_(True)
                 b = bind_c[:1] if shared else bind_c

@@ -262,8 +262,16 @@ _GAP = 2  # zero pixels about each layer in the sparse renderer's atlas: a sampl
 @functools.lru_cache(maxsize=16)
 def _pixel_base(H: int, W: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """`(3, H·W)`: every pixel centre's `(x, y, 1)` in pixel coordinates (`transforms.pixel_grid`)."""
-    y, x = torch.meshgrid(torch.arange(H, dtype=dtype, device=device), torch.arange(W, dtype=dtype, device=device), indexing="ij")
-    return torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(H * W, dtype=dtype, device=device)])
+    xy = transforms.pixel_grid(H, W, dtype=dtype, device=device).reshape(H * W, 2).T  # (2, H·W)
+    return torch.cat([xy, torch.ones(1, H * W, dtype=dtype, device=device)])
+
+
+def sparse_support(bind: torch.Tensor, weights: torch.Tensor, below: float = SPARSE_BELOW) -> torch.Tensor:
+    """Where the "sparse" layout's layers count: bind `(B, C, H, W)`, weights `(B, m, H, W)` -> bool `(B, m, H, W)`, the
+    layer-pixels with |bind · w_j| > `below` in some channel (|w_j| · max_c |bind_c|: no layer is formed). Its mean is
+    the share of the dense layouts' samples the sparse one can keep."""
+    with torch.no_grad():
+        return weights.abs() * bind.abs().amax(1, keepdim=True) > below
 
 
 def _eq32_sparse(bind, weights, tinv, below):
@@ -283,6 +291,9 @@ def _eq32_sparse(bind, weights, tinv, below):
     B, C, H, W = bind.shape
     n, m = tinv.shape[1], tinv.shape[2]
     tinv = tinv.to(bind.dtype)
+    support = sparse_support(bind, weights, below)  # (B, m, H, W)
+    if support.float().mean() > SPARSE_MAX_FILL:  # (opaque images, early weights on a large character)
+        return _eq32_sum(bind, weights, tinv, "stacked", "source")
     base = _pixel_base(H, W, bind.dtype, bind.device)  # (3, H·W)
     layers = bind[:, None] * weights[:, :, None]  # (B, m, C, H, W)
     L = B * m
@@ -291,10 +302,6 @@ def _eq32_sparse(bind, weights, tinv, below):
     Ht, Wt = H + 2 * _GAP, W + 2 * _GAP
     Ha, Wa = rows * Ht, cols * Wt
     tinv_jn = tinv.transpose(1, 2).reshape(L * n, 2, 3)  # (B·m·n, 2, 3): joints outer, each layer's n poses together
-    with torch.no_grad():
-        support = layers.abs().amax(2) > below  # (B, m, H, W)
-    if support.float().mean() > SPARSE_MAX_FILL:  # (opaque images, early weights on a large character)
-        return _eq32_sum(bind, weights, tinv, "stacked", "source")
     with torch.no_grad():
         near = F.max_pool2d(F.pad(support.to(bind.dtype), (2, 2, 2, 2)), 3, 1).view(L, 1, H + 2, W + 2)  # pixel -1..H
         s = torch.tensor([2 / (W + 2), 2 / (H + 2)], dtype=bind.dtype, device=bind.device)

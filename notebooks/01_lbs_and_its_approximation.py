@@ -283,7 +283,7 @@ with torch.no_grad():
     dense = skinning.render_eq32(chars["bind"], sharp, tinv_c, layout="stacked")
     sparse = skinning.render_eq32(chars["bind"], sharp, tinv_c, layout="sparse")
     exact = skinning.render_eq32(chars["bind"], sharp, tinv_c, layout="sparse", sparse_below=0.0)
-kept = (chars["bind"][:, None] * sharp[:, :, None]).abs().amax(2).gt(skinning.SPARSE_BELOW).float().mean()
+kept = skinning.sparse_support(chars["bind"], sharp).float().mean()
 print(f"layer-pixels above {skinning.SPARSE_BELOW:g}: {100 * float(kept):.1f} %;  max |sparse - stacked| = "
       f"{float((sparse - dense).abs().max()):.1e} (threshold 0: {float((exact - dense).abs().max()):.1e})")
 assert float((sparse - dense).abs().max()) < sharp.shape[1] * skinning.SPARSE_BELOW  # check: the library's sparse renderer

@@ -15,5 +15,5 @@ for log in sorted(Path(sys.argv[1]).glob("*.log")):
     r = json.loads(lines[-1])
     prefix = "" if paint == "parts" else f"{paint}_"  # the benchmark names Dataset A's own paint without one
     keep = {k: v for k, v in r.items() if k.startswith(f"{prefix}character") or k in ("minutes", "threads")}
-    steps = [int(line.split(": ")[1].split(" steps")[0]) for line in log.read_text().splitlines() if line.startswith("per character")]
-    print(json.dumps({"renderer": arm, "paint": paint, "seed": seed, "character": seed + 7, "steps": steps[0] if steps else None, **keep}))
+    print(json.dumps({"renderer": arm, "paint": paint, "seed": seed, "character": seed + 7, "steps": r[f"{prefix}character_steps"][0],
+                      **keep}))
