@@ -36,7 +36,9 @@ CHECK_SAMPLES = 16  # other training samples on which the labellings' fit is com
 CHECK_STEPS = 60  # refine_transforms steps per labelling in that comparison (20 left a parts-paint rig's labels behind: round 30)
 TEACH_STEPS = 100  # Adam steps teaching Network A the kept labels (agreement 0.97 with labels unlike its own, 64²)
 TEACH_LR = 3e-3
-B_STEPS = 100  # Adam steps of Network B on the kept labels' reconstruction afterwards (`refit_network_b`; round 28)
+B_STEPS = 400  # Adam steps of Network B on the kept labels' reconstruction afterwards (`refit_network_b`), at most: 400
+# against 100 lowered the held-out L2 of six finished rigs by 1.6-7.4 % and the real footage's by 8.0 % (round 40); with a
+# time budget it stops where the event's time runs out (the three rounds left 35-44 s of their 90: round 39's runs)
 B_LR = 1e-3
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 CELL = 18.0  # pixels per fragment of `motion_clusters` (64²: 30-45 fragments a character)
@@ -237,25 +239,31 @@ def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_ST
     return float((got[fg] == target).float().mean())
 
 
-def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: float = B_LR) -> float:
+def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: float = B_LR, time_left=None) -> tuple:
     """`steps` Adam steps (an optimiser of its own) on Network B alone, on training batches `first`, `first + 1`, ... of
     one character (`batch_stack(k)` -> `(B, n+1, C, S, S)`), towards the reconstruction (Eq. 3.3) with the weights the rig
-    now gives held fixed: the kept labels' channels, a new one's among them, get motions fitted to their pixels.
-    Returns the last batch's loss."""
+    now gives held fixed: the kept labels' channels, a new one's among them, get motions fitted to their pixels. Rendered
+    as training renders ("sparse": the weights are fixed, so 1.2-1.9x faster a step on finished rigs at two threads).
+    `time_left()`: the seconds left (None: no limit); no step starts once it is <= 0. Returns `(the last batch's loss,
+    the steps taken)`."""
     net_b = rig.net_b
     opt = torch.optim.Adam(net_b.parameters(), lr=lr)
-    loss = torch.zeros(())
+    loss, done = torch.zeros(()), 0
     stack = batch_stack(first)
     w = rig_weights(rig, stack[:1, 0])  # (1, m, S, S) the rig's weights, one character's
     with torch.enable_grad():
         for k in range(steps):
+            if time_left is not None and time_left() <= 0:
+                break
             stack = batch_stack(first + k) if k else stack
-            out = skinning.render_eq32(stack[:1, 0], w, net_b(stack), check=False, composite=rig.composite)  # (B, n, C, S, S)
+            out = skinning.render_eq32(stack[:1, 0], w, net_b(stack), layout="sparse", check=False,
+                                       composite=rig.composite)  # (B, n, C, S, S)
             loss = procedure.l2(out, stack[:, 1:])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-    return float(loss.detach())
+            done += 1
+    return float(loss.detach()), done
 
 
 def rig_weights(rig, bind: torch.Tensor) -> torch.Tensor:
@@ -283,11 +291,12 @@ def after_training(rig, batch_stack, first: int, *, rounds: int = ROUNDS, b_step
     `SAMPLES` samples to fit the fragments' motions on and `CHECK_SAMPLES` more to judge on (a file with fewer repeats
     some). The regrouped labels replace the rig's where they fit the judging samples better (`motion_fit`): Network A is
     taught them, Network B's rows of each new channel become those of the old channel it came from, then Network B is
-    refitted (`refit_network_b`, `b_steps` steps; None: `B_STEPS`). `time_left()`: the seconds the event may still take
-    (None: no limit); a round starts only where one as long as the last still leaves time for the judging fit and for
-    the teaching and the refit (`CLOSING_SECONDS`). Returns what to log: both labellings' fit, the rounds, the share of
-    the character's pixels that changed channel, whether they were kept (`motion_kept`), the taught agreement and
-    Network B's last loss where kept, the seconds, and with `time_left` the seconds it left (`motion_time_left`)."""
+    refitted (`refit_network_b`, `b_steps` steps at most, fewer where `time_left` runs out; None: `B_STEPS`).
+    `time_left()`: the seconds the event may still take (None: no limit); a round starts only where one as long as the
+    last still leaves time for the judging fit and for the teaching and the refit (`CLOSING_SECONDS`). Returns what to
+    log: both labellings' fit, the rounds, the share of the character's pixels that changed channel, whether they were
+    kept (`motion_kept`), the taught agreement and Network B's last loss and steps where kept, the seconds, and with
+    `time_left` the seconds it left (`motion_time_left`)."""
     t0 = time.perf_counter()
     stacks, k = [], first
     while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
@@ -321,7 +330,7 @@ def after_training(rig, batch_stack, first: int, *, rounds: int = ROUNDS, b_step
     out = {"motion_fit_before": round(fit_before, 7), "motion_fit": round(fit_new, 7), "motion_rounds": done,
            "motion_changed": round(float((new[0] != before[0])[fg].float().mean()), 4), "motion_kept": fit_new < fit_before}
     if out["motion_kept"]:
-        out.update(_keep(rig, batch_stack, k, bind, new, origin, b_steps))
+        out.update(_keep(rig, batch_stack, k, bind, new, origin, b_steps, time_left))
     out["motion_seconds"] = round(time.perf_counter() - t0, 2)
     if time_left is not None:
         out["motion_time_left"] = round(time_left(), 2)
@@ -332,7 +341,8 @@ def after_training(rig, batch_stack, first: int, *, rounds: int = ROUNDS, b_step
     return out
 
 
-def _keep(rig, batch_stack, first: int, bind: torch.Tensor, labels: torch.Tensor, origin: torch.Tensor, b_steps) -> dict:
+def _keep(rig, batch_stack, first: int, bind: torch.Tensor, labels: torch.Tensor, origin: torch.Tensor, b_steps,
+          time_left=None) -> dict:
     """Make `rig` the rig of `labels (1, S, S)`: its kept settings, Network A taught the labels, Network B moving each
     channel as the channel `origin (m,)` names did (the transforms it started from), then refitted on batches `first`, ...
     Returns what to log."""
@@ -343,5 +353,6 @@ def _keep(rig, batch_stack, first: int, bind: torch.Tensor, labels: torch.Tensor
         reseeding.copy_joints(rig.net_b, None, moved, origin[moved].tolist())
     b_steps = B_STEPS if b_steps is None else b_steps
     if b_steps:
-        out["motion_b_loss"] = round(refit_network_b(rig, batch_stack, first, b_steps), 7)
+        loss, out["motion_b_steps"] = refit_network_b(rig, batch_stack, first, b_steps, time_left=time_left)
+        out["motion_b_loss"] = round(loss, 7)
     return out

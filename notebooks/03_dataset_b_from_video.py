@@ -231,9 +231,9 @@ else:
 # trained, on one draw of its samples. The motion event (`grouping.motion_clusters`, three rounds) regroups the channels
 # from fragments by their motions, and the judge keeps it: the leg has a thigh, a shin and a foot of their own. Its
 # held-out reconstruction MSE is worse, 3.05 → 4.28 × 10⁻³, and round 35 found why: teaching Network A hard labels takes
-# away the trained rig's soft blend at the joints (the rig's own labels, so taught, give 4.06), and Network B's refit is
-# short (300 steps more: 3.78). This clip has no ground truth for the parts. Each row: the bind frame, then the labels of
-# the rig trained and after the event.
+# away the trained rig's soft blend at the joints (the rig's own labels, so taught, give 4.06), and Network B's refit was
+# short (300 steps more: 3.78; the event now refits it up to 400 steps, round 40). This clip has no ground truth for the
+# parts. Each row: the bind frame, then the labels of the rig trained and after the event.
 
 # %%
 figure = Path(deeprig_lite.__file__).resolve().parent.parent / "results" / "own_character" / "pose2sim_motion_event.png"

@@ -178,10 +178,17 @@ def test_refit_network_b_fits_the_rig_s_weights_and_leaves_network_a_as_it_is():
     loss = lambda: float(procedure.l2(rig.procedure(stack).output, stack[:, 1:]))
     with torch.no_grad():
         start = loss()
-    grouping.refit_network_b(rig, lambda k: stack[4 * (k % 4):4 * (k % 4) + 4], 0, steps=40, lr=3e-3)
+    batches = lambda k: stack[4 * (k % 4):4 * (k % 4) + 4]
+    _, done = grouping.refit_network_b(rig, batches, 0, steps=40, lr=3e-3)
     with torch.no_grad():
-        assert loss() < 0.8 * start
+        assert done == 40 and loss() < 0.8 * start
     torch.testing.assert_close(rig.net_a.state_dict(), a_before, rtol=0, atol=0)
+    # with a time limit no step starts once it has run out: none where none is left, five where it runs out after five
+    b_before = {k: v.clone() for k, v in rig.net_b.state_dict().items()}
+    assert grouping.refit_network_b(rig, batches, 0, steps=40, time_left=lambda: 0.0)[1] == 0
+    torch.testing.assert_close(rig.net_b.state_dict(), b_before, rtol=0, atol=0)
+    clock = iter(range(5, -100, -1))
+    assert grouping.refit_network_b(rig, batches, 0, steps=40, time_left=lambda: next(clock))[1] == 5
 
 
 def test_teach_makes_network_a_give_the_labels_pixel_by_pixel(one_character):
