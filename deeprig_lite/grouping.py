@@ -19,9 +19,8 @@ round 25), `ROUNDS` times, each round's fragments cut anew from the last one's c
 rig's only where, with each labelling's transforms refitted, they explain poses they were not made on better: each pixel
 judged in the bind image by where its own channel's transform takes it (`motion_fit`), not by the rendered picture, whose
 error at overlapping joints favours the rig's own labels over the true parts (round 30). Then Network A is taught them
-pixel by pixel (soft where labels meet, so that the rig keeps a blend at its joints), Network B moves each new channel as
-the old one it came from, refitted, and the superpixels and the band's re-cut (which read colour) are off in that rig
-(`KEPT_SETTINGS`).
+pixel by pixel, Network B moves each new channel as the old one it came from, refitted, and the superpixels and the
+band's re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).
 """
 
 import itertools
@@ -37,9 +36,6 @@ CHECK_SAMPLES = 16  # other training samples on which the labellings' fit is com
 CHECK_STEPS = 60  # refine_transforms steps per labelling in that comparison (20 left a parts-paint rig's labels behind: round 30)
 TEACH_STEPS = 100  # Adam steps teaching Network A the kept labels (agreement 0.97 with labels unlike its own, 64²)
 TEACH_LR = 3e-3
-TEACH_SOFT = 1  # teaching's targets: the labels' shares in each pixel's 3x3 (hard labels: 0); replayed on ten kept
-# rigs and the footage, the held-out L2 after the refit 1.7-12 % lower than with hard labels (the footage 16 %), part mIoU level
-# (round 40)
 B_STEPS = 400  # Adam steps of Network B on the kept labels' reconstruction afterwards (`refit_network_b`), at most: 400
 # against 100 lowered the held-out L2 of six finished rigs by 1.6-7.4 % and the real footage's by 8.0 % (round 40); with a
 # time budget it stops where the event's time runs out (the three rounds left 35-44 s of their 90: round 39's runs)
@@ -224,21 +220,14 @@ def motion_fit(bind: torch.Tensor, labels: torch.Tensor, tinv: torch.Tensor, tar
         return float(own[:, :, _inside(bind)[0]].mean())
 
 
-def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_STEPS, lr: float = TEACH_LR,
-          soft: int = TEACH_SOFT) -> float:
+def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_STEPS, lr: float = TEACH_LR) -> float:
     """Adam steps on all of Network A (an optimiser of its own) towards `labels (1, S, S)` on the foreground of
-    `bind (1, C, S, S)`: cross-entropy through its softmax, against each pixel's share of every label in the
-    `(2 soft + 1)²` pixels about it (`soft` 0: the label itself). Soft at the boundaries, the taught weights keep a blend
-    there, as a trained rig's do. Returns the share of foreground pixels whose largest weight is their label afterwards."""
+    `bind (1, C, S, S)`: cross-entropy through its softmax. Returns the share of foreground pixels whose largest weight is
+    their label afterwards."""
     fg = _inside(bind)[0]  # (S, S)
-    m = net_a.config.m
     opt = torch.optim.Adam(net_a.parameters(), lr=lr)
-    if soft:
-        shares = F.avg_pool2d(procedure.one_hot(labels, m, bind.dtype), 2 * soft + 1, 1, soft, count_include_pad=False)
-        target = shares[0].permute(1, 2, 0)[fg]  # (F, m) each foreground pixel's shares
-    else:
-        target = labels[0][fg]  # (F,)
-    weight_logits = lambda: net_a.weight_logits(net_a.logits(bind)[:, :m], bind)  # (1, m, S, S) what the softmax reads
+    target = labels[0][fg]
+    weight_logits = lambda: net_a.weight_logits(net_a.logits(bind)[:, :net_a.config.m], bind)  # (1, m, S, S) what the softmax reads
     with torch.enable_grad():
         for _ in range(steps):
             loss = F.cross_entropy(weight_logits()[0].permute(1, 2, 0)[fg], target)
@@ -247,7 +236,7 @@ def teach(net_a, bind: torch.Tensor, labels: torch.Tensor, steps: int = TEACH_ST
             opt.step()
     with torch.no_grad():
         got = procedure.labels(weight_logits())[0]
-    return float((got[fg] == labels[0][fg]).float().mean())
+    return float((got[fg] == target).float().mean())
 
 
 def refit_network_b(rig, batch_stack, first: int, steps: int = B_STEPS, lr: float = B_LR, time_left=None) -> tuple:

@@ -1,10 +1,8 @@
-import copy
 import json
 import time
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from deeprig_lite import characters, grouping, metrics, procedure, recipes, runs, training, transforms
 
@@ -199,19 +197,11 @@ def test_teach_makes_network_a_give_the_labels_pixel_by_pixel(one_character):
     torch.manual_seed(0)
     net = NetworkA(m=15, segments=0.0)
     bind, labels = one_character["bind"][:1], one_character["parts"][:1].clamp_min(0)
-    hard = copy.deepcopy(net)
     agreement = grouping.teach(net, bind, labels, steps=150, lr=3e-3)
     fg = bind[0, 3] > 0.5
     got = net(bind).argmax(1)[0]
     assert agreement == pytest.approx(float((got[fg] == labels[0][fg]).float().mean()))
     assert agreement > 0.9
-    # soft targets (the default) keep a blend where labels meet; hard labels (soft=0) make the weights one-hot there too
-    assert grouping.teach(hard, bind, labels, steps=150, lr=3e-3, soft=0) > 0.9
-    edge = (F.max_pool2d(labels[None].float(), 3, 1, 1) != -F.max_pool2d(-labels[None].float(), 3, 1, 1))[0, 0] & fg
-    with torch.no_grad():
-        top_soft, top_hard = net(bind).amax(1)[0], hard(bind).amax(1)[0]
-    assert float(top_soft[edge].mean()) < float(top_hard[edge].mean()) - 0.1
-    assert float(top_soft[fg & ~edge].mean()) > 0.8
 
 
 def test_the_motion_event_needs_one_character_s_file():
