@@ -119,7 +119,7 @@ def main(argv=None):
               f"-> {100 * bound_ms / fwd_sparse:.2f} % of bandwidth")
         result[f"eq32_fwd_ms_{S}_sharp_sparse"] = round(fwd_sparse, 3)
         result[f"bandwidth_fraction_{S}_sparse"] = round(bound_ms / fwd_sparse, 4)
-    result["bandwidth_fraction"] = max(v for k, v in result.items() if k.startswith("bandwidth_fraction_") and k[-1].isdigit())
+    result["bandwidth_fraction"] = max(result[f"bandwidth_fraction_{S}"] for S in args.sizes)  # the dense forward's
     print(json.dumps(result))
 
 

@@ -5,7 +5,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 if os.environ.get("MALLOPT"):
     import ctypes
     libc = ctypes.CDLL("libc.so.6")
-    print("mallopt", libc.mallopt(-3, 1 << 30), libc.mallopt(-1, 1 << 31 - 1) if False else libc.mallopt(-1, 2**30))
+    print("mallopt", libc.mallopt(-3, 1 << 30), libc.mallopt(-1, 2**30))
 import deeprig_lite
 import torch
 from deeprig_lite import recipes, training, config as runtime

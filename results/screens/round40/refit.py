@@ -7,7 +7,6 @@ import deeprig_lite, torch
 from deeprig_lite import runs, training, grouping, procedure, skinning, config as runtime
 runtime.setup_torch(int(os.environ.get("T", "2")))
 extra = int(os.environ.get("EXTRA", "300"))
-rows = []
 for d in sys.argv[1:]:
     run = (glob.glob(d + "/character_*/") or [d])[0]
     rig, cfg = runs.load_run(run)
@@ -20,9 +19,8 @@ for d in sys.argv[1:]:
     row = {"run": d.split("/")[-1], "mse_kept": held_out(rig)}
     for layout in ("stacked", "sparse"):
         r = copy.deepcopy(rig)
-        orig = skinning.render_eq32
-        if layout == "sparse":
-            grouping.skinning.render_eq32 = lambda *a, **k: orig(*a, **{**k, "layout": "sparse"})
+        orig = skinning.render_eq32  # each arm's layout forced (the refit itself renders "sparse" from round 40 on)
+        grouping.skinning.render_eq32 = lambda *a, layout=layout, **k: orig(*a, **{**k, "layout": layout})
         t0 = time.perf_counter()
         grouping.refit_network_b(r, batch_stack, 100_000, steps=extra)
         row[f"s_per_step_{layout}"] = (time.perf_counter() - t0) / extra
