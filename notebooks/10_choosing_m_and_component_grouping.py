@@ -50,21 +50,24 @@ MOTION_SAMPLES = 12 if SMOKE else 48  # section 5: samples (of 4 poses each) of 
 
 # %%
 path = RESULTS / "choosing_m.json"
-if path.exists():
-    res = json.loads(path.read_text())
-    print("command:", res["command"], "| minutes per run:", res["minutes_per_run"], "| size:", res["size"])
-    keys = ["part_miou", "grouped_channels", "channels_carrying_mass", "unused_channels", "disconnected_channels", "recon_mse"]
-    print(f"{'':>6}" + "".join(f"{k[:16]:>18}" for k in keys))
-    for name, r in res["variants"].items():
-        print(f"{name:>6}" + "".join(f"{r[k]:18.4f}" for k in keys))
-    print(f"\nrule: {res['rule']}\n-> chooses m = {res['chosen_m']}; the characters have m* = {res['true_m']} parts")
+res = json.loads(path.read_text()) if path.exists() else None
+if res is not None and "seeds" in res:
+    print(f"commit {res['commit']} | recipe {res['recipe']} | {res['minutes_per_run']} min per run | {res['size']}² | seeds "
+          f"{res['seeds']} | {res['held_out']} held-out characters | {res['wall_minutes']} min wall")
+    keys = ["part_miou", "clothed_part_miou", "grouped_channels", "channels_carrying_mass", "unused_channels", "recon_mse"]
+    print(f"{'':>6}" + "".join(f"{k[:17]:>26}" for k in keys))
+    for name, v in res["variants"].items():  # mean (min-max over the seeds)
+        print(f"{name:>6}" + "".join(f"{v['mean'][k]:>10.4f} ({v['min'][k]:.4f}-{v['max'][k]:.4f})" for k in keys))
+    print(f"\nthe elbow rule: {res['rule']}\n  -> on the mean losses m = {res['chosen_m']}; seed by seed {res['chosen_m_per_seed']}")
+    print(f"the mass rule: {res['mass_rule']}\n  -> seed by seed {res['mass_rule_per_seed']}")
+    print(f"the best held-out part mIoU: m = {res['best_m_by_part_miou']}; the characters have m* = {res['true_m']} parts")
     for img in ("choosing_m_loss.png", "choosing_m_weights.png"):
         if (RESULTS / img).exists():
             fig, ax = plt.subplots(figsize=(8, 4.5))
             ax.imshow(mpimg.imread(RESULTS / img)); ax.set_axis_off()
             plt.show()
 else:
-    print(f"no committed results in {RESULTS}: run `python benchmarks/run_ablations.py --which m`")
+    print(f"no committed multi-seed results in {RESULTS}: run `python benchmarks/run_ablations.py --which m --seeds 0 1 2`")
 
 # %% [markdown]
 # ## 3. Disconnected components (Fig. 5-1), measured
@@ -97,7 +100,8 @@ run_ablations.main(["--which", "m", "--ms", *map(str, LIVE_MS), "--minutes", str
                     "--out", str(LIVE_OUT)])
 live = json.loads((LIVE_OUT / "choosing_m.json").read_text())
 # the m the script reports is its rule applied to the losses it recorded (not merely one of the m it tried)
-assert live["chosen_m"] == run_ablations.choose_m(LIVE_MS, [live["variants"][f"m={m}"]["recon_mse"] for m in LIVE_MS])
+assert live["chosen_m"] == run_ablations.choose_m(LIVE_MS, [live["variants"][f"m={m}"]["mean"]["recon_mse"] for m in LIVE_MS])
+assert live["mass_rule_per_seed"]["0"] == round(live["variants"][f"m={LIVE_MS[-1]}"]["seeds"]["0"]["channels_carrying_mass"])
 assert run_ablations.choose_m([5, 10, 15, 20], [1.0, 0.5, 0.3, 0.29]) == 15  # the rule on a clear elbow
 
 # %% [markdown]
@@ -191,13 +195,19 @@ assert fits["true parts"] < 0.8 * fits["forearm merged"]
 
 # %% [markdown]
 # ## Summary
-# - The sweep turns Fig. 5-2's qualitative procedure into numbers; the elbow rule needs no ground
-#   truth and is checked above against m* = 15.
+# - The sweep turns Fig. 5-2's qualitative procedure into numbers. In the committed one (commit `91d438d`, three seeds,
+#   5 minutes a run, results/ablations/README.md) part mIoU peaks at m = m* = 15 on every seed (0.90, against 0.50 at
+#   m = 10 and 0.78 at m = 20).
+# - **Both rules without ground truth get m wrong.** The elbow of the reconstruction loss picks m = 10 on every seed: ten
+#   channels that group parts reconstruct the poses as well as fifteen that isolate them (4.76 against 4.55 × 10⁻³). The
+#   count of channels carrying mass at m = 20 gives 16–19: the events after training give every spare channel a share.
+#   The loss does not see the parts, so a person should take m from the skeleton they want.
+# - Above the part count the spare channels split real parts: 3.2 split parts per character at m = 20, 0.6 at m = 15.
 # - Channels that take disconnected parts are counted by `disconnected_channels`.
 # - Motion groups pixels without colour: a pixel belongs with the channel whose motion brings the target's colour back
 #   (section 5); a channel that holds two parts is regrouped from fragments by their own motions
 #   (`grouping.motion_clusters`), kept where it fits the character's motion better.
 #
 # ## Exercises
-# 1. Use "channels carrying mass at a large m" as the rule instead: what does it give here?
+# 1. Rerun the sweep with m = 13 and 17 (`--ms 5 10 13 15 17 20`): does the elbow move, does part mIoU peak at 15?
 # 2. Which parts get grouped at m = 5? (Look at `per_part_iou` in `metrics.evaluate_weights`.)
