@@ -13,7 +13,9 @@ that do not (`characters.PAINTS`).
    painted in each of `--character-paints` and trained for `--minutes`: part mIoU of its weights, and the reconstruction MSE
    of its held-out poses against the true-parts ceiling (idealised weights and ground-truth transforms through the same
    renderer as the rig), and what motion alone labels with the true transforms (`motion_ceiling`: the reference for part
-   mIoU, `*_motion_ceiling_part_miou`). The mean over the characters, and the worst.
+   mIoU, `*_motion_ceiling_part_miou`). The mean over the characters, and the worst. Each trains as `deeprig-lite train
+   --data` does: on two processes of one thread where the machine has two cores or more (`training.auto_processes`;
+   `--set processes=1` for one, `*_processes` says which).
 In both, the rig PSNR on novel poses (`metrics.rig_error`): the learned weights (soft, and as a cut-out rig of their labels)
 and the idealised weights, each by exact LBS against the ground-truth render; `*_rig_psnr_gap` is idealised minus learned.
 Ends with one JSON line: `streaming_part_miou`, `clothed_streaming_part_miou`, `mono_streaming_part_miou`, ...,
@@ -202,14 +204,15 @@ def main(argv=None):
                 run = work / f"character_{c}_{name}"
                 shutil.rmtree(run, ignore_errors=True)
                 cfg = recipes.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
-                                          seed=args.seed, snapshot=False, **overrides)
+                                          seed=args.seed, snapshot=False, **{"processes": None, **overrides})  # as `train --data`
                 t0 = time.perf_counter()
                 r = training.train(cfg, run, quiet=True)
                 t_train = time.perf_counter() - t0
                 fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
                 fig["motion_ceiling"] = motion_ceiling(data, cfg.test_fraction, args.seed)[1]
                 rigf = character_rig_figures(r["rig"], S, seed, 32 * args.poses, paint)
-                rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train})
+                rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train,
+                             "processes": json.loads((run / "config.json").read_text())["processes"]})
                 print(f"per character {c} (seed {seed}), {name}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
                       f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}), "
                       f"motion with the true transforms labels {fig['motion_ceiling']:.3f}; rig PSNR {rigf['rig_psnr']:.2f} dB "
@@ -224,7 +227,8 @@ def main(argv=None):
                         f"{key}_mse_ratio": round(sum(r["mse"] / r["ceiling_mse"] for r in rows) / len(rows), 2),
                         f"{key}_grouped": round(mean("grouped"), 2), **{f"{key}_{k}": round(mean(k), 2) for k in RIG_KEYS},
                         f"{key}_rig_psnr_gap": round(mean("ideal_psnr") - mean("rig_psnr"), 2),
-                        f"{key}_steps": [r["steps"] for r in rows], f"{key}_seconds": round(max(r["seconds"] for r in rows), 1)})
+                        f"{key}_steps": [r["steps"] for r in rows], f"{key}_seconds": round(max(r["seconds"] for r in rows), 1),
+                        f"{key}_processes": [r["processes"] for r in rows]})
     res["seconds"] = round(time.perf_counter() - t_all, 1)
     if not args.out:
         shutil.rmtree(work, ignore_errors=True)

@@ -169,6 +169,7 @@ def _cmd_train(args) -> int:
     for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling", "paint", "poses"):
         if getattr(args, k) is not None:
             fields[k] = getattr(args, k)
+    fields["processes"] = args.processes  # None: training.auto_processes
     try:
         cfg = recipes.TrainConfig(**fields)
         res = training.train(cfg, args.out, resume=args.resume, quiet=args.quiet)
@@ -356,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true",
                    help="continue the run in --out (killed, stopped or finished) to the budget given now; with the same budget a "
                         "finished run is kept as it is")
+    t.add_argument("--processes", type=int, help="training processes on this machine, each with its share of the cores and of "
+                                                 "a step's samples (DistributedDataParallel; default: 2 for one character's "
+                                                 "file on a CPU of 2 or more cores, else 1)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
 

@@ -158,7 +158,10 @@ class TrainConfig:
     checkpoint_every: int = 25  # steps between checkpoints (and at every epoch end)
     snapshot: bool = True  # per-epoch snapshot images
     device: str | None = None  # None: CUDA when present
-    threads: int | None = None  # None: the config module's policy
+    threads: int | None = None  # None: the config module's policy (with `processes` > 1: each process its share of the cores)
+    processes: int | None = 1  # training processes on this machine, one model each (DistributedDataParallel), every
+    # step's batch_size samples split between them; > 1 is started by `training.train` itself (under torchrun: leave it at
+    # 1); None: `training.auto_processes` (2 for one character's file on a CPU of 2 or more cores, the CLI's default)
     extra: dict = field(default_factory=dict)  # free-form notes (e.g. the command line)
 
     def __post_init__(self):
@@ -211,6 +214,8 @@ class TrainConfig:
             raise ValueError(f"m must be >= 1, got {self.m}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.processes is not None and (self.processes < 1 or self.batch_size % self.processes):
+            raise ValueError(f"processes must be >= 1 and divide batch_size ({self.batch_size}), got {self.processes}")
         if self.epochs < 1 or self.steps_per_epoch < 1:
             raise ValueError("epochs and steps_per_epoch must be >= 1")
         if self.lr <= 0 or not math.isfinite(self.lr):

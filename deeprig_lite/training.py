@@ -25,8 +25,10 @@ step budget a run of 6 steps resumed to 12 is the straight run of 12, bit for bi
 decides where the switches fall, so it is the same recipe, not the same bits. A finished run resumed with no more
 budget keeps what its end made.
 
-Several processes: under `torchrun --nproc_per_node=N` the same entry point runs DistributedDataParallel (gloo on CPU,
-NCCL on GPU), each rank with its own data shard and seed; rank 0 writes the files.
+Several processes: with `processes` = N (or under `torchrun --nproc_per_node=N`) the run is DistributedDataParallel (gloo
+on CPU, NCCL on GPU), each rank with its own data shard and seed and batch_size / N of a step's samples; rank 0 writes
+the files. On two CPU cores two processes of one thread each take more steps a minute than one of two threads: the
+small operators of a per-character step do not split well over threads (results/benchmarks.md, round 41).
 """
 
 import copy
@@ -35,7 +37,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +61,9 @@ class Batches:
 
     def __init__(self, cfg: recipes.TrainConfig, rank: int = 0, world: int = 1):
         self.cfg, self.rank, self.world = cfg, rank, world
+        if cfg.batch_size % world:
+            raise ValueError(f"batch_size {cfg.batch_size} does not split over {world} processes")
+        self.per_rank = cfg.batch_size // world  # a step's samples on this rank
         if cfg.data:
             arrays = dataset.load(cfg.data)
             N = arrays["bind"].shape[0]
@@ -69,7 +74,7 @@ class Batches:
             self.tensors = dataset.to_tensors(arrays)
             self.test = dataset.to_tensors(arrays, test)
             self.size, self.n = arrays["bind"].shape[1], arrays["targets"].shape[1]
-            self.steps_per_epoch = max(1, math.ceil(len(self.train) / cfg.batch_size))
+            self.steps_per_epoch = max(1, math.ceil(len(self.train) / self.per_rank))
             self.has_gt = "parts" in arrays
             self.meta = arrays["meta"]
             binds = self.tensors["bind"][self.train]
@@ -79,7 +84,7 @@ class Batches:
             self.char_cfg = characters.CharacterConfig(size=cfg.size, n=cfg.n, alpha=cfg.alpha, coupling=cfg.coupling,
                                                        distal=cfg.distal, background=cfg.background, paint=cfg.paint,
                                                        poses=cfg.poses)
-            self.stream = characters.StreamingDatasetA(cfg.batch_size, self.char_cfg, seed=cfg.seed, rank=rank)
+            self.stream = characters.StreamingDatasetA(self.per_rank, self.char_cfg, seed=cfg.seed, rank=rank)
             # held-out characters: a seed the stream never uses
             self.test = characters.generate(cfg.test_samples, self.char_cfg, seed=10_000_019 + cfg.seed)
             self.steps_per_epoch = cfg.steps_per_epoch
@@ -100,7 +105,7 @@ class Batches:
         if cfg.data:
             epoch, k = divmod(step, self.steps_per_epoch)
             perm = np.random.default_rng([cfg.seed, self.rank, epoch]).permutation(len(self.train))
-            idx = self.train[perm[k * cfg.batch_size:(k + 1) * cfg.batch_size]]
+            idx = self.train[perm[k * self.per_rank:(k + 1) * self.per_rank]]
             b = {key: self.tensors[key][idx] for key in ("bind", "targets")}
             if small:
                 shrink = lambda x: F.interpolate(x.flatten(0, -4), size=(small, small), mode="bilinear", antialias=True,
@@ -109,7 +114,7 @@ class Batches:
             return b
         if small:
             c = {**self.char_cfg.to_dict(), "size": small}
-            return characters.generate(cfg.batch_size, characters.CharacterConfig(**c), seed=self.stream.batch_seed(step))
+            return characters.generate(self.per_rank, characters.CharacterConfig(**c), seed=self.stream.batch_seed(step))
         return self.stream.batch(step)
 
 
@@ -176,6 +181,71 @@ def dist_info() -> tuple:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
 
 
+def auto_processes(cfg: recipes.TrainConfig) -> int:
+    """The processes a run with `processes=None` trains on: 2 for a file of one character's poses (the per-character
+    regime) on a CPU of at least 2 cores, where nobody chose the threads (`threads`, `DEEPRIG_THREADS`); else 1. Measured on
+    the 2-core machine: per character two processes of one thread took 1.21-1.48x the steps of one of two threads;
+    the stream gains nothing (results/benchmarks.md, round 41)."""
+    from . import config as runtime
+
+    chosen = cfg.threads or os.environ.get("DEEPRIG_THREADS", "").strip()
+    if chosen or not cfg.data or cfg.batch_size % 2 or runtime.available_cores() < 2 or runtime.device(cfg.device).type != "cpu":
+        return 1
+    return 2 if Batches(cfg).one_character else 1
+
+
+def _free_port() -> int:
+    """A TCP port on localhost that nothing listens on now (for the processes' rendezvous)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank(rank: int, world: int, port: int, cfg: recipes.TrainConfig, out_dir, resume: bool, quiet: bool, evaluate_fn) -> None:
+    """One of `train_processes`' processes: torchrun's environment for rank `rank`, then the run."""
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    train(cfg, out_dir, resume=resume, quiet=quiet, evaluate_fn=evaluate_fn)
+
+
+def train_processes(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool = False, evaluate_fn=None) -> dict:
+    """`train` on `cfg.processes` processes of this machine (started here, DistributedDataParallel), each with its share of
+    the cores unless `cfg.threads` says otherwise; returns what `train` returns, read back from the run's last checkpoint.
+    A process that fails stops the others, and the error names it (its traceback is on stderr)."""
+    import multiprocessing
+
+    from . import config as runtime
+
+    cfg = cfg.resolved()
+    world = cfg.processes
+    cfg = replace(cfg, threads=cfg.threads or max(1, runtime.available_cores() // world))
+    ctx = multiprocessing.get_context("spawn")
+    port = _free_port()
+    procs = [ctx.Process(target=_rank, args=(r, world, port, cfg, str(out_dir), resume, quiet, evaluate_fn)) for r in range(world)]
+    for p in procs:
+        p.start()
+    first = None  # the first process seen to fail (the others may fail after it, waiting for it)
+    try:
+        while first is None and any(p.is_alive() for p in procs):
+            first = next((r for r, p in enumerate(procs) if p.exitcode not in (None, 0)), None)
+            time.sleep(0.2)
+    finally:
+        for p in procs:  # one process failed (or this one was interrupted): the others would wait for it for ever
+            if p.is_alive():
+                p.terminate()
+            p.join()
+    first = first if first is not None else next((r for r, p in enumerate(procs) if p.exitcode != 0), None)
+    if first is not None:
+        raise TrainingError(f"training process {first} of {world} failed (exit code {procs[first].exitcode}; its error is "
+                            f"above); the last good checkpoint is kept in {Path(out_dir) / 'checkpoints'}")
+    ck = runs.load_checkpoint(Path(out_dir) / "checkpoints" / "last.pt")
+    rig, _ = runs.load_run(out_dir)
+    return {"history": ck["history"] + list(ck.get("after", [])), "run_dir": str(out_dir), "step": ck["step"],
+            "stopped": ck.get("stopped", "done"), "rig": rig}
+
+
 def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool = False, evaluate_fn=None) -> dict:
     """Train a rig; returns `{"history": [...], "run_dir": path, "step": last step, "stopped": why, "rig": the rig kept}`.
 
@@ -187,8 +257,12 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     from . import viz
 
     cfg = cfg.resolved()
-    evaluate_fn = evaluate_fn or part_quality
     rank, world = dist_info()
+    if cfg.processes is None:
+        cfg = replace(cfg, processes=auto_processes(cfg) if world == 1 else 1)
+    if cfg.processes > 1 and world == 1:
+        return train_processes(cfg, out_dir, resume=resume, quiet=quiet, evaluate_fn=evaluate_fn)
+    evaluate_fn = evaluate_fn or part_quality
     distributed = world > 1
     if cfg.threads:
         runtime.setup_torch(cfg.threads)
@@ -410,9 +484,12 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             out_of_time = bool(flag.item())
         end_of_epoch = step % spe == 0 or step == total or out_of_time
-        # (every rank of a distributed run evaluates at every epoch's end: they must agree on when)
-        evaluate = end_of_epoch and (cfg.max_minutes is None or distributed or not history or out_of_time or step >= total
+        evaluate = end_of_epoch and (cfg.max_minutes is None or not history or out_of_time or step >= total
                                      or time.perf_counter() - last_eval >= EVAL_EVERY_S)
+        if distributed and end_of_epoch and cfg.max_minutes is not None:  # the ranks' clocks differ: all evaluate where one is due
+            flag = torch.tensor([float(evaluate)], device=device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            evaluate = bool(flag.item())
         if evaluate:
             last_eval = time.perf_counter()
             with phase("epoch end"):
@@ -473,9 +550,16 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
 
     time_left = None if cfg.max_minutes is None else \
         (lambda: 60 * cfg.max_minutes - (seconds_before + time.perf_counter() - t_start))  # seconds of the budget left
+    # a distributed run's events run on the first rank alone, on whole steps' samples as one process draws them, with the
+    # cores the other ranks of this machine leave idle while they wait for its rig (first_ranks)
+    lead = not distributed or rank == 0
+    events_data = data if not distributed else Batches(cfg) if lead else None
+    if distributed and lead and int(os.environ.get("LOCAL_WORLD_SIZE", world)) == world:
+        runtime.setup_torch(min(runtime.available_cores(), torch.get_num_threads() * world))
+    events_batch = lambda k: stack_of(events_data.batch(k)).to(device)  # noqa: E731
     if cfg.events.splits or cfg.events.recuts:
-        events = refinement.after_training(kept, cfg, lambda k: stack_of(data.batch(k)).to(device), total, time_left, say)
-        if distributed:  # each rank split on its own batches: all keep the first rank's rig
+        events = refinement.after_training(kept, cfg, events_batch, total, time_left, say) if lead else None
+        if distributed:  # all keep the first rank's rig
             events = first_ranks(events)
             events.update({k: [tuple(p) for p in events[k]] for k in ("final_splits", "final_recuts")})
         if say is not None:
@@ -485,9 +569,10 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             final_model = kept.state_dict()
         events["events_seconds"] = round(time.perf_counter() - t_events, 2)
     if cfg.events.motion and data.one_character:  # a file of one character's poses: regroup its weights by them
-        moved = grouping.after_training(kept, lambda k: stack_of(data.batch(k)).to(device), total,
-                                        time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS), say=say)
-        if distributed:  # each rank regrouped on its own samples: all keep the first rank's rig
+        moved = grouping.after_training(kept, events_batch, total, say=say,
+                                        time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS)) \
+            if lead else None
+        if distributed:  # all keep the first rank's rig
             moved = first_ranks(moved)
         if distributed and moved["motion_kept"]:
             grouping.use_kept_settings(kept)

@@ -102,6 +102,13 @@ def test_train_resume_on_the_command_line_after_a_step_budget(tmp_path, small_ev
     assert cli.main([*args, "--max-steps", "6", "--resume"]) == 0
     assert "max_steps=6 reached after 6 steps" in capsys.readouterr().out.splitlines()[-1]
     assert [e["step"] for e in losses(tmp_path / "run")] == list(range(1, 7))
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["processes"] == 1  # the stream trains on one (auto)
+
+
+def test_train_s_processes_must_split_a_step_s_samples(tmp_path, capsys):
+    args = ["train", "--stream", "--out", str(tmp_path / "run"), "--size", "16", "--batch-size", "4", "--max-steps", "1", "--quiet"]
+    assert cli.main([*args, "--processes", "3"]) == 2
+    assert "processes must be >= 1 and divide batch_size (4), got 3" in capsys.readouterr().err
 
 
 def test_a_time_budget_counts_the_time_already_trained(tmp_path):

@@ -192,17 +192,18 @@ def test_two_cpu_ranks_hold_identical_parameters(tmp_path, options):
 
 
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
-def test_two_cpu_ranks_keep_the_first_rank_s_rig_after_their_final_splits(tmp_path):
-    # rank 1 changes its rig before its final splits (as splits on its own batches would): both must keep rank 0's
+def test_the_first_rank_runs_the_final_splits_and_the_other_ranks_take_its_rig(tmp_path):
+    # the final splits change rank 0's rig (and note which ranks ran them): rank 1 must not run them, and must keep rank 0's rig
     diverge = """_final_splits = refinement.final_splits
 def _diverging(rig, *args, **kwargs):
-    if os.environ["RANK"] == "1":
-        with torch.no_grad():
-            rig.net_a.weights_out.bias[0] -= 50.0
+    open(sys.argv[1] + f"/splits_ran_on_{os.environ['RANK']}", "w").close()
+    with torch.no_grad():
+        rig.net_a.weights_out.bias[0] -= 50.0
     return _final_splits(rig, *args, **kwargs)
 refinement.final_splits = _diverging"""
-    _, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{dict(SMALL, events=dict(splits=2, recuts=0))!r}", port=29535,
-                                                prelude=diverge)
+    out, ((p0, _), (p1, _)) = _train_on_two_ranks(tmp_path, f"epochs=1, seed=1, **{dict(SMALL, events=dict(splits=2, recuts=0))!r}",
+                                                  port=29535, prelude=diverge)
+    assert sorted(f.name for f in out.glob("splits_ran_on_*")) == ["splits_ran_on_0"]
     assert torch.equal(p0, p1)
 
 
@@ -217,6 +218,62 @@ def test_ranks_with_different_clocks_follow_one_schedule_under_a_time_budget(tmp
         tmp_path, f"epochs=10_000, seed=1, max_minutes=0.3, reseed=dict(every=2, until=0.5), ema=0.9, **{SMALL!r}", port=29534,
         prelude=fast_clock, timeout=120)
     assert s0 == s1 > 10 and torch.equal(p0, p1)  # the same steps, the same averaged rig
+
+
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
+def test_processes_started_by_train_are_torchrun_s_ranks_and_return_the_kept_rig(tmp_path):
+    # `processes=2` starts the two ranks itself: the same parameters as torchrun's two ranks with the same config
+    config = dict(epochs=1, seed=1, **SMALL)
+    _, ((p0, s0), _) = _train_on_two_ranks(tmp_path, f"**{config!r}", port=29537)
+    r = training.train(recipes.TrainConfig(**config, processes=2, threads=1), tmp_path / "spawned", quiet=True)
+    flat = torch.cat([p.detach().flatten() for p in r["rig"].parameters()])
+    assert r["step"] == s0 == 4 and torch.equal(flat, p0)
+    saved = json.loads((tmp_path / "spawned" / "config.json").read_text())
+    assert saved["world_size"] == 2 and saved["processes"] == 2
+    assert [h["step"] for h in r["history"]] == [4] and r["stopped"] == "done"
+    assert not r["rig"].training  # the kept rig, read back from the run's checkpoint, as `runs.load_run` gives it
+
+
+def test_a_step_s_samples_are_split_between_the_processes():
+    cfg = recipes.TrainConfig(**SMALL).resolved()
+    one, half = training.Batches(cfg), training.Batches(cfg, rank=1, world=2)
+    assert one.batch(0)["bind"].shape[0] == 4 and half.batch(0)["bind"].shape[0] == 2
+    assert not torch.equal(half.batch(0)["bind"], training.Batches(cfg, rank=0, world=2).batch(0)["bind"])  # each its own draw
+    with pytest.raises(ValueError, match="batch_size 4 does not split over 3 processes"):
+        training.Batches(cfg, rank=0, world=3)
+    with pytest.raises(ValueError, match="processes must be >= 1 and divide batch_size"):
+        recipes.TrainConfig(**SMALL, processes=3).resolved()
+
+
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
+def test_a_process_that_fails_stops_the_others_and_is_named(tmp_path):
+    # a file of 2 samples, 1 held out: rank 1 has no training sample and fails; rank 0 would wait for it for ever
+    f = tmp_path / "two.npz"
+    characters.make_dataset_a(f, 2, characters.CharacterConfig(size=16, n=2), seed=0, quiet=True)
+    t0 = time.perf_counter()
+    with pytest.raises(runs.TrainingError, match="training process 1 of 2 failed"):
+        training.train(recipes.TrainConfig(**{**SMALL, "data": str(f), "test_fraction": 0.5}, processes=2, threads=1),
+                       tmp_path / "run", quiet=True)
+    assert time.perf_counter() - t0 < 120
+
+
+def test_auto_processes_are_two_for_one_character_s_file_on_two_cores_where_nobody_chose_the_threads(tmp_path, monkeypatch):
+    from deeprig_lite import config
+
+    one, many = tmp_path / "one.npz", tmp_path / "many.npz"
+    characters.make_dataset_a(one, 6, characters.CharacterConfig(size=16, n=2), seed=0, quiet=True, same_character=True)
+    characters.make_dataset_a(many, 6, characters.CharacterConfig(size=16, n=2), seed=0, quiet=True)
+    monkeypatch.delenv("DEEPRIG_THREADS", raising=False)
+    monkeypatch.setattr(config, "available_cores", lambda: 2)
+    auto = lambda **kw: training.auto_processes(recipes.TrainConfig(**{**SMALL, "processes": None, **kw}).resolved())  # noqa: E731
+    assert auto(data=str(one)) == 2
+    assert auto(data=str(many)) == 1 and auto() == 1  # several characters, the stream: one process
+    assert auto(data=str(one), threads=1) == 1 and auto(data=str(one), batch_size=3) == 1
+    monkeypatch.setenv("DEEPRIG_THREADS", "1")
+    assert auto(data=str(one)) == 1
+    monkeypatch.delenv("DEEPRIG_THREADS")
+    monkeypatch.setattr(config, "available_cores", lambda: 1)
+    assert auto(data=str(one)) == 1
 
 
 def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
