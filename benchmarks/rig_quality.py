@@ -36,7 +36,7 @@ from pathlib import Path
 import deeprig_lite  # noqa: F401  (thread policy before torch)
 import torch
 
-from deeprig_lite import characters, dataset, grouping, metrics, procedure, recipes, skinning, training, transforms
+from deeprig_lite import characters, dataset, grouping, metrics, procedure, recipes, runs, skinning, training, transforms
 from deeprig_lite.config import SMOKE
 
 
@@ -212,7 +212,7 @@ def main(argv=None):
                 fig["motion_ceiling"] = motion_ceiling(data, cfg.test_fraction, args.seed)[1]
                 rigf = character_rig_figures(r["rig"], S, seed, 32 * args.poses, paint)
                 rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train,
-                             "processes": json.loads((run / "config.json").read_text())["processes"]})
+                             "processes": runs.read_config(run).processes})
                 print(f"per character {c} (seed {seed}), {name}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
                       f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}), "
                       f"motion with the true transforms labels {fig['motion_ceiling']:.3f}; rig PSNR {rigf['rig_psnr']:.2f} dB "

@@ -403,6 +403,12 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         lock_b, lock_mask = epoch < cfg.lock_b_epochs, epoch < cfg.lock_mask_epochs
         return [*(rig.net_b.parameters() if lock_b else []), *(rig.net_a.mask_parameters() if lock_mask else [])]
 
+    def any_rank(flag: bool) -> bool:
+        """Whether `flag` holds on any rank (every rank gets the same answer)."""
+        shared = torch.tensor([float(flag)], device=device)
+        dist.all_reduce(shared, op=dist.ReduceOp.MAX)
+        return bool(shared.item())
+
     def run_progress(seconds):
         """`progress_at` this step, begun after `seconds` of training (the ranks agree on it)."""
         progress = progress_at(step, seconds)
@@ -480,16 +486,12 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         bar.set_postfix(post)
         out_of_time = cfg.max_minutes is not None and seconds_before + elapsed > 60 * cfg.max_minutes - reserve
         if distributed and cfg.max_minutes is not None:  # every rank stops at the same step
-            flag = torch.tensor([float(out_of_time)], device=device)
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            out_of_time = bool(flag.item())
+            out_of_time = any_rank(out_of_time)
         end_of_epoch = step % spe == 0 or step == total or out_of_time
         evaluate = end_of_epoch and (cfg.max_minutes is None or not history or out_of_time or step >= total
                                      or time.perf_counter() - last_eval >= EVAL_EVERY_S)
         if distributed and end_of_epoch and cfg.max_minutes is not None:  # the ranks' clocks differ: all evaluate where one is due
-            flag = torch.tensor([float(evaluate)], device=device)
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            evaluate = bool(flag.item())
+            evaluate = any_rank(evaluate)
         if evaluate:
             last_eval = time.perf_counter()
             with phase("epoch end"):
