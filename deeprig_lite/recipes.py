@@ -64,12 +64,13 @@ RECIPES = {
 }
 # what a recipe does differently on a dataset file (one character, many epochs) than on the stream of fresh characters:
 # no size curriculum, splits by blamed error (every event is at full size there), untaught, never undone, re-seeding
-# until half the run, no moving average, after training not the colour events but the motion event, on a file of one
-# character's poses: the channels regrouped from fragments by their motions (`grouping`; results/rig_quality.md, rounds
-# 34-35), and no pooling gate (round 29: level there, the motion event decides which pixels go together)
+# until half the run, no moving average, no pooling gate (round 29: level there, the motion event decides which pixels
+# go together), and after training, on a file of one character's poses, first the motion event (the channels regrouped
+# from fragments by their motions, `grouping`; results/rig_quality.md, rounds 34-35), then the stream's colour events,
+# kept only where the character's motion judges their labels better (`grouping.judged_change`, round 42)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0, a_gate=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
-                           events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=1))}
+                           events=dict(motion=1))}
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 # from the thesis's recipe to ours, one addition at a time (each row keeps the ones before it): the rungs notebook 06 and
 # `benchmarks/run_ablations.py --which ladder` train at one budget; the last rung is the `parts` recipe on the stream

@@ -8,7 +8,10 @@ After training, in up to `ROUNDS` rounds (`after_training`), each on `BATCHES` f
   (`recut_candidates`); then the splits again, for a channel the re-cuts left dead.
 Network B is not changed. And in eval mode the kept rig gives each pixel of a boundary between two channels to the
 neighbouring channel nearest it in colour (`band_recut`, `model.RigModel.attachment_weights`).
-These read the bind image's colours: they need parts that differ in colour.
+These read the bind image's colours: they need parts that differ in colour. On one character's file they run after the
+motion event, on one sample of it (the events read only the bind image and Network A), and are kept only where the
+character's motion judges their labels better (`grouping.judged_change`, `training.train`); on a file of several
+characters they do not run.
 """
 
 import copy
@@ -26,16 +29,22 @@ ROUNDS = 5  # rounds of the events, each on fresh batches, while one changes the
 SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with the splits on ...
 RECUT_SECONDS = 20.0  # ... and this much earlier with the re-cuts on ...
 ROUND_SECONDS = 15.0  # ... and this much more for each further round (the events took 15-28 s on 64 characters at 64²)
+FILE_SECONDS = 30.0  # ... and on one character's file this much for its rounds on one sample and their judge by its motion
+# (`grouping.judged_change`: Network B refitted 200 steps, two fits; 28 s at one thread on finished rigs)
 BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gains most; a third adds nothing)
 BAND_MARGIN = 3e-3  # a band pixel moves only to a channel this much nearer in colour (squared RGB) than its own (round 29)
 
 
 def seconds_needed(cfg) -> float:
     """Seconds a time budget keeps for the colour events after training of a resolved `recipes.TrainConfig` (0 where they
-    are off; the motion event's, on a file, are `grouping.SECONDS`: `training.event_reserve`)."""
+    are off): on the stream its rounds on 64 fresh characters each, on a file (`cfg.data`, one character's poses: the
+    events read one sample) `FILE_SECONDS` for them and their judge. The motion event's, on a file, are
+    `grouping.SECONDS` (`training.event_reserve`)."""
     e = cfg.events
     if not (e.splits or e.recuts):
         return 0.0
+    if cfg.data:
+        return FILE_SECONDS
     return SPLIT_SECONDS * bool(e.splits) + RECUT_SECONDS * bool(e.recuts) + ROUND_SECONDS * (ROUNDS - 1)
 
 
@@ -55,6 +64,8 @@ def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) 
     for rnd in range(ROUNDS):
         t_round = time.perf_counter()
         stacks = torch.cat([batch_stack(first + BATCHES * rnd + k) for k in range(BATCHES)])
+        if torch.equal(stacks[:, 0], stacks[:1, 0].expand_as(stacks[:, 0])):  # one character's poses: the events read only
+            stacks = stacks[:1]  # the bind image and Network A, so one sample is all of them (the same means, 1/64 the time)
         if say is not None:
             say(f"events after training, round {rnd + 1}, on {len(stacks)} fresh characters (splits {e.splits}, "
                 f"re-cuts {e.recuts}) ...")

@@ -165,15 +165,17 @@ def part_quality(weights: torch.Tensor, test: dict) -> dict:
     return {k: r[k] for k in ("part_miou", "grouped_channels", "split_parts", "disconnected_channels")}
 
 
-def event_reserve(cfg: recipes.TrainConfig) -> float:
+def event_reserve(cfg: recipes.TrainConfig, one_character: bool = True) -> float:
     """Seconds a time budget (`max_minutes`, of a resolved config) keeps free for what follows training: the kept rig's closing
-    evaluation and checkpoint (FINAL_EVAL_SECONDS) and the events after training where they are on
-    (`refinement.seconds_needed`), at most 15 % of the budget; with the motion event (`events.motion`, on a file) its
-    `grouping.SECONDS` more, at most 15 % of the budget again."""
+    evaluation and checkpoint (FINAL_EVAL_SECONDS) and the colour events after training where they run
+    (`refinement.seconds_needed`), at most 15 % of the budget; with the motion event (`events.motion`) its `grouping.SECONDS`
+    more, at most 15 % of the budget again. `one_character`: whether a file (`cfg.data`) holds one character's poses; on a
+    file of several characters neither event runs."""
     if cfg.max_minutes is None:
         return 0.0
-    motion = min(grouping.SECONDS, 9.0 * cfg.max_minutes) if cfg.events.motion else 0.0
-    return min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes) + motion
+    one = one_character or not cfg.data
+    motion = min(grouping.SECONDS, 9.0 * cfg.max_minutes) if cfg.events.motion and cfg.data and one_character else 0.0
+    return min(FINAL_EVAL_SECONDS + (refinement.seconds_needed(cfg) if one else 0.0), 9.0 * cfg.max_minutes) + motion
 
 
 def dist_info() -> tuple:
@@ -420,7 +422,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         return progress
 
     t_start = time.perf_counter()
-    reserve = event_reserve(cfg)
+    reserve = event_reserve(cfg, data.one_character)
     # a time budget far below the epoch budget: count steps without a misleading total, show the time left
     time_bound = cfg.max_minutes is not None and cfg.max_steps is None and total > 100_000
     bar = tqdm(total=None if time_bound else total, initial=step, desc="train", unit="step",
@@ -524,7 +526,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
 
     end_state = copy.deepcopy(training_state(step))  # what a resume continues from: the state before the events
     # the events after training on the rig kept, on batches the run has not drawn (the stream's next ones)
-    kept, t_events, events = averaged(), time.perf_counter(), {}
+    kept, events = averaged(), {}
     if ck is not None and ck.get("finished") and not trained:  # resumed with no more to train: keep what its end made
         if ck["kept"].get("settings"):
             grouping.use_kept_settings(kept)
@@ -559,20 +561,13 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     if distributed and lead and int(os.environ.get("LOCAL_WORLD_SIZE", world)) == world:
         runtime.setup_torch(min(runtime.available_cores(), torch.get_num_threads() * world))
     events_batch = lambda k: stack_of(events_data.batch(k)).to(device)  # noqa: E731
-    if cfg.events.splits or cfg.events.recuts:
-        events = refinement.after_training(kept, cfg, events_batch, total, time_left, say) if lead else None
-        if distributed:  # all keep the first rank's rig
-            events = first_ranks(events)
-            events.update({k: [tuple(p) for p in events[k]] for k in ("final_splits", "final_recuts")})
-        if say is not None:
-            say(f"  splits (copy, source) {events['final_splits'] or 'none'}, re-cuts {events['final_recuts'] or 'none'}; "
-                f"{time.perf_counter() - t_events:.0f} s")
-        if events["final_splits"] or events["final_recuts"]:
-            final_model = kept.state_dict()
-        events["events_seconds"] = round(time.perf_counter() - t_events, 2)
-    if cfg.events.motion and data.one_character:  # a file of one character's poses: regroup its weights by them
+    one = data.one_character  # a file of one character's poses: its motion regroups the rig and judges the colour events
+    colour = bool(cfg.events.splits or cfg.events.recuts) and (not cfg.data or one)  # (not run on a file of several characters)
+    colour_seconds = FINAL_EVAL_SECONDS if not (colour and one and cfg.max_minutes) else \
+        min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes)  # what the motion event leaves them
+    if cfg.events.motion and one:
         moved = grouping.after_training(kept, events_batch, total, say=say,
-                                        time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS)) \
+                                        time_left=None if time_left is None else (lambda: time_left() - colour_seconds)) \
             if lead else None
         if distributed:  # all keep the first rank's rig
             moved = first_ranks(moved)
@@ -581,6 +576,30 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         events.update(moved)
         if moved["motion_kept"]:
             final_model, final_from = kept.state_dict(), "motion relabelling"
+    if colour:  # the colour events: on the stream as they are, on one character kept only where its motion says they fit
+        t_colour = time.perf_counter()
+        if lead:
+            before = copy.deepcopy(kept.state_dict()) if one else None
+            # (on one character, batches the motion event did not read: it reads from `total` up to ~400 batches on)
+            colour_events = refinement.after_training(kept, cfg, events_batch, total + 1_000 * one, time_left, say)
+            if one and (colour_events["final_splits"] or colour_events["final_recuts"]):
+                colour_events.update(grouping.judged_change(
+                    kept, before, events_batch, total + 2_000,
+                    time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS)))
+        else:
+            colour_events = None
+        if distributed:  # all keep the first rank's rig
+            colour_events = first_ranks(colour_events)
+            colour_events.update({k: [tuple(p) for p in colour_events[k]] for k in ("final_splits", "final_recuts")})
+        changed = (colour_events["final_splits"] or colour_events["final_recuts"]) and colour_events.get("colour_kept", True)
+        if say is not None:
+            say(f"  splits (copy, source) {colour_events['final_splits'] or 'none'}, re-cuts {colour_events['final_recuts'] or 'none'}"
+                f"{'' if 'colour_kept' not in colour_events else ', kept' if changed else ', not kept: they fit its motion worse'}; "
+                f"{time.perf_counter() - t_colour:.0f} s")
+        if changed:
+            final_model = kept.state_dict()
+        colour_events["events_seconds"] = round(time.perf_counter() - t_colour, 2)
+        events.update(colour_events)
     if final_model is not None or cfg.a_band or events:  # the figures of the rig kept and the events' log, where they are not the
         # last ones evaluated
         rec, _ = evaluated(kept.eval(), band=True)

@@ -20,7 +20,9 @@ def test_recipes_fill_only_what_was_not_given():
             for d, u in ((None, None), ("x.npz", None), ("x.npz", 0.9))] == [0.8, 0.5, 0.9]
     # on a file: the recipe's values for files, the rest of the recipe as in the stream
     on_file = TrainConfig(recipe="parts", data="x.npz").resolved()
-    assert (on_file.small_size, on_file.ema, on_file.reseed.source, on_file.reseed.teach, on_file.events.splits) == (0, 0.0, "blame", 0, 0)
+    assert (on_file.small_size, on_file.ema, on_file.reseed.source, on_file.reseed.teach) == (0, 0.0, "blame", 0)
+    assert (on_file.events.motion, on_file.events.splits, on_file.events.recuts) == (1, 3, 12)  # the motion event, then the
+    # colour events (judged by the character's motion: training.train)
     assert (on_file.b_read_size, on_file.a_band, on_file.reseed.every, on_file.composite) == (32, 4, 50, "normalized")
     parts = TrainConfig(recipe="parts").resolved()
     assert (parts.events.splits, parts.events.recuts, parts.events.weak_share, parts.events.merge_ratio) == (3, 12, 0.03, 1.5)

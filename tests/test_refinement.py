@@ -313,11 +313,13 @@ def test_a_time_budget_keeps_room_for_the_events_after_training():
     assert training.event_reserve(recipes.TrainConfig(max_minutes=1.0).resolved()) == 9.0
     assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0, events=recipes.Events(recuts=0)).resolved()) == want - refinement.RECUT_SECONDS
     assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 10.0  # no events: the closing
-    on_file = recipes.TrainConfig(max_minutes=10.0, data="x.npz")  # per character: the closing evaluation's 10 s and the motion event's
-    # with the motion event its own seconds beyond that, at most 15 % of the budget again
-    assert training.event_reserve(on_file.resolved()) == 10.0 + grouping.SECONDS == 100.0
+    on_file = recipes.TrainConfig(max_minutes=10.0, data="x.npz")  # per character: the closing evaluation's 10 s, the colour
+    # events' on one sample with their judge, and the motion event's own seconds beyond that, at most 15 % of the budget again
+    assert training.event_reserve(on_file.resolved()) == 10.0 + refinement.FILE_SECONDS + grouping.SECONDS == 130.0
     assert training.event_reserve(dataclasses.replace(on_file, max_minutes=1.0).resolved()) == 9.0 + 9.0
-    assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(motion=0)).resolved()) == 10.0
+    assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(motion=0)).resolved()) == 10.0 + refinement.FILE_SECONDS
+    assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(splits=0, recuts=0)).resolved()) == 10.0 + grouping.SECONDS
+    assert training.event_reserve(on_file.resolved(), one_character=False) == 10.0  # a file of several characters: neither event
     assert training.event_reserve(recipes.TrainConfig().resolved()) == 0.0  # no budget
 
 
