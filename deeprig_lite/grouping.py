@@ -283,6 +283,16 @@ def rig_weights(rig, bind: torch.Tensor) -> torch.Tensor:
     return w[0] if isinstance(w, tuple) else w
 
 
+def _samples(batch_stack, first: int, count: int) -> tuple:
+    """`count` samples from training batches `first`, `first + 1`, ... (`batch_stack(k)` -> `(B, n+1, C, S, S)`) as one stack
+    `(count, n+1, C, S, S)`, and the first batch not read."""
+    stacks, k = [], first
+    while sum(len(s) for s in stacks) < count:
+        stacks.append(batch_stack(k))
+        k += 1
+    return torch.cat(stacks)[:count], k
+
+
 def rig_start(rig, stack: torch.Tensor) -> tuple:
     """What the motion event starts from: the weights `rig` (`model.RigModel`) gives the bind image of one character's
     samples `stack (N, n+1, C, S, S)` now (`rig_weights`), `(1, m, S, S)`, and Network B's inverse transforms of each
@@ -307,11 +317,7 @@ def after_training(rig, batch_stack, first: int, *, rounds: int = ROUNDS, b_step
     kept (`motion_kept`), the taught agreement and Network B's last loss and steps where kept, the seconds, and with
     `time_left` the seconds it left (`motion_time_left`)."""
     t0 = time.perf_counter()
-    stacks, k = [], first
-    while sum(len(s) for s in stacks) < SAMPLES + CHECK_SAMPLES:
-        stacks.append(batch_stack(k))
-        k += 1
-    stack = torch.cat(stacks)[:SAMPLES + CHECK_SAMPLES]  # (N, n+1, C, S, S)
+    stack, k = _samples(batch_stack, first, SAMPLES + CHECK_SAMPLES)  # (N, n+1, C, S, S)
     bind = stack[:1, 0]
     if not torch.equal(stack[:, 0], bind.expand_as(stack[:, 0])):
         raise ValueError("the motion event regroups one character: the batches' bind images differ")
@@ -362,11 +368,7 @@ def judged_change(rig, before: dict, batch_stack, first: int, b_steps: int | Non
     t0, was_training = time.perf_counter(), rig.training
     old = copy.deepcopy(rig)
     old.load_state_dict(before)
-    stacks, k = [], first
-    while sum(len(s) for s in stacks) < CHECK_SAMPLES:
-        stacks.append(batch_stack(k))
-        k += 1
-    stack = torch.cat(stacks)[:CHECK_SAMPLES]  # (N, n+1, C, S, S)
+    stack, k = _samples(batch_stack, first, CHECK_SAMPLES)  # (N, n+1, C, S, S)
 
     def fit(r):
         r.eval()

@@ -63,9 +63,11 @@ def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) 
 
     for rnd in range(ROUNDS):
         t_round = time.perf_counter()
-        stacks = torch.cat([batch_stack(first + BATCHES * rnd + k) for k in range(BATCHES)])
+        stacks = batch_stack(first + BATCHES * rnd)
         if torch.equal(stacks[:, 0], stacks[:1, 0].expand_as(stacks[:, 0])):  # one character's poses: the events read only
             stacks = stacks[:1]  # the bind image and Network A, so one sample is all of them (the same means, 1/64 the time)
+        else:
+            stacks = torch.cat([stacks] + [batch_stack(first + BATCHES * rnd + k) for k in range(1, BATCHES)])
         if say is not None:
             say(f"events after training, round {rnd + 1}, on {len(stacks)} fresh characters (splits {e.splits}, "
                 f"re-cuts {e.recuts}) ...")

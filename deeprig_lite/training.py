@@ -173,9 +173,15 @@ def event_reserve(cfg: recipes.TrainConfig, one_character: bool = True) -> float
     file of several characters neither event runs."""
     if cfg.max_minutes is None:
         return 0.0
-    one = one_character or not cfg.data
     motion = min(grouping.SECONDS, 9.0 * cfg.max_minutes) if cfg.events.motion and cfg.data and one_character else 0.0
-    return min(FINAL_EVAL_SECONDS + (refinement.seconds_needed(cfg) if one else 0.0), 9.0 * cfg.max_minutes) + motion
+    return closing_reserve(cfg, one_character) + motion
+
+
+def closing_reserve(cfg: recipes.TrainConfig, one_character: bool = True) -> float:
+    """The part of `event_reserve` (a time budget's, of a resolved config) for the closing evaluation and the colour events:
+    what the motion event leaves them."""
+    colour = refinement.seconds_needed(cfg) if one_character or not cfg.data else 0.0
+    return min(FINAL_EVAL_SECONDS + colour, 9.0 * cfg.max_minutes)
 
 
 def dist_info() -> tuple:
@@ -563,8 +569,8 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     events_batch = lambda k: stack_of(events_data.batch(k)).to(device)  # noqa: E731
     one = data.one_character  # a file of one character's poses: its motion regroups the rig and judges the colour events
     colour = bool(cfg.events.splits or cfg.events.recuts) and (not cfg.data or one)  # (not run on a file of several characters)
-    colour_seconds = FINAL_EVAL_SECONDS if not (colour and one and cfg.max_minutes) else \
-        min(FINAL_EVAL_SECONDS + refinement.seconds_needed(cfg), 9.0 * cfg.max_minutes)  # what the motion event leaves them
+    colour_seconds = closing_reserve(cfg) if colour and one and cfg.max_minutes else FINAL_EVAL_SECONDS  # what the motion
+    # event leaves them
     if cfg.events.motion and one:
         moved = grouping.after_training(kept, events_batch, total, say=say,
                                         time_left=None if time_left is None else (lambda: time_left() - colour_seconds)) \
