@@ -22,14 +22,11 @@ error at overlapping joints favours the rig's own labels over the true parts (ro
 pixel by pixel, Network B moves each new channel as the old one it came from, refitted, and the superpixels and the
 band's re-cut (which read colour) are off in that rig (`KEPT_SETTINGS`).
 
-The same judge decides the colour events after it (`refinement`, the stream's splits and re-cuts): `judged_change` keeps
-their labels only where, with Network B refitted for them, they fit the character's motion better than the labels
-before them. Where a character's colours name its parts they gain (replayed on ten finished rigs in the parts paint: part
-mIoU +0.074 unjudged, +0.045 judged); where they do not (clothes, one colour) the judge declines nearly all (eight
-clothed rigs −0.033 unjudged, −0.002 judged; six mono −0.079 and 0; round 42).
+The colour events after it (`refinement`, the stream's splits and re-cuts) run only where the bind image shows that its
+colours name the rig's parts (`refinement.colour_names_parts`). This judge cannot pick them: with Network B refitted for
+their labels it kept about half of their gain in the parts paint (round 42), as it ranks a +0.15 gain with a −0.14 loss.
 """
 
-import copy
 import itertools
 import time
 
@@ -47,8 +44,6 @@ B_STEPS = 400  # Adam steps of Network B on the kept labels' reconstruction afte
 # against 100 lowered the held-out L2 of six finished rigs by 1.6-7.4 % and the real footage's by 8.0 % (round 40); with a
 # time budget it stops where the event's time runs out (the three rounds left 35-44 s of their 90: round 39's runs)
 B_LR = 1e-3
-JUDGE_B_STEPS = 200  # Network B's refit for the labels of a change that `judged_change` judges, at most (a new channel
-# starts from its source's motion: judged from it, 60 refinement steps kept too few of the colour events' good splits)
 KEPT_SETTINGS = {"a_segments": 0.0, "a_band": 0}  # what the rig kept by the event is made with
 CELL = 18.0  # pixels per fragment of `motion_clusters` (64²: 30-45 fragments a character)
 STEPS = 30  # refine_transforms steps fitting each fragment's motion
@@ -354,38 +349,6 @@ def after_training(rig, batch_stack, first: int, *, rounds: int = ROUNDS, b_step
             f"{'kept' if out['motion_kept'] else 'not kept'}; {out['motion_seconds']:.0f} s")
     rig.train(was_training)
     return out
-
-
-def judged_change(rig, before: dict, batch_stack, first: int, b_steps: int | None = None, time_left=None) -> dict:
-    """Judge a change made to one character's rig (`model.RigModel`, changed in place: the colour events after the motion
-    event, `training.train`) by the character's motion. Network B is refitted for the changed rig's labels
-    (`refit_network_b`, `b_steps` steps at most, None: `JUDGE_B_STEPS`, on the batches after the judging ones: a new
-    channel starts with its source's motion). Then both rigs' labels are judged on `CHECK_SAMPLES` training samples
-    (batches `first`, `first + 1`, ...; `motion_fit`, each from its own rig's transforms). The change is kept where its
-    labels fit better; otherwise `rig` gets `before` (its state dict before the change) back. `time_left()`: the seconds
-    it may still take (None: no limit); the refit stops where the second fit would no longer fit in them. Returns what
-    to log: `colour_fit_before`, `colour_fit`, `colour_kept`, Network B's steps and the seconds."""
-    t0, was_training = time.perf_counter(), rig.training
-    old = copy.deepcopy(rig)
-    old.load_state_dict(before)
-    stack, k = _samples(batch_stack, first, CHECK_SAMPLES)  # (N, n+1, C, S, S)
-
-    def fit(r):
-        r.eval()
-        w, tinv = rig_start(r, stack)  # (1, m, S, S), (N, n, m, 2, 3)
-        return motion_fit(stack[:1, 0], procedure.labels(w), tinv, stack[:, 1:], w.shape[1], composite=r.composite)
-
-    fits = [fit(old)]
-    t_fit = time.perf_counter() - t0  # the refit leaves as long for the second fit
-    _, done = refit_network_b(rig, batch_stack, k, JUDGE_B_STEPS if b_steps is None else b_steps,
-                              time_left=None if time_left is None else (lambda: time_left() - t_fit))
-    fits.append(fit(rig))
-    kept = fits[1] < fits[0]
-    if not kept:
-        rig.load_state_dict(before)
-    rig.train(was_training)
-    return {"colour_fit_before": round(fits[0], 7), "colour_fit": round(fits[1], 7), "colour_kept": kept, "colour_b_steps": done,
-            "colour_judge_seconds": round(time.perf_counter() - t0, 2)}
 
 
 def _keep(rig, batch_stack, first: int, bind: torch.Tensor, labels: torch.Tensor, origin: torch.Tensor, b_steps,

@@ -67,7 +67,7 @@ RECIPES = {
 # until half the run, no moving average, no pooling gate (round 29: level there, the motion event decides which pixels
 # go together), and after training, on a file of one character's poses, first the motion event (the channels regrouped
 # from fragments by their motions, `grouping`; results/rig_quality.md, rounds 34-35), then the stream's colour events,
-# kept only where the character's motion judges their labels better (`grouping.judged_change`, round 42)
+# where its bind image shows that its colours name the rig's parts (`refinement.colour_names_parts`, round 43)
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0, a_gate=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
                            events=dict(motion=1))}

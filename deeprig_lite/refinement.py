@@ -9,9 +9,11 @@ After training, in up to `ROUNDS` rounds (`after_training`), each on `BATCHES` f
 Network B is not changed. And in eval mode the kept rig gives each pixel of a boundary between two channels to the
 neighbouring channel nearest it in colour (`band_recut`, `model.RigModel.attachment_weights`).
 These read the bind image's colours: they need parts that differ in colour. On one character's file they run after the
-motion event, on one sample of it (the events read only the bind image and Network A), and are kept only where the
-character's motion judges their labels better (`grouping.judged_change`, `training.train`); on a file of several
-characters they do not run.
+motion event, on one sample of it (the events read only the bind image and Network A), and only where the bind image
+shows that its colours name the rig's parts (`colour_names_parts`): it is painted flat, one hue a channel (a cuff or a
+face puts two hues in one part, a photograph many), and every two neighbouring channels differ in colour (a sleeve over
+the upper arm and the forearm puts two channels of one colour side by side). On a file of several characters they do
+not run.
 """
 
 import copy
@@ -29,16 +31,23 @@ ROUNDS = 5  # rounds of the events, each on fresh batches, while one changes the
 SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with the splits on ...
 RECUT_SECONDS = 20.0  # ... and this much earlier with the re-cuts on ...
 ROUND_SECONDS = 15.0  # ... and this much more for each further round (the events took 15-28 s on 64 characters at 64²)
-FILE_SECONDS = 30.0  # ... and on one character's file this much for its rounds on one sample and their judge by its motion
-# (`grouping.judged_change`: Network B refitted 200 steps, two fits; 28 s at one thread on finished rigs)
+FILE_SECONDS = 8.0  # ... and on one character's file this much for its rounds on one sample (2-4 s at two threads)
 BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gains most; a third adds nothing)
+COLOUR_STEP = 0.05  # two channels differ in colour where their median straight colours (RGB in [0, 1]) lie this far apart
+NAMES_PARTS = 0.95  # ... and a character's colours name the rig's parts where that holds on this share of the boundary
+# between its channels (`colour_share`; round 43, 60 finished per-character rigs: 1.00 on all 18 in the parts paint,
+# 0.56-0.86 clothed, 0.11-0.58 in one colour; patterned 0.80-1.00 and the pose2sim video 0.82-1.00) ...
+FLAT_SHARE, FLAT = 0.65, 0.007  # ... in a character painted flat: 65 % of its pixels within this of their channel's hue
+# (`hue_spread`; the share where the rigs of the two paints lay furthest apart, round 43: 0.0011-0.0048 on the 18 in the
+# parts paint, 0.0103-0.0959 on the first five in the patterned paint, whose parts are of two colours, 0.013-0.101 on
+# three more; 0.021-0.026 on five of the pose2sim video)
 BAND_MARGIN = 3e-3  # a band pixel moves only to a channel this much nearer in colour (squared RGB) than its own (round 29)
 
 
 def seconds_needed(cfg) -> float:
     """Seconds a time budget keeps for the colour events after training of a resolved `recipes.TrainConfig` (0 where they
     are off): on the stream its rounds on 64 fresh characters each, on a file (`cfg.data`, one character's poses: the
-    events read one sample) `FILE_SECONDS` for them and their judge. The motion event's, on a file, are
+    events read one sample) `FILE_SECONDS`. The motion event's, on a file, are
     `grouping.SECONDS` (`training.event_reserve`)."""
     e = cfg.events
     if not (e.splits or e.recuts):
@@ -80,6 +89,65 @@ def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) 
         if not (made_r or recut_r) or (time_left is not None and time_left() < 1.25 * (time.perf_counter() - t_round)):
             break
     return {"final_splits": made, "final_recuts": recut, "final_rounds": rounds}
+
+
+def _channel_medians(values: torch.Tensor, lab: torch.Tensor, m: int) -> torch.Tensor:
+    """Each channel's median of per-pixel `values (B, K, S, S)` over its pixels of `lab (B, S, S)` (-1: none) -> `(B, m, K)`
+    (inf for a channel without pixels)."""
+    member = lab.flatten(1)[:, None] == torch.arange(m, device=lab.device)[None, :, None]  # (B, m, S·S)
+    masked = values.flatten(2)[:, None].masked_fill(~member[:, :, None], math.inf)  # (B, m, K, S·S)
+    middle = ((member.sum(2) - 1).clamp_min(0) // 2)[:, :, None, None].expand(-1, -1, values.shape[1], 1)  # (B, m, K, 1)
+    return masked.sort(3).values.gather(3, middle)[..., 0]
+
+
+def _labelled_colours(bind: torch.Tensor, weights: torch.Tensor) -> tuple:
+    """`(lab (B, S, S)` the labels inside the character and -1 outside, `colour (B, 3, S, S)` straight)."""
+    inside = procedure.bind_foreground(bind[:, None])[:, 0] > 0.5  # (B, S, S)
+    lab = torch.where(inside, procedure.labels(weights), -1)
+    return lab, procedure.straight_colours(bind) if bind.shape[1] == 4 else bind[:, :3]
+
+
+def colour_share(bind: torch.Tensor, weights: torch.Tensor, step: float = COLOUR_STEP) -> torch.Tensor:
+    """How far each character's colours tell the channels of its weights apart: the share of the boundary between its
+    channels (the pairs of 4-neighbour pixels inside the character whose labels differ) that lies between two channels
+    whose median straight colours differ by more than `step`. 1 where every two neighbouring channels differ in colour
+    (each part its own paint), under 1 where one colour spans a boundary (a garment over two parts, one colour for all),
+    0 with no boundary. bind `(B, 4, S, S)` premultiplied (or opaque RGB), weights `(B, m, S, S)` -> `(B,)`."""
+    B, m = weights.shape[:2]
+    lab, colour = _labelled_colours(bind, weights)  # (B, S, S), (B, 3, S, S)
+    median = _channel_medians(colour, lab, m)  # (B, m, 3)
+    apart = (median[:, :, None] - median[:, None]).norm(dim=-1) > step  # (B, m, m)
+    between, boundary = lab.new_zeros(B), lab.new_zeros(B)
+    batch = torch.arange(B, device=lab.device)[:, None, None]
+    for a, b in ((lab[:, :, 1:], lab[:, :, :-1]), (lab[:, 1:], lab[:, :-1])):  # right and lower neighbours
+        edge = (a >= 0) & (b >= 0) & (a != b)  # (B, S, S-1) or (B, S-1, S)
+        between = between + (edge & apart[batch, a.clamp_min(0), b.clamp_min(0)]).flatten(1).sum(1)
+        boundary = boundary + edge.flatten(1).sum(1)
+    return between / boundary.clamp_min(1)
+
+
+def hue_spread(bind: torch.Tensor, weights: torch.Tensor, share: float = FLAT_SHARE) -> torch.Tensor:
+    """How far each character is from flat paint, one hue a channel: the distance from its channel's median chromaticity
+    (the straight colour over r + g + b: the hue and saturation, not the brightness) that `share` of the character's pixels
+    stay within. A part painted one colour whose brightness a texture or shading varies keeps it near 0; a part of two
+    colours (a cuff, a face) or a photograph's pixels raise it. bind `(B, 4, S, S)` premultiplied (or opaque RGB), weights
+    `(B, m, S, S)` -> `(B,)`."""
+    m = weights.shape[1]
+    lab, colour = _labelled_colours(bind, weights)  # (B, S, S), (B, 3, S, S)
+    chroma = colour / colour.sum(1, keepdim=True).clamp_min(1e-3)  # (B, 3, S, S)
+    median = _channel_medians(chroma, lab, m)  # (B, m, 3)
+    own = torch.gather(median, 1, lab.clamp_min(0).flatten(1)[..., None].expand(-1, -1, 3))  # (B, S·S, 3)
+    off = (chroma.flatten(2).transpose(1, 2) - own).norm(dim=-1).masked_fill(lab.flatten(1) < 0, math.nan)  # (B, S·S)
+    return off.nanquantile(share, dim=1)
+
+
+def colour_names_parts(bind: torch.Tensor, weights: torch.Tensor) -> dict:
+    """Whether each character's bind image shows that its colours name the parts of its weights, which the colour events
+    assume: it is painted flat (`hue_spread` at most `FLAT`) and every two neighbouring channels differ in colour
+    (`colour_share` at least `NAMES_PARTS`). bind `(B, 4, S, S)`, weights `(B, m, S, S)` -> `{"colour_share": (B,),
+    "hue_spread": (B,), "names_parts": (B,) bool}`."""
+    share, spread = colour_share(bind, weights), hue_spread(bind, weights)
+    return {"colour_share": share, "hue_spread": spread, "names_parts": (share >= NAMES_PARTS) & (spread <= FLAT)}
 
 
 def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tuple(i / 20 for i in range(2, 19)),

@@ -567,7 +567,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     if distributed and lead and int(os.environ.get("LOCAL_WORLD_SIZE", world)) == world:
         runtime.setup_torch(min(runtime.available_cores(), torch.get_num_threads() * world))
     events_batch = lambda k: stack_of(events_data.batch(k)).to(device)  # noqa: E731
-    one = data.one_character  # a file of one character's poses: its motion regroups the rig and judges the colour events
+    one = data.one_character  # a file of one character's poses: its motion regroups the rig
     colour = bool(cfg.events.splits or cfg.events.recuts) and (not cfg.data or one)  # (not run on a file of several characters)
     colour_seconds = closing_reserve(cfg) if colour and one and cfg.max_minutes else FINAL_EVAL_SECONDS  # what the motion
     # event leaves them
@@ -582,25 +582,30 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         events.update(moved)
         if moved["motion_kept"]:
             final_model, final_from = kept.state_dict(), "motion relabelling"
-    if colour:  # the colour events: on the stream as they are, on one character kept only where its motion says they fit
+    if colour:  # the colour events: on the stream as they are, on one character where its bind image shows that its colours
+        # name the rig's parts
         t_colour = time.perf_counter()
         if lead:
-            before = copy.deepcopy(kept.state_dict()) if one else None
-            # (on one character, batches the motion event did not read: it reads from `total` up to ~400 batches on)
-            colour_events = refinement.after_training(kept, cfg, events_batch, total + 1_000 * one, time_left, say)
-            if one and (colour_events["final_splits"] or colour_events["final_recuts"]):
-                colour_events.update(grouping.judged_change(
-                    kept, before, events_batch, total + 2_000,
-                    time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS)))
+            gate = {}
+            if one:  # (batches the motion event did not read: it reads from `total` up to ~400 batches on)
+                bind = events_batch(total + 1_000)[:1, 0]  # (1, C, S, S)
+                read = refinement.colour_names_parts(bind, grouping.rig_weights(kept.eval(), bind))
+                gate = {"colour_share": round(float(read["colour_share"][0]), 4), "hue_spread": round(float(read["hue_spread"][0]), 5),
+                        "colour_names_parts": bool(read["names_parts"][0])}
+            colour_events = refinement.after_training(kept, cfg, events_batch, total + 1_000 * one, time_left, say) \
+                if gate.get("colour_names_parts", True) else {"final_splits": [], "final_recuts": [], "final_rounds": 0}
+            colour_events.update(gate)
         else:
             colour_events = None
         if distributed:  # all keep the first rank's rig
             colour_events = first_ranks(colour_events)
             colour_events.update({k: [tuple(p) for p in colour_events[k]] for k in ("final_splits", "final_recuts")})
-        changed = (colour_events["final_splits"] or colour_events["final_recuts"]) and colour_events.get("colour_kept", True)
+        changed = bool(colour_events["final_splits"] or colour_events["final_recuts"])
         if say is not None:
-            say(f"  splits (copy, source) {colour_events['final_splits'] or 'none'}, re-cuts {colour_events['final_recuts'] or 'none'}"
-                f"{'' if 'colour_kept' not in colour_events else ', kept' if changed else ', not kept: they fit its motion worse'}; "
+            say("  the colour events: not run, the bind image's colours do not name the rig's parts (colour share "
+                f"{colour_events['colour_share']:.2f}, hue spread {colour_events['hue_spread']:.4f})"
+                if not colour_events.get("colour_names_parts", True) else
+                f"  splits (copy, source) {colour_events['final_splits'] or 'none'}, re-cuts {colour_events['final_recuts'] or 'none'}; "
                 f"{time.perf_counter() - t_colour:.0f} s")
         if changed:
             final_model = kept.state_dict()

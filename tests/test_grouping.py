@@ -1,11 +1,10 @@
-import copy
 import json
 import time
 
 import pytest
 import torch
 
-from deeprig_lite import characters, grouping, metrics, procedure, recipes, refinement, runs, training, transforms
+from deeprig_lite import characters, grouping, metrics, procedure, recipes, runs, training, transforms
 
 from helpers import SMALL, benchmark
 
@@ -264,79 +263,6 @@ def test_a_file_of_many_characters_skips_the_motion_event_and_the_colour_events(
     records = [json.loads(line) for line in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
     assert records and not any("motion_kept" in r or "final_splits" in r for r in records)  # no motion to judge them by
     assert torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["kept"]["from"] == "last step"
-
-
-@pytest.mark.parametrize("better", [True, False])
-def test_judged_change_keeps_a_change_only_where_its_labels_fit_the_motion_better(one_character, monkeypatch, better):
-    from deeprig_lite.model import RigModel
-
-    monkeypatch.setattr(grouping, "CHECK_SAMPLES", 4)
-    torch.manual_seed(0)
-    rig = RigModel(recipes.TrainConfig(size=64, n=4, m=15).resolved()).eval()
-    stack = torch.cat([one_character["bind"][:, None], one_character["targets"]], 1)[:8]  # (8, n+1, C, S, S)
-    before = copy.deepcopy(rig.state_dict())
-    own = procedure.labels(grouping.rig_weights(rig, stack[:1, 0]))
-    with torch.no_grad():  # the change: channel 3 takes pixels from the others
-        rig.net_a.weights_out.bias[3] += 3.0
-    changed = copy.deepcopy(rig.state_dict())
-    new = procedure.labels(grouping.rig_weights(rig, stack[:1, 0]))
-    assert (new != own).any()
-    judged = []
-
-    def fits(bind, labels, *a, **k):  # the judge's verdict: the rig before the change is judged first
-        judged.append(labels)
-        return 1.0 if len(judged) == 1 else 0.5 if better else 2.0
-
-    monkeypatch.setattr(grouping, "motion_fit", fits)
-    out = grouping.judged_change(rig, before, lambda k: stack[4 * (k % 2):4 * (k % 2) + 4], 0, b_steps=3)
-    assert out["colour_kept"] is better and out["colour_b_steps"] == 3 and out["colour_fit"] == (0.5 if better else 2.0)
-    assert torch.equal(judged[0], own) and torch.equal(judged[1], new)  # each rig judged by its own labels
-    state = rig.state_dict()
-    if better:  # the change kept, Network B refitted for it, Network A as the change left it
-        assert all(torch.equal(state[k], changed[k]) for k in state if k.startswith("net_a."))
-        assert any(not torch.equal(state[k], changed[k]) for k in state if k.startswith("net_b."))
-    else:  # the rig as it was before the change, exactly
-        assert all(torch.equal(state[k], before[k]) for k in state)
-    calls = []  # no time: no refit step, yet both judged
-    monkeypatch.setattr(grouping, "motion_fit", lambda *a, **k: calls.append(1) or 1.0)
-    out = grouping.judged_change(rig, before, lambda k: stack[4 * (k % 2):4 * (k % 2) + 4], 0, b_steps=3, time_left=lambda: 0.0)
-    assert out["colour_b_steps"] == 0 and len(calls) == 2 and out["colour_kept"] is False  # a tie keeps the rig as it was
-
-
-@pytest.mark.parametrize("better", [True, False])
-def test_a_per_character_run_keeps_its_colour_events_only_where_the_character_s_motion_judges_them_better(tmp_path, monkeypatch,
-                                                                                                             better):
-    order = []
-    monkeypatch.setattr(grouping, "after_training", lambda *a, **k: order.append("motion") or {"motion_kept": False})
-
-    def colour(rig, cfg, batch_stack, first, time_left=None, say=None):  # the wiring only (the events are tested on their own)
-        order.append("colour")
-        with torch.no_grad():
-            rig.net_a.weights_out.bias[0] += 3.0
-        return {"final_splits": [(1, 0)], "final_recuts": [], "final_rounds": 1}
-
-    monkeypatch.setattr(refinement, "after_training", colour)
-    judged = []
-    monkeypatch.setattr(grouping, "motion_fit", lambda *a, **k: judged.append(1) or (1.0 if len(judged) == 1 else 0.5 if better else 2.0))
-    for name, value in (("CHECK_SAMPLES", 2), ("JUDGE_B_STEPS", 2)):
-        monkeypatch.setattr(grouping, name, value)
-    data = tmp_path / "one.npz"
-    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
-    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
-    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2, **{**base, "events": {}})
-    assert cfg.resolved().events.splits > 0 and cfg.resolved().events.motion == 1  # the recipe's on a file
-    res = training.train(cfg, tmp_path / "run", quiet=True)
-    assert order == ["motion", "colour"] and len(judged) == 2  # the motion event first, then the colour events, judged
-    last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
-    assert last["colour_kept"] is better and last["final_splits"] == [[1, 0]] and "colour_fit" in last
-    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
-    trained = ck["model"]["net_a.weights_out.bias"][0]
-    kept_bias = res["rig"].net_a.weights_out.bias[0].detach()
-    if better:
-        assert ck["kept"]["from"] == "events after training" and torch.allclose(kept_bias, trained + 3.0)
-        assert torch.equal(ck["kept"]["state"]["net_a.weights_out.bias"], res["rig"].state_dict()["net_a.weights_out.bias"])
-    else:
-        assert ck["kept"]["from"] == "last step" and torch.equal(kept_bias, trained)
 
 
 def _one_character_run(tmp_path):

@@ -314,8 +314,8 @@ def test_a_time_budget_keeps_room_for_the_events_after_training():
     assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0, events=recipes.Events(recuts=0)).resolved()) == want - refinement.RECUT_SECONDS
     assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 10.0  # no events: the closing
     on_file = recipes.TrainConfig(max_minutes=10.0, data="x.npz")  # per character: the closing evaluation's 10 s, the colour
-    # events' on one sample with their judge, and the motion event's own seconds beyond that, at most 15 % of the budget again
-    assert training.event_reserve(on_file.resolved()) == 10.0 + refinement.FILE_SECONDS + grouping.SECONDS == 130.0
+    # events' on one sample, and the motion event's own seconds beyond that, at most 15 % of the budget again
+    assert training.event_reserve(on_file.resolved()) == 10.0 + refinement.FILE_SECONDS + grouping.SECONDS == 108.0
     assert training.event_reserve(dataclasses.replace(on_file, max_minutes=1.0).resolved()) == 9.0 + 9.0
     assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(motion=0)).resolved()) == 10.0 + refinement.FILE_SECONDS
     assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(splits=0, recuts=0)).resolved()) == 10.0 + grouping.SECONDS
@@ -471,3 +471,89 @@ def test_the_pooling_ceiling_is_the_best_labelling_whole_superpixels_allow():
     assert pooling.pooling_ceiling(bind, parts, 5.0) == pytest.approx(1.0)  # colours bound the parts: pooling costs nothing
     parts[0, 8:, :8] = 2  # the red half holds two parts (a sleeve over two bones): one superpixel, one part can have it
     assert pooling.pooling_ceiling(bind, parts, 5.0) == pytest.approx((0.5 + 1.0 + 0.0) / 3)
+
+
+def _painted(colours, labels):
+    """An opaque-alpha bind image `(1, 4, S, S)` painting each label of `labels (S, S)` (-1: background) its colour of
+    `colours (k, 3)`, and the one-hot weights of those labels `(1, k, S, S)`."""
+    k = len(colours)
+    inside = (labels >= 0).float()
+    rgb = colours[labels.clamp_min(0)].permute(2, 0, 1) * inside  # (3, S, S) premultiplied
+    return torch.cat([rgb, inside[None]])[None], procedure.one_hot(labels.clamp_min(0)[None], k) * inside
+
+
+def test_the_colour_gate_reads_whether_colours_name_the_channels():
+    labels = torch.full((16, 16), -1)
+    labels[4:12, 0:5], labels[4:12, 5:10], labels[4:12, 10:15] = 0, 1, 2  # three parts in a row, 5 px each
+    own = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.7, 0.2], [0.2, 0.2, 0.9]])
+    bind, weights = _painted(own, labels)  # each part its own paint
+    read = refinement.colour_names_parts(bind, weights)
+    assert float(read["colour_share"][0]) == 1.0 and float(read["hue_spread"][0]) < 1e-6 and bool(read["names_parts"][0])
+    shade = torch.linspace(0.6, 1.0, 16)  # a brightness ramp across the character keeps its hues: still flat paint
+    shaded = torch.cat([bind[:, :3] * shade, bind[:, 3:]], 1)
+    assert float(refinement.hue_spread(shaded, weights)[0]) < 1e-6 and bool(refinement.colour_names_parts(shaded, weights)["names_parts"][0])
+    sleeve = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.2, 0.9], [0.2, 0.2, 0.9]])  # one garment over parts 1 and 2
+    bind2, _ = _painted(sleeve, labels)
+    read = refinement.colour_names_parts(bind2, weights)
+    assert float(read["colour_share"][0]) == pytest.approx(0.5) and not bool(read["names_parts"][0])  # one of two boundaries
+    cuffs = labels.clone()  # each part of two colours: its last 40 % another hue (a cuff, a face)
+    cuffs[4:12, 3:5], cuffs[4:12, 8:10], cuffs[4:12, 13:15] = 3, 4, 5
+    two = torch.cat([own, torch.tensor([[0.2, 0.8, 0.8], [0.9, 0.9, 0.2], [0.9, 0.4, 0.9]])])
+    bind3 = _painted(two, cuffs)[0]
+    read = refinement.colour_names_parts(bind3, weights)  # the parts' own weights: one channel, two hues
+    assert float(read["hue_spread"][0]) > refinement.FLAT and not bool(read["names_parts"][0])
+    assert float(refinement.hue_spread(bind3, weights, share=0.5)[0]) < 1e-6  # (the first 60 % of each part is one hue)
+    one = torch.full((3, 3), 0.5)  # one colour for all
+    assert float(refinement.colour_share(_painted(one, labels)[0], weights)[0]) == 0.0
+    g = torch.Generator().manual_seed(0)  # a photograph: every part its own colour, but the hues vary pixel to pixel
+    noisy = torch.cat([(bind[:, :3] * (1 + 0.3 * torch.randn(1, 3, 16, 16, generator=g))).clamp(0, 1) * bind[:, 3:], bind[:, 3:]], 1)
+    read = refinement.colour_names_parts(noisy, weights)
+    assert float(read["colour_share"][0]) == 1.0 and float(read["hue_spread"][0]) > refinement.FLAT and not bool(read["names_parts"][0])
+    both = refinement.colour_names_parts(torch.cat([bind, bind2, noisy]), weights.expand(3, -1, -1, -1))  # batched alike
+    assert both["names_parts"].tolist() == [True, False, False]
+    assert torch.allclose(both["colour_share"], torch.tensor([1.0, 0.5, 1.0]))
+
+
+def test_the_colour_gate_passes_dataset_a_s_parts_paint_and_not_its_clothes_or_one_colour():
+    for paint, passes in (("parts", True), ("clothed", False), ("mono", False)):
+        s = characters.generate(6, characters.CharacterConfig(size=64, paint=paint), seed=11)  # the true parts as weights
+        read = refinement.colour_names_parts(s["bind"], characters.idealised_weights(s["parts"]))
+        assert read["names_parts"].tolist() == [passes] * 6, (paint, read)
+
+
+@pytest.mark.parametrize("names_parts", [True, False])
+def test_a_per_character_run_runs_its_colour_events_only_where_its_colours_name_the_rig_s_parts(tmp_path, monkeypatch, names_parts):
+    order = []
+    monkeypatch.setattr(grouping, "after_training", lambda *a, **k: order.append("motion") or {"motion_kept": False})
+
+    def colour(rig, cfg, batch_stack, first, time_left=None, say=None):  # the wiring only (the events are tested on their own)
+        order.append("colour")
+        with torch.no_grad():
+            rig.net_a.weights_out.bias[0] += 3.0
+        return {"final_splits": [(1, 0)], "final_recuts": [], "final_rounds": 1}
+
+    def gate(bind, weights):
+        order.append("gate")
+        assert bind.shape[0] == 1 and weights.shape[:2] == (1, cfg.m)  # one sample of the one character
+        return {"colour_share": torch.tensor([1.0 if names_parts else 0.6]), "hue_spread": torch.tensor([0.001]),
+                "names_parts": torch.tensor([names_parts])}
+
+    monkeypatch.setattr(refinement, "after_training", colour)
+    monkeypatch.setattr(refinement, "colour_names_parts", gate)
+    data = tmp_path / "one.npz"
+    characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
+    base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
+    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2, **{**base, "events": {}})
+    assert cfg.resolved().events.splits > 0 and cfg.resolved().events.motion == 1  # the recipe's on a file
+    res = training.train(cfg, tmp_path / "run", quiet=True)
+    assert order == ["motion", "gate"] + ["colour"] * names_parts  # the motion event first, then the gate, then the events
+    last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
+    assert last["colour_names_parts"] is names_parts and last["colour_share"] == (1.0 if names_parts else 0.6)
+    assert last["final_splits"] == ([[1, 0]] if names_parts else [])
+    ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    trained = ck["model"]["net_a.weights_out.bias"][0]
+    kept_bias = res["rig"].net_a.weights_out.bias[0].detach()
+    if names_parts:
+        assert ck["kept"]["from"] == "events after training" and torch.allclose(kept_bias, trained + 3.0)
+    else:
+        assert ck["kept"]["from"] == "last step" and torch.equal(kept_bias, trained)
