@@ -12,8 +12,8 @@ These read the bind image's colours: they need parts that differ in colour. On o
 motion event, on one sample of it (the events read only the bind image and Network A), and only where the bind image
 shows that its colours name the rig's parts (`colour_names_parts`): it is painted flat, one hue a channel (a cuff or a
 face puts two hues in one part, a photograph many), and every two neighbouring channels differ in colour (a sleeve over
-the upper arm and the forearm puts two channels of one colour side by side). On a file of several characters they do
-not run.
+the upper arm and the forearm puts two channels of one colour side by side); there Network B is refitted for their labels
+after them. On a file of several characters they do not run.
 """
 
 import copy
@@ -31,7 +31,10 @@ ROUNDS = 5  # rounds of the events, each on fresh batches, while one changes the
 SPLIT_SECONDS = 10.0  # a time budget (max_minutes) ends training this much earlier with the splits on ...
 RECUT_SECONDS = 20.0  # ... and this much earlier with the re-cuts on ...
 ROUND_SECONDS = 15.0  # ... and this much more for each further round (the events took 15-28 s on 64 characters at 64²)
-FILE_SECONDS = 8.0  # ... and on one character's file this much for its rounds on one sample (2-4 s at two threads)
+FILE_SECONDS = 20.0  # ... and on one character's file this much for its rounds on one sample (2-5 s at two threads) and
+# Network B's refit for their labels after them (`FILE_B_STEPS` steps, `grouping.refit_network_b`: ~10 s)
+FILE_B_STEPS = 200  # (the events left Network B's transforms for the old labels: replayed on ten parts-paint rigs, the
+# held-out L2 rose 1.90 -> 2.87 x 10^-3 after them, 2.15 after this refit, lower on all ten; round 43)
 BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gains most; a third adds nothing)
 COLOUR_STEP = 0.05  # two channels differ in colour where their median straight colours (RGB in [0, 1]) lie this far apart
 NAMES_PARTS = 0.95  # ... and a character's colours name the rig's parts where that holds on this share of the boundary
@@ -47,7 +50,7 @@ BAND_MARGIN = 3e-3  # a band pixel moves only to a channel this much nearer in c
 def seconds_needed(cfg) -> float:
     """Seconds a time budget keeps for the colour events after training of a resolved `recipes.TrainConfig` (0 where they
     are off): on the stream its rounds on 64 fresh characters each, on a file (`cfg.data`, one character's poses: the
-    events read one sample) `FILE_SECONDS`. The motion event's, on a file, are
+    events read one sample) `FILE_SECONDS` for them and Network B's refit after them. The motion event's, on a file, are
     `grouping.SECONDS` (`training.event_reserve`)."""
     e = cfg.events
     if not (e.splits or e.recuts):

@@ -595,6 +595,11 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             colour_events = refinement.after_training(kept, cfg, events_batch, total + 1_000 * one, time_left, say) \
                 if gate.get("colour_names_parts", True) else {"final_splits": [], "final_recuts": [], "final_rounds": 0}
             colour_events.update(gate)
+            if one and (colour_events["final_splits"] or colour_events["final_recuts"]):  # Network B refitted for the new
+                # labels (the events change Network A only)
+                _, colour_events["colour_b_steps"] = grouping.refit_network_b(
+                    kept.eval(), events_batch, total + 2_000, refinement.FILE_B_STEPS,
+                    time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS))
         else:
             colour_events = None
         if distributed:  # all keep the first rank's rig

@@ -314,8 +314,9 @@ def test_a_time_budget_keeps_room_for_the_events_after_training():
     assert training.event_reserve(recipes.TrainConfig(max_minutes=60.0, events=recipes.Events(recuts=0)).resolved()) == want - refinement.RECUT_SECONDS
     assert training.event_reserve(recipes.TrainConfig(max_minutes=10.0, recipe="thesis").resolved()) == 10.0  # no events: the closing
     on_file = recipes.TrainConfig(max_minutes=10.0, data="x.npz")  # per character: the closing evaluation's 10 s, the colour
-    # events' on one sample, and the motion event's own seconds beyond that, at most 15 % of the budget again
-    assert training.event_reserve(on_file.resolved()) == 10.0 + refinement.FILE_SECONDS + grouping.SECONDS == 108.0
+    # events' on one sample and Network B's refit after them, and the motion event's own seconds beyond that, at most 15 %
+    # of the budget again
+    assert training.event_reserve(on_file.resolved()) == 10.0 + refinement.FILE_SECONDS + grouping.SECONDS == 120.0
     assert training.event_reserve(dataclasses.replace(on_file, max_minutes=1.0).resolved()) == 9.0 + 9.0
     assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(motion=0)).resolved()) == 10.0 + refinement.FILE_SECONDS
     assert training.event_reserve(dataclasses.replace(on_file, events=recipes.Events(splits=0, recuts=0)).resolved()) == 10.0 + grouping.SECONDS
@@ -540,6 +541,7 @@ def test_a_per_character_run_runs_its_colour_events_only_where_its_colours_name_
 
     monkeypatch.setattr(refinement, "after_training", colour)
     monkeypatch.setattr(refinement, "colour_names_parts", gate)
+    monkeypatch.setattr(refinement, "FILE_B_STEPS", 3)
     data = tmp_path / "one.npz"
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
@@ -553,7 +555,10 @@ def test_a_per_character_run_runs_its_colour_events_only_where_its_colours_name_
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     trained = ck["model"]["net_a.weights_out.bias"][0]
     kept_bias = res["rig"].net_a.weights_out.bias[0].detach()
-    if names_parts:
+    b_moved = any(not torch.equal(v, ck["model"][k]) for k, v in res["rig"].state_dict().items() if k.startswith("net_b."))
+    if names_parts:  # the events' Network A, and Network B refitted for its labels
         assert ck["kept"]["from"] == "events after training" and torch.allclose(kept_bias, trained + 3.0)
+        assert last["colour_b_steps"] == 3 and b_moved
     else:
-        assert ck["kept"]["from"] == "last step" and torch.equal(kept_bias, trained)
+        assert ck["kept"]["from"] == "last step" and torch.equal(kept_bias, trained) and not b_moved
+        assert "colour_b_steps" not in last
