@@ -103,11 +103,18 @@ def _channel_medians(values: torch.Tensor, lab: torch.Tensor, m: int) -> torch.T
     return masked.sort(3).values.gather(3, middle)[..., 0]
 
 
+def _colours_inside(bind: torch.Tensor) -> tuple:
+    """Bind images `(B, 4, S, S)` premultiplied (or opaque RGB `(B, 3, S, S)`) -> `(colour (B, 3, S, S)` straight,
+    `inside (B, S, S)` the character's pixels: alpha over 0.5, all of an opaque image)."""
+    if bind.shape[1] == 4:
+        return procedure.straight_colours(bind), bind[:, 3] > 0.5
+    return bind[:, :3], torch.ones_like(bind[:, 0], dtype=torch.bool)
+
+
 def _labelled_colours(bind: torch.Tensor, weights: torch.Tensor) -> tuple:
     """`(lab (B, S, S)` the labels inside the character and -1 outside, `colour (B, 3, S, S)` straight)."""
-    inside = procedure.bind_foreground(bind[:, None])[:, 0] > 0.5  # (B, S, S)
-    lab = torch.where(inside, procedure.labels(weights), -1)
-    return lab, procedure.straight_colours(bind) if bind.shape[1] == 4 else bind[:, :3]
+    colour, inside = _colours_inside(bind)
+    return torch.where(inside, procedure.labels(weights), -1), colour
 
 
 def colour_share(bind: torch.Tensor, weights: torch.Tensor, step: float = COLOUR_STEP) -> torch.Tensor:
@@ -400,9 +407,7 @@ def band_recut(bind: torch.Tensor, weights: torch.Tensor, radius: int = 4, passe
         raise ValueError(f"bind {tuple(bind.shape)} and weights {tuple(weights.shape)} must agree in batch and size")
     if radius < 1 or passes < 0:
         raise ValueError(f"radius must be >= 1 and passes >= 0, got {radius}, {passes}")
-    rgba = bind.shape[1] == 4
-    colour = procedure.straight_colours(bind) if rgba else bind[:, :3]  # (B, 3, S, W)
-    inside_char = bind[:, 3] > 0.5 if rgba else torch.ones_like(bind[:, 0], dtype=torch.bool)  # (B, S, W)
+    colour, inside_char = _colours_inside(bind)  # (B, 3, S, W), (B, S, W)
     r, inf = radius, torch.tensor(float("inf"), dtype=colour.dtype, device=colour.device)
     colour_p = F.pad(colour, (r, r, r, r))  # (B, 3, S+2r, W+2r)
     for _ in range(passes):
