@@ -15,7 +15,9 @@ that do not (`characters.PAINTS`).
    renderer as the rig), and what motion alone labels with the true transforms (`motion_ceiling`: the reference for part
    mIoU, `*_motion_ceiling_part_miou`). The mean over the characters, and the worst. Each trains as `deeprig-lite train
    --data` does: on two processes of one thread where the machine has two cores or more (`training.auto_processes`;
-   `--set processes=1` for one, `*_processes` says which).
+   `--set processes=1` for one, `*_processes` says which). With `--character-start RUN` (or `stream`: this benchmark's
+   streaming run) each character starts from that run's rig, as `train --data --start RUN` does, and
+   `*_start_part_miou` is what that rig alone gives the character, never trained on it.
 In both, the rig PSNR on novel poses (`metrics.rig_error`): the learned weights (soft, and as a cut-out rig of their labels)
 and the idealised weights, each by exact LBS against the ground-truth render; `*_rig_psnr_gap` is idealised minus learned.
 Ends with one JSON line: `streaming_part_miou`, `clothed_streaming_part_miou`, `mono_streaming_part_miou`, ...,
@@ -161,10 +163,15 @@ def main(argv=None):
     ap.add_argument("--characters", type=int, default=1 if SMOKE else 4, help="per-character regime: how many characters")
     ap.add_argument("--character-paints", nargs="+", default=["parts"] if SMOKE else ["parts", "clothed", "mono"],
                     choices=characters.PAINTS[:4], help="per-character regime: each character trained in each of these paints")
+    ap.add_argument("--character-start", metavar="RUN|stream|none",
+                    help="per-character regime: start each character from this run's rig (TrainConfig.start, `train --start`; "
+                         "`stream`: this benchmark's streaming run; default `none`: from scratch, as `train --data` does)")
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
                     help="override TrainConfig fields (JSON values: reseed.every=0 composite=normalized)")
     args = ap.parse_args(argv)
     overrides = parse_overrides(args.set)
+    if "start" in overrides:
+        raise SystemExit("the per-character regime's start rig is --character-start RUN, not --set start=")
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rig_quality_"))
     t_all = time.perf_counter()
     res = {"recipe": args.recipe, **({"set": overrides} if overrides else {}), "size": args.size, "minutes": args.minutes,
@@ -192,7 +199,13 @@ def main(argv=None):
                   f"grouped {fig['grouped']:.2f}, largest share {fig['largest_share']:.3f}; rig PSNR {fig['rig_psnr']:.2f} dB "
                   f"(cut-out {fig['rig_psnr_hard']:.2f}, idealised {fig['ideal_psnr']:.2f})", flush=True)
 
+    start = args.character_start or "none"
+    if start == "stream" and "streaming" not in args.regimes:
+        raise SystemExit("--character-start stream needs the streaming regime (--regimes streaming character)")
+    start = {"stream": str(work / "streaming"), "none": None}.get(start, start)
     if "character" in args.regimes:
+        res["character_start"] = start
+        start_rig = runs.start_rig(start) if start else None
         for paint, poses in [(p, "alpha") for p in args.character_paints] + ([("parts", "mocap")] if args.mocap else []):
             rows = []
             for c in range(args.characters):
@@ -204,19 +217,24 @@ def main(argv=None):
                 run = work / f"character_{c}_{name}"
                 shutil.rmtree(run, ignore_errors=True)
                 cfg = recipes.TrainConfig(recipe=args.recipe, data=str(data), m=15, epochs=1_000_000, max_minutes=args.minutes,
-                                          seed=args.seed, snapshot=False, **{"processes": None, **overrides})  # as `train --data`
+                                          seed=args.seed, snapshot=False, start=start,
+                                          **{"processes": None, **overrides})  # as `train --data`
                 t0 = time.perf_counter()
                 r = training.train(cfg, run, quiet=True)
                 t_train = time.perf_counter() - t0
-                fig = character_figures(r["rig"], character_test_set(data, cfg.test_fraction, args.seed))
+                test = character_test_set(data, cfg.test_fraction, args.seed)
+                fig = character_figures(r["rig"], test)
                 fig["motion_ceiling"] = motion_ceiling(data, cfg.test_fraction, args.seed)[1]
+                if start_rig is not None:  # what the start rig alone gives this character, never trained on it
+                    fig["start_part_miou"] = character_figures(start_rig, test)["part_miou"]
                 rigf = character_rig_figures(r["rig"], S, seed, 32 * args.poses, paint)
                 rows.append({**fig, **{k: rigf[k] for k in RIG_KEYS}, "steps": r["step"], "seconds": t_train,
                              "processes": runs.read_config(run).processes})
                 print(f"per character {c} (seed {seed}), {name}: {r['step']} steps, part mIoU {fig['part_miou']:.3f}, held-out MSE "
                       f"{fig['mse']:.5f} (ceiling {fig['ceiling_mse']:.5f}, ratio {fig['mse'] / fig['ceiling_mse']:.2f}), "
                       f"motion with the true transforms labels {fig['motion_ceiling']:.3f}; rig PSNR {rigf['rig_psnr']:.2f} dB "
-                      f"(cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})", flush=True)
+                      f"(cut-out {rigf['rig_psnr_hard']:.2f}, idealised {rigf['ideal_psnr']:.2f})"
+                      + (f"; the start rig alone {fig['start_part_miou']:.3f}" if start_rig is not None else ""), flush=True)
             mean = lambda k: sum(row[k] for row in rows) / len(rows)
             key = "mocap_character" if poses == "mocap" else f"{prefix(paint)}character"
             res.update({f"{key}_part_miou": round(mean("part_miou"), 4),
@@ -224,6 +242,7 @@ def main(argv=None):
                         f"{key}_part_mious": [round(r["part_miou"], 4) for r in rows], f"{key}_mse": round(mean("mse"), 6),
                         f"{key}_ceiling_mse": round(mean("ceiling_mse"), 6),
                         f"{key}_motion_ceiling_part_miou": round(mean("motion_ceiling"), 4),
+                        **({f"{key}_start_part_miou": round(mean("start_part_miou"), 4)} if start_rig is not None else {}),
                         f"{key}_mse_ratio": round(sum(r["mse"] / r["ceiling_mse"] for r in rows) / len(rows), 2),
                         f"{key}_grouped": round(mean("grouped"), 2), **{f"{key}_{k}": round(mean(k), 2) for k in RIG_KEYS},
                         f"{key}_rig_psnr_gap": round(mean("ideal_psnr") - mean("rig_psnr"), 2),

@@ -165,7 +165,7 @@ def _cmd_train(args) -> int:
         raise UserError(f"--m must be >= 1, got {args.m}")
     fields = dict(recipe=args.recipe, data=args.data, m=args.m, size=args.size, n=args.n, max_minutes=args.max_minutes,
                   max_steps=args.max_steps, seed=args.seed, epochs=args.epochs, mask=args.mask,
-                  lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs)
+                  lock_b_epochs=args.lock_b_epochs, lock_mask_epochs=args.lock_mask_epochs, start=args.start)
     for k in ("lr", "batch_size", "steps_per_epoch", "regularizer", "alpha", "coupling", "paint", "poses"):
         if getattr(args, k) is not None:
             fields[k] = getattr(args, k)
@@ -351,6 +351,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--regularizer", choices=["none", "thesis", "identity", "equivariance"])
     t.add_argument("--mask", action="store_true", help="Network A with a mask head (§3.3.2)")
+    t.add_argument("--start", metavar="RUN", help="with --data: start from the rig of this run (a stream's of the same m, e.g. "
+                                                 "deeprig-lite demo's runs/demo/run): its Network A is kept through training while "
+                                                 "Network B learns the character's motion. Better on characters like the stream's, "
+                                                 "worse on real footage (README, 'Your own character')")
     t.add_argument("--lock-b-epochs", type=int, default=0, help="staggered training: freeze Network B for h epochs")
     t.add_argument("--lock-mask-epochs", type=int, default=0, help="staggered training: freeze the mask head for k epochs")
     t.add_argument("--seed", type=int, default=0)

@@ -71,6 +71,14 @@ RECIPES = {
 FOR_FILES = {"parts": dict(small_size=0, small_until=0.0, ema=0.0, a_gate=0.0,
                            reseed=dict(source="blame", teach=0, until=0.5, trial=0.0),
                            events=dict(motion=1))}
+# what a recipe does differently on one character's file started from another run's rig (`TrainConfig.start`, a stream's):
+# Network A is frozen through training, so nothing is re-seeded, and no event after training changes it (measured at 5
+# minutes on the benchmark's characters, results/rig_quality.md round 44): the colour events cost 0.04-0.16 part mIoU on
+# three of four parts-paint rigs (the stream's rig went through them on 64 characters at a time) and the motion event,
+# where it kept its regrouping, lowered all three clothed and one-colour rigs (-0.011 to -0.067) and the footage's held-out
+# L2; the kept rig pools a character only where the pooling agrees with the network's own labels, as the stream's rig was
+# made to (always pooled, two one-colour rigs scored 0.578 and 0.525 where the start rig alone scored 0.782 and 0.783)
+FOR_START = {"parts": dict(a_gate=RECIPES["parts"]["a_gate"], reseed=dict(every=0), events=dict(splits=0, recuts=0, motion=0))}
 DEFAULT_RECIPE = "parts"  # what `deeprig-lite train` and `deeprig-lite demo` use unless told
 # from the thesis's recipe to ours, one addition at a time (each row keeps the ones before it): the rungs notebook 06 and
 # `benchmarks/run_ablations.py --which ladder` train at one budget; the last rung is the `parts` recipe on the stream
@@ -136,6 +144,8 @@ class TrainConfig:
     transform: str = "rigid"  # Network B's output: rigid / affine (§3.4.1)
     init: str | None = None  # Network B's initial transforms: random (the thesis) / identity
     composite: str | None = None  # moved layers combine by "sum" (Eq. 3.2) or "normalized" (skinning.render_eq32)
+    start: str | None = None  # a run directory (a stream's, `deeprig-lite demo`'s) whose kept rig starts this run on one
+    # character's file: its Network A is kept (frozen: only Network B learns the character's motion; `FOR_START`)
     # the loss and the optimiser (§3.3.5, §3.4)
     regularizer: str | None = None  # procedure.REGULARIZERS
     lr: float | None = None  # Adam's learning rate
@@ -180,6 +190,9 @@ class TrainConfig:
         if self.data:
             files = FOR_FILES.get(self.recipe, {})
             values = {**values, **files, **{g: {**values[g], **files[g]} for g in ("reseed", "events") if g in files}}
+        if self.start:
+            start = FOR_START.get(self.recipe, {})
+            values = {**values, **start, **{g: {**values[g], **start[g]} for g in ("reseed", "events") if g in start}}
         top = {k: values[k] for k in values if k not in ("reseed", "events") and getattr(self, k) is None}
         groups = {g: replace(getattr(self, g), **{k: v for k, v in values[g].items() if getattr(getattr(self, g), k) is None})
                   for g in ("reseed", "events")}
@@ -246,6 +259,10 @@ class TrainConfig:
             raise ValueError(f"reseed.source must be 'blame' or 'gain', got {r.source!r}")
         if not 0 <= r.trial < 1 or not 0 <= r.trial_from <= 1:
             raise ValueError(f"reseed.trial must be in [0, 1) and reseed.trial_from in [0, 1], got {r.trial}, {r.trial_from}")
+        if self.start and not self.data:
+            raise ValueError("start (a run whose rig starts this one) needs a dataset file of one character (data)")
+        if self.start and r.every:
+            raise ValueError("a run from a start rig keeps its Network A through training: re-seeding (reseed.every) must be 0")
         if e.splits < 0 or e.recuts < 0:
             raise ValueError(f"events.splits and events.recuts must be >= 0, got {e.splits}, {e.recuts}")
         if not 0 <= e.weak_share < 0.5:

@@ -174,6 +174,31 @@ def framing(run_dir, cfg: TrainConfig) -> dict:
     return images.framing_of(characters.generate(64, characters.CharacterConfig(size=cfg.size), seed=0)["bind"])
 
 
+def start_rig(run_dir, m: int | None = None):
+    """The rig the run in `run_dir` keeps, to start a new run from (`TrainConfig.start`); a clear error where there is no
+    trained run there or (given `m`) its rig has another number of channels."""
+    if not (Path(run_dir) / "checkpoints" / "last.pt").exists():
+        raise TrainingError(f"start: no trained run in {run_dir} (no checkpoints/last.pt)")
+    source, _ = load_run(run_dir)
+    if m is not None and source.net_a.config.m != m:
+        raise TrainingError(f"start: the rig of {run_dir} has m = {source.net_a.config.m} channels; this run has m = {m}")
+    return source
+
+
+def load_start(rig, run_dir) -> None:
+    """Start `rig` (`model.RigModel`, a new run's) from the rig the run in `run_dir` keeps (`start_rig`); a clear error
+    where its networks do not fit the new run's (another m, image channels, Network B's design)."""
+    source = start_rig(run_dir, rig.net_a.config.m)
+    theirs, mine = source.net_a.config.in_channels, rig.net_a.config.in_channels
+    if theirs != mine:
+        raise TrainingError(f"start: the rig of {run_dir} reads {theirs}-channel images; this run's are {mine}-channel")
+    try:
+        rig.load_state_dict(source.state_dict())
+    except RuntimeError as e:
+        last = str(e).strip().splitlines()[-1].strip()
+        raise TrainingError(f"start: the rig of {run_dir} does not fit this run's networks ({last})") from e
+
+
 def load_run(run_dir, device="cpu", trained: bool = False) -> tuple:
     """`(rig, config)` of a trained run: the rig its last checkpoint keeps (`kept`), in eval mode, as a `model.RigModel` (made
     with the settings the checkpoint keeps beside it, where an event changed them: `grouping.KEPT_SETTINGS`); the config

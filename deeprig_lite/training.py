@@ -268,6 +268,8 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     rank, world = dist_info()
     if cfg.processes is None:
         cfg = replace(cfg, processes=auto_processes(cfg) if world == 1 else 1)
+    if cfg.start and world == 1 and not (resume and (Path(out_dir) / "checkpoints" / "last.pt").exists()):
+        runs.start_rig(cfg.start, cfg.m)  # (its errors here, not in each process)
     if cfg.processes > 1 and world == 1:
         return train_processes(cfg, out_dir, resume=resume, quiet=quiet, evaluate_fn=evaluate_fn)
     evaluate_fn = evaluate_fn or part_quality
@@ -317,6 +319,10 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     rig = RigModel(cfg, in_channels=in_ch).to(device)
     if device.type == "cpu":  # oneDNN's convolutions run faster with channels-last weights (a 32² step 94-99 ms vs 106-117 ms)
         rig = rig.to(memory_format=torch.channels_last)
+    if cfg.start:  # a rig to start from (a stream's): its Network A stays as it is until the events after training
+        if ck is None:
+            runs.load_start(rig, cfg.start)
+        rig.net_a.requires_grad_(False)
     opt = torch.optim.Adam(rig.parameters(), lr=cfg.lr)
     step, history, epoch_losses, seconds_before, last_seconds = 0, [], [], 0.0, 0.0
     crossed = {}  # schedule point -> (the step whose progress first reached it, the seconds before that step and at it)
@@ -531,6 +537,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         stopped = f"max_steps={cfg.max_steps} reached"
 
     end_state = copy.deepcopy(training_state(step))  # what a resume continues from: the state before the events
+    rig.net_a.requires_grad_(True)  # (the events teach it)
     # the events after training on the rig kept, on batches the run has not drawn (the stream's next ones)
     kept, events = averaged(), {}
     if ck is not None and ck.get("finished") and not trained:  # resumed with no more to train: keep what its end made

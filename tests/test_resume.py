@@ -111,6 +111,17 @@ def test_train_s_processes_must_split_a_step_s_samples(tmp_path, capsys):
     assert "processes must be >= 1 and divide batch_size (4), got 3" in capsys.readouterr().err
 
 
+def test_train_start_on_the_command_line_says_what_is_wrong(tmp_path, capsys):
+    args = ["train", "--out", str(tmp_path / "run"), "--size", "16", "--m", "4", "--n", "2", "--batch-size", "4",
+            "--max-steps", "1", "--quiet"]
+    assert cli.main([*args, "--stream", "--start", str(tmp_path)]) == 2
+    assert "start (a run whose rig starts this one) needs a dataset file" in capsys.readouterr().err
+    one = tmp_path / "one.npz"
+    characters.make_dataset_a(one, 4, characters.CharacterConfig(size=16, n=2), seed=0, quiet=True, same_character=True)
+    assert cli.main([*args, "--data", str(one), "--start", str(tmp_path / "nowhere"), "--processes", "1"]) == 2
+    assert "start: no trained run in" in capsys.readouterr().err and not (tmp_path / "run" / "checkpoints").exists()
+
+
 def test_a_time_budget_counts_the_time_already_trained(tmp_path):
     cfg = recipes.TrainConfig(max_minutes=0.05, **{**SMALL, "events": dict(splits=0, recuts=0)})
     training.train(cfg, tmp_path / "run", quiet=True)

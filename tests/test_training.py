@@ -276,6 +276,40 @@ def test_auto_processes_are_two_for_one_character_s_file_on_two_cores_where_nobo
     assert auto(data=str(one)) == 1
 
 
+def test_a_run_on_one_character_starts_from_another_run_s_rig_and_keeps_its_network_a_through_training(tmp_path):
+    # `start` (a stream's rig before one character): Network A is the start rig's, frozen through training (no re-seeding),
+    # while Network B trains from the start rig's
+    stream = training.train(recipes.TrainConfig(epochs=2, **SMALL), tmp_path / "stream", quiet=True)["rig"]
+    one = tmp_path / "one.npz"
+    characters.make_dataset_a(one, 8, characters.CharacterConfig(size=16, n=2), seed=1, quiet=True, same_character=True)
+    cfg = recipes.TrainConfig(**{**SMALL, "data": str(one), "start": str(tmp_path / "stream"), "epochs": 3})
+    assert cfg.resolved().reseed.every == 0 and recipes.TrainConfig(**{**SMALL, "data": str(one)}).resolved().reseed.every > 0
+    assert recipes.TrainConfig(data=str(one)).resolved().events.recuts > 0
+    rig = training.train(cfg, tmp_path / "run", quiet=True)["rig"]
+    trained, _ = runs.load_run(tmp_path / "run", trained=True)
+    for got in (rig, trained):
+        for (name, a), b in zip(got.net_a.state_dict().items(), stream.net_a.state_dict().values()):
+            assert torch.equal(a, b), name
+    moved = [name for (name, a), b in zip(trained.net_b.state_dict().items(), stream.net_b.state_dict().values()) if not torch.equal(a, b)]
+    assert moved, "Network B did not train"
+    scratch = training.train(recipes.TrainConfig(**{**SMALL, "data": str(one), "epochs": 1}), tmp_path / "scratch", quiet=True)["rig"]
+    assert not all(torch.equal(a, b) for a, b in zip(scratch.net_a.state_dict().values(), stream.net_a.state_dict().values()))
+    # (the same seed without a start: not the start rig)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["start"] == str(tmp_path / "stream")
+    with pytest.raises(runs.TrainingError, match="no trained run"):
+        training.train(recipes.TrainConfig(**{**SMALL, "data": str(one), "start": str(tmp_path)}), tmp_path / "a", quiet=True)
+    with pytest.raises(runs.TrainingError, match="has m = 4 channels; this run has m = 5"):
+        training.train(recipes.TrainConfig(**{**SMALL, "data": str(one), "m": 5, "start": str(tmp_path / "stream")}),
+                       tmp_path / "b", quiet=True)
+    with pytest.raises(ValueError, match="needs a dataset file"):
+        recipes.TrainConfig(**{**SMALL, "start": str(tmp_path / "stream")}).resolved()
+    with pytest.raises(ValueError, match="re-seeding"):
+        recipes.TrainConfig(**{**SMALL, "data": str(one), "start": "s", "reseed": recipes.Reseeding(every=50)}).resolved()
+    started = recipes.TrainConfig(data=str(one), start="s").resolved()  # no event after training changes its Network A
+    assert (started.events.splits, started.events.recuts, started.events.motion) == (0, 0, 0)
+    assert started.a_gate == recipes.TrainConfig().resolved().a_gate > 0 == recipes.TrainConfig(data=str(one)).resolved().a_gate
+
+
 def test_size_curriculum_trains_small_first_and_tests_at_full_size(tmp_path):
     assert recipes.TrainConfig(recipe="parts").resolved().small_size == 32  # the recipe's curriculum: for the stream ...
     assert recipes.TrainConfig(recipe="parts", data="x.npz").resolved().small_size == 0  # ... not for a dataset file
@@ -388,11 +422,13 @@ def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_wi
     try:
         bench.main(["--regimes", "streaming", "character", "--minutes", "0.01", "--size", "32", "--held-out", "2", "--samples", "12",
                     "--characters", "2", "--paints", "parts", "clothed", "--character-paints", "parts", "mono", "--out", str(tmp_path),
-                    "--set", "threads=1", "small_size=0"])
+                    "--set", "threads=1", "small_size=0", "--character-start", "stream"])
     finally:
         torch.set_num_threads(threads)  # (the run set one thread for this process)
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["threads"] == 1 and res["set"] == {"threads": 1, "small_size": 0}
+    assert res["character_start"] == str(tmp_path / "streaming")  # each character starts from the stream's rig
+    assert 0 <= res["character_start_part_miou"] <= 1 and json.loads((tmp_path / "character_0_mono" / "config.json").read_text())["start"]
     assert res["streaming_steps"] >= 1 and (tmp_path / "streaming" / "history.jsonl").exists()
     for key in ("streaming", "clothed_streaming"):  # one model, judged on the held-out characters in both paints
         assert res[f"{key}_rig_psnr_gap"] == pytest.approx(res[f"{key}_ideal_psnr"] - res[f"{key}_rig_psnr"], abs=0.011)
@@ -406,6 +442,8 @@ def test_the_rig_quality_benchmark_reports_its_figures_and_the_threads_it_ran_wi
     ceilings = [bench.motion_ceiling(tmp_path / f"character_{c}_mono.npz", frac, 0)[1] for c in (0, 1)]
     assert res["mono_character_motion_ceiling_part_miou"] == pytest.approx(sum(ceilings) / 2, abs=1e-4)
     assert bench.parse_overrides(["reseed.every=0", "composite=sum"]) == {"reseed": {"every": 0}, "composite": "sum"}
+    with pytest.raises(SystemExit, match="needs the streaming regime"):
+        bench.main(["--regimes", "character", "--character-start", "stream", "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match="--set takes FIELD=VALUE"):
         bench.parse_overrides(["no_such_field=1"])
 
