@@ -205,7 +205,9 @@ def main(argv=None):
     start = {"stream": str(work / "streaming"), "none": None}.get(start, start)
     if "character" in args.regimes:
         res["character_start"] = start
-        start_rig = runs.start_rig(start) if start else None
+        if start:
+            runs.check_start(start, 15)
+        start_rig = runs.load_run(start)[0] if start else None
         for paint, poses in [(p, "alpha") for p in args.character_paints] + ([("parts", "mocap")] if args.mocap else []):
             rows = []
             for c in range(args.characters):

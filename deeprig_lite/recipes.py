@@ -183,16 +183,13 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the recipe's values filled in where this one has None; with a dataset file, the recipe's values
-        for files (`FOR_FILES`) take precedence over its stream values."""
+        for files (`FOR_FILES`) take precedence over its stream values, and from a start rig those of `FOR_START` over both."""
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose from {sorted(RECIPES)}")
         values = RECIPES[self.recipe]
-        if self.data:
-            files = FOR_FILES.get(self.recipe, {})
-            values = {**values, **files, **{g: {**values[g], **files[g]} for g in ("reseed", "events") if g in files}}
-        if self.start:
-            start = FOR_START.get(self.recipe, {})
-            values = {**values, **start, **{g: {**values[g], **start[g]} for g in ("reseed", "events") if g in start}}
+        for applies, over in ((self.data, FOR_FILES), (self.start, FOR_START)):
+            extra = over.get(self.recipe, {}) if applies else {}
+            values = {**values, **extra, **{g: {**values[g], **extra[g]} for g in ("reseed", "events") if g in extra}}
         top = {k: values[k] for k in values if k not in ("reseed", "events") and getattr(self, k) is None}
         groups = {g: replace(getattr(self, g), **{k: v for k, v in values[g].items() if getattr(getattr(self, g), k) is None})
                   for g in ("reseed", "events")}

@@ -174,21 +174,21 @@ def framing(run_dir, cfg: TrainConfig) -> dict:
     return images.framing_of(characters.generate(64, characters.CharacterConfig(size=cfg.size), seed=0)["bind"])
 
 
-def start_rig(run_dir, m: int | None = None):
-    """The rig the run in `run_dir` keeps, to start a new run from (`TrainConfig.start`); a clear error where there is no
-    trained run there or (given `m`) its rig has another number of channels."""
+def check_start(run_dir, m: int) -> None:
+    """A clear error where `run_dir` holds no trained run to start a new run of `m` channels from (`TrainConfig.start`),
+    or its rig has another number of channels (read from its config, the checkpoint left unread)."""
     if not (Path(run_dir) / "checkpoints" / "last.pt").exists():
         raise TrainingError(f"start: no trained run in {run_dir} (no checkpoints/last.pt)")
-    source, _ = load_run(run_dir)
-    if m is not None and source.net_a.config.m != m:
-        raise TrainingError(f"start: the rig of {run_dir} has m = {source.net_a.config.m} channels; this run has m = {m}")
-    return source
+    theirs = read_config(run_dir).m
+    if theirs != m:
+        raise TrainingError(f"start: the rig of {run_dir} has m = {theirs} channels; this run has m = {m}")
 
 
 def load_start(rig, run_dir) -> None:
-    """Start `rig` (`model.RigModel`, a new run's) from the rig the run in `run_dir` keeps (`start_rig`); a clear error
+    """Start `rig` (`model.RigModel`, a new run's) from the rig the run in `run_dir` keeps (`check_start`); a clear error
     where its networks do not fit the new run's (another m, image channels, Network B's design)."""
-    source = start_rig(run_dir, rig.net_a.config.m)
+    check_start(run_dir, rig.net_a.config.m)
+    source, _ = load_run(run_dir)
     theirs, mine = source.net_a.config.in_channels, rig.net_a.config.in_channels
     if theirs != mine:
         raise TrainingError(f"start: the rig of {run_dir} reads {theirs}-channel images; this run's are {mine}-channel")

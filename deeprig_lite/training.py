@@ -269,7 +269,7 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
     if cfg.processes is None:
         cfg = replace(cfg, processes=auto_processes(cfg) if world == 1 else 1)
     if cfg.start and world == 1 and not (resume and (Path(out_dir) / "checkpoints" / "last.pt").exists()):
-        runs.start_rig(cfg.start, cfg.m)  # (its errors here, not in each process)
+        runs.check_start(cfg.start, cfg.m)  # (its errors here, not in each process)
     if cfg.processes > 1 and world == 1:
         return train_processes(cfg, out_dir, resume=resume, quiet=quiet, evaluate_fn=evaluate_fn)
     evaluate_fn = evaluate_fn or part_quality
