@@ -6,9 +6,10 @@ A training step = Procedure A (both networks + the Eq. 3.2 renderer), the L2 los
 an Adam update, for both Network B designs (`regress`, the thesis's; `keypoints`, the default recipe's).
 Network A inference is one RGBA character, no grad, beside bone heat's solve for the same character.
 Then the default rig (the `parts` recipe) as a user gets it: its weights of one new character (superpixels and band
-included, cold) at 64² and 128², and a training step at 64² with the batch's superpixels timed apart.
+included, cold) at 64² and 128², the colour regions' vote that a trained rig adds where the colours name the parts, and a
+training step at 64² with the batch's superpixels timed apart.
 Ends with one JSON line holding `step_ms_64`, `step_ms_128`, `network_a_infer_ms_128`, `rig_infer_ms_64`,
-`rig_infer_ms_128`, `step_ms_64_parts`.
+`rig_infer_ms_128`, `rig_vote_ms_64`, `rig_vote_ms_128`, `step_ms_64_parts`.
 """
 
 import argparse
@@ -80,7 +81,7 @@ def main(argv=None):
         result[f"bone_heat_ms_{S}"] = round(heat, 2)
     # the default rig (the `parts` recipe: superpixel pooling and the band's re-cut) as `deeprig-lite weights` runs it, cold:
     # each call a character it has not seen, so its superpixels are found in the call
-    from deeprig_lite import metrics, networks as nets, recipes
+    from deeprig_lite import metrics, networks as nets, recipes, refinement
     from deeprig_lite.model import RigModel
 
     for S in (64, 128):
@@ -91,6 +92,20 @@ def main(argv=None):
             cold = median_ms(lambda: metrics.learned_weights(rig, next(pool)[None]), 5 * args.repeats, warmup=2)
         print(f"S={S:4d}: the default rig's weights of one new character (superpixels and band included) {cold:.2f} ms")
         result[f"rig_infer_ms_{S}"] = round(cold, 2)
+        # the colour regions' vote runs where the reading passes, which an untrained rig's weights do not: timed apart on a
+        # rig that found the parts (the character's true parts), the reading included
+        d = characters.generate(5 * args.repeats + 2, characters.CharacterConfig(size=S), seed=1)
+        found = iter(zip(d["bind"], characters.idealised_weights(d["parts"])))
+
+        def voted():
+            bind, w = next(found)
+            if refinement.colour_names_parts(bind[None], w[None])["names_parts"][0]:
+                refinement.region_vote(bind[None], w[None])
+
+        with torch.inference_mode():
+            vote = median_ms(voted, 5 * args.repeats, warmup=2)
+        print(f"S={S:4d}: the colour regions' vote on it where the colours name its parts, the reading included {vote:.2f} ms")
+        result[f"rig_vote_ms_{S}"] = round(vote, 2)
     # a training step of the default rig at 64² as the trainer takes it: the batch's superpixels are found on the prefetch
     # thread (timed apart), the step pools over them, renders with the normalised composite, backward, Adam
     parts_step, batch, cfg = timing.parts_step(64, B=B, n=n, m=m)

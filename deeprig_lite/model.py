@@ -24,6 +24,7 @@ class RigModel(nn.Module):
                                              init=cfg.init, design=cfg.b_design, seed=cfg.seed, read_size=cfg.b_read_size)
         self.band = cfg.a_band  # the radius of the band's re-cut of the weights (`attachment_weights(band=True)`)
         self.gate = cfg.a_gate  # the pooling gate of those weights (`networks.pooling_gate`; 0: always pooled)
+        self.vote = cfg.a_vote  # the colour regions' vote on them (`refinement.region_vote`, where `refinement.votes`)
         self.composite = cfg.composite
         if self.composite == "normalized" and in_channels != 4 and not cfg.mask:
             warnings.warn("opaque (3-channel) images carry no coverage to normalise by: using Eq. 3.2's sum", stacklevel=2)
@@ -33,8 +34,10 @@ class RigModel(nn.Module):
         """Network A's weights of `bind (B, C, S, S)` -> `(B, m, S, S)` (with a mask head, `(weights, mask)`); with `band`,
         in eval mode, the weights a finished rig gives: pooled over superpixels only where that agrees with the network's
         own per-pixel labels (`networks.pooling_gate`, where this rig has a gate), then the boundary band re-cut by colour
-        (`refinement.band_recut`, where this rig has a radius). Training and the events after training read Network A's own
-        weights (`band=False`)."""
+        (`refinement.band_recut`, where this rig has a radius), then, where this rig votes and no colour region of the bind
+        image holds more than two of its channels (`refinement.votes`), each colour region's stray pixels given to the channel
+        at home there (`refinement.region_vote`). Training and the events after training read Network A's own weights
+        (`band=False`)."""
         if not (band and not self.training):
             return self.net_a(bind)
         gated = self.net_a.config.segments > 0 and self.gate
@@ -48,6 +51,10 @@ class RigModel(nn.Module):
             w = refinement.band_recut(bind.repeat(len(w) // len(bind), 1, 1, 1), w, self.band)
         if gated:
             w = networks.pooling_gate(bind, *w.chunk(2), self.gate)
+        if self.vote:
+            votes = refinement.votes(bind, w)  # (B,)
+            if votes.any():
+                w = torch.where(votes[:, None, None, None], refinement.region_vote(bind, w), w)
         return w if mask is None else (w, mask)
 
     def procedure(self, stack: torch.Tensor, band: bool = True) -> procedure.ProcedureOutput:

@@ -47,7 +47,7 @@ RECIPES = {
     # the thesis's methodology (§3.4): Adam, lr 2.2e-4, batch 8, L2 (Eq. 3.3), random initial transforms, Network B
     # regressing the transforms from the whole stack, Eq. 3.2's sum
     "thesis": dict(lr=2.2e-4, batch_size=8, regularizer="none", init="random", b_design="regress", b_read_size=0,
-                   composite="sum", a_segments=0.0, a_band=0, a_gate=0.0, small_size=0, small_until=0.0, ema=0.0,
+                   composite="sum", a_segments=0.0, a_band=0, a_gate=0.0, a_vote=False, small_size=0, small_until=0.0, ema=0.0,
                    reseed=dict(every=0, until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
                    events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0)),
     # ours (results/rig_quality.md's summary page has each step's measured gain): Network B finds a keypoint and an
@@ -55,10 +55,12 @@ RECIPES = {
     # layers average (the normalized composite), Network A's logits averaged over the bind image's superpixels, a 32²
     # size curriculum for the first half of a streamed run, dead channels re-seeded every 50 steps as taught splits
     # ranked by gain and judged from half the run on, the rig kept is the moving average of the weights once
-    # re-seeding ends, then the events after training, and the kept rig re-cuts its boundary band by colour and pools a
-    # character only where the pooling agrees with the network's own labels (the pooling gate)
+    # re-seeding ends, then the events after training, and the kept rig re-cuts its boundary band by colour, pools a
+    # character only where the pooling agrees with the network's own labels (the pooling gate) and, where no colour region
+    # of the bind image holds more than two of its channels, gives each colour region's stray pixels to the channel at home
+    # there
     "parts": dict(lr=1e-3, batch_size=8, regularizer="none", init="random", b_design="keypoints", b_read_size=32,
-                  composite="normalized", a_segments=5.0, a_band=4, a_gate=0.1, small_size=32, small_until=0.5, ema=0.98,
+                  composite="normalized", a_segments=5.0, a_band=4, a_gate=0.1, a_vote=True, small_size=32, small_until=0.5, ema=0.98,
                   reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5, trial_from=0.5),
                   events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5, motion=0)),
 }
@@ -91,8 +93,8 @@ LADDER = [
     ("+ re-seeding (taught splits by gain, trials)", dict(reseed=dict(every=50, until=0.8, source="gain", teach=10, trial=0.5,
                                                                        trial_from=0.5))),
     ("+ weight averaging", dict(ema=0.98)),
-    ("+ events after training, band re-cut, pooling gate", dict(events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5),
-                                                             a_band=4, a_gate=0.1)),
+    ("+ events after training, band re-cut, pooling gate, colour-region vote",
+     dict(events=dict(splits=3, recuts=12, weak_share=0.03, merge_ratio=1.5), a_band=4, a_gate=0.1, a_vote=True)),
 ]
 
 
@@ -139,6 +141,8 @@ class TrainConfig:
     # (refinement.band_recut; 0 = off)
     a_gate: float | None = None  # > 0: the kept rig pools a character only where that changes at most this share of its labels
     # (networks.pooling_gate; 0 = always pooled)
+    a_vote: bool | None = None  # the kept rig gives each colour region's stray pixels to the channel at home there, on a bind
+    # image where no colour region holds more than two of its channels (refinement.region_vote, refinement.votes)
     b_design: str | None = None  # Network B: "regress" (the thesis) or "keypoints" (networks.KeypointNetworkB)
     b_read_size: int | None = None  # the keypoint design reads larger images average-pooled to this side (0 = as they are)
     transform: str = "rigid"  # Network B's output: rigid / affine (§3.4.1)

@@ -1,5 +1,5 @@
 """The events after training (our addition): moves on the finished rig that Network A's weights alone judge, on fresh
-training characters, and the boundary band's re-cut of the kept rig's weights.
+training characters; the boundary band's re-cut of the kept rig's weights and the colour regions' vote on them.
 
 After training, in up to `ROUNDS` rounds (`after_training`), each on `BATCHES` fresh batches:
 - `final_splits`: a dead (or weak) channel becomes the far side of the channel whose best straight cut is the most unlike
@@ -7,13 +7,16 @@ After training, in up to `ROUNDS` rounds (`after_training`), each on `BATCHES` f
 - `final_recuts`: two neighbouring channels whose boundary fell inside a part are re-cut at their colour boundary
   (`recut_candidates`); then the splits again, for a channel the re-cuts left dead.
 Network B is not changed. And in eval mode the kept rig gives each pixel of a boundary between two channels to the
-neighbouring channel nearest it in colour (`band_recut`, `model.RigModel.attachment_weights`).
+neighbouring channel nearest it in colour (`band_recut`, `model.RigModel.attachment_weights`), then, on an image where
+no colour region holds more than two of the rig's channels (`votes`), each colour region's stray pixels to the channel at
+home in that region (`region_vote`).
 These read the bind image's colours: they need parts that differ in colour. On one character's file they run after the
 motion event, on one sample of it (the events read only the bind image and Network A), and only where the bind image
 shows that its colours name the rig's parts (`colour_names_parts`): it is painted flat, one hue a channel (a cuff or a
-face puts two hues in one part, a photograph many), and every two neighbouring channels differ in colour (a sleeve over
-the upper arm and the forearm puts two channels of one colour side by side); there Network B is refitted for their labels
-after them. On a file of several characters they do not run.
+face puts two hues in one part, a photograph many), and no region of one colour holds more than two of the rig's channels
+(a shirt spans the chest and the arms; two channels in one colour may be one part the rig cut in two, which the events
+repair); there, and wherever the rig votes, Network B is refitted for the new weights. On a file of several characters they
+do not run.
 """
 
 import copy
@@ -36,10 +39,15 @@ FILE_SECONDS = 20.0  # ... and on one character's file this much for its rounds 
 FILE_B_STEPS = 200  # (the events left Network B's transforms for the old labels: replayed on ten parts-paint rigs, the
 # held-out L2 rose 1.90 -> 2.87 x 10^-3 after them, 2.15 after this refit, lower on all ten; round 43)
 BAND_PASSES = 2  # passes of band_recut in the kept rig's weights (one pass gains most; a third adds nothing)
-COLOUR_STEP = 0.05  # two channels differ in colour where their median straight colours (RGB in [0, 1]) lie this far apart
-NAMES_PARTS = 0.95  # ... and a character's colours name the rig's parts where that holds on this share of the boundary
-# between its channels (`colour_share`; round 43, 60 finished per-character rigs: 1.00 on all 18 in the parts paint,
-# 0.56-0.86 clothed, 0.11-0.58 in one colour; patterned 0.80-1.00 and the pose2sim video 0.82-1.00) ...
+REGION_STEP = 0.02  # a colour region joins 4-neighbour pixels of the character whose chromaticities (straight colour
+# over r + g + b: hue and saturation, not the brightness a texture varies) lie this close (`colour_regions`)
+REGION_SHARE = 0.01  # a colour region counts where it covers this share of the character, and a channel holds it where it
+# wins this share of the character's pixels inside it (`channels_per_colour`)
+NAMES_PARTS = 2  # a character's colours name the rig's parts where no colour region holds more channels than this: a
+# garment covers three parts or more (a shirt: the chest and both upper arms at least), one colour for all every part, while
+# two channels in one colour may be one part the rig cut in two, which the events repair (round 45: Dataset A's
+# characters read with their true parts, 200 a paint: parts 199 at most 2, clothed all 3 or more, mono 9-15; 80 finished
+# per-character rigs: every parts rig at most 2, every clothed rig 3-5, every mono rig 12-15)
 FLAT_SHARE, FLAT = 0.65, 0.007  # ... in a character painted flat: 65 % of its pixels within this of their channel's hue
 # (`hue_spread`; the share where the rigs of the two paints lay furthest apart, round 43: 0.0011-0.0048 on the 18 in the
 # parts paint, 0.0103-0.0959 on the first five in the patterned paint, whose parts are of two colours, 0.013-0.101 on
@@ -95,12 +103,19 @@ def after_training(rig, cfg, batch_stack, first: int, time_left=None, say=None) 
 
 
 def _channel_medians(values: torch.Tensor, lab: torch.Tensor, m: int) -> torch.Tensor:
-    """Each channel's median of per-pixel `values (B, K, S, S)` over its pixels of `lab (B, S, S)` (-1: none) -> `(B, m, K)`
-    (inf for a channel without pixels)."""
-    member = lab.flatten(1)[:, None] == torch.arange(m, device=lab.device)[None, :, None]  # (B, m, S·S)
-    masked = values.flatten(2)[:, None].masked_fill(~member[:, :, None], math.inf)  # (B, m, K, S·S)
-    middle = ((member.sum(2) - 1).clamp_min(0) // 2)[:, :, None, None].expand(-1, -1, values.shape[1], 1)  # (B, m, K, 1)
-    return masked.sort(3).values.gather(3, middle)[..., 0]
+    """Each channel's (lower) median of per-pixel `values (B, K, S, S)` over its pixels of `lab (B, S, S)` (-1: none) ->
+    `(B, m, K)` (inf for a channel without pixels). The pixels are sorted by value, then stably by label: each channel's
+    values form one sorted run, its median the middle of the run (two sorts of S·S, not one of m·S·S)."""
+    B, K = values.shape[:2]
+    v, key = values.flatten(2), lab.flatten(1).clamp_min(-1) + 1  # (B, K, N), (B, N): 0 for no channel
+    by_value = v.sort(2)  # (B, K, N)
+    keys = key[:, None].expand(-1, K, -1).gather(2, by_value.indices)  # (B, K, N) each sorted value's label
+    runs = by_value.values.gather(2, keys.sort(dim=2, stable=True).indices)  # (B, K, N) grouped by label, sorted within
+    counts = F.one_hot(key, m + 1).sum(1)[:, 1:]  # (B, m) pixels per channel
+    start = counts.cumsum(1) - counts + (key == 0).sum(1, keepdim=True)  # (B, m) where each channel's run begins
+    middle = (start + (counts - 1).clamp_min(0) // 2).clamp_max(v.shape[2] - 1)  # (B, m)
+    median = runs.gather(2, middle[:, None].expand(-1, K, -1)).transpose(1, 2)  # (B, m, K)
+    return torch.where(counts[..., None] > 0, median, math.inf)
 
 
 def _colours_inside(bind: torch.Tensor) -> tuple:
@@ -117,23 +132,46 @@ def _labelled_colours(bind: torch.Tensor, weights: torch.Tensor) -> tuple:
     return torch.where(inside, procedure.labels(weights), -1), colour
 
 
-def colour_share(bind: torch.Tensor, weights: torch.Tensor, step: float = COLOUR_STEP) -> torch.Tensor:
-    """How far each character's colours tell the channels of its weights apart: the share of the boundary between its
-    channels (the pairs of 4-neighbour pixels inside the character whose labels differ) that lies between two channels
-    whose median straight colours differ by more than `step`. 1 where every two neighbouring channels differ in colour
-    (each part its own paint), under 1 where one colour spans a boundary (a garment over two parts, one colour for all),
-    0 with no boundary. bind `(B, 4, S, S)` premultiplied (or opaque RGB), weights `(B, m, S, S)` -> `(B,)`."""
-    B, m = weights.shape[:2]
-    lab, colour = _labelled_colours(bind, weights)  # (B, S, S), (B, 3, S, S)
-    median = _channel_medians(colour, lab, m)  # (B, m, 3)
-    apart = (median[:, :, None] - median[:, None]).norm(dim=-1) > step  # (B, m, m)
-    between, boundary = lab.new_zeros(B), lab.new_zeros(B)
-    batch = torch.arange(B, device=lab.device)[:, None, None]
-    for a, b in ((lab[:, :, 1:], lab[:, :, :-1]), (lab[:, 1:], lab[:, :-1])):  # right and lower neighbours
-        edge = (a >= 0) & (b >= 0) & (a != b)  # (B, S, S-1) or (B, S-1, S)
-        between = between + (edge & apart[batch, a.clamp_min(0), b.clamp_min(0)]).flatten(1).sum(1)
-        boundary = boundary + edge.flatten(1).sum(1)
-    return between / boundary.clamp_min(1)
+def colour_regions(bind: torch.Tensor, step: float = REGION_STEP) -> torch.Tensor:
+    """The bind image's regions of one colour: the connected sets of 4-neighbour pixels inside the character whose
+    chromaticities (straight colour over r + g + b, so that a texture's or shading's brightness does not cut a part) differ
+    by at most `step`. bind `(B, 4, S, S)` premultiplied (or opaque RGB) -> region ids `(B, S, S)` (the smallest pixel index
+    of each region, -1 outside the character)."""
+    colour, inside = _colours_inside(bind)  # (B, 3, S, S), (B, S, S)
+    chroma = colour / colour.sum(1, keepdim=True).clamp_min(1e-3)  # (B, 3, S, S)
+    B, _, S, W = chroma.shape
+    outside = S * W
+    ids = torch.where(inside, torch.arange(outside, device=bind.device).view(1, S, W), outside)  # (B, S, W)
+    right = inside[:, :, 1:] & inside[:, :, :-1] & ((chroma[..., 1:] - chroma[..., :-1]).norm(dim=1) <= step)  # (B, S, W-1)
+    down = inside[:, 1:] & inside[:, :-1] & ((chroma[:, :, 1:] - chroma[:, :, :-1]).norm(dim=1) <= step)  # (B, S-1, W)
+    while True:  # each joined pair takes the smaller id, then each pixel its id's id (pointer jumping), until nothing moves
+        new = ids.clone()
+        new[:, :, 1:] = torch.where(right, torch.minimum(new[:, :, 1:], ids[:, :, :-1]), new[:, :, 1:])
+        new[:, :, :-1] = torch.where(right, torch.minimum(new[:, :, :-1], ids[:, :, 1:]), new[:, :, :-1])
+        new[:, 1:] = torch.where(down, torch.minimum(new[:, 1:], ids[:, :-1]), new[:, 1:])
+        new[:, :-1] = torch.where(down, torch.minimum(new[:, :-1], ids[:, 1:]), new[:, :-1])
+        flat = new.flatten(1)  # (B, S·W)
+        new = torch.minimum(flat, torch.cat([flat, flat.new_full((B, 1), outside)], 1).gather(1, flat)).view(B, S, W)
+        if torch.equal(new, ids):
+            return torch.where(inside, ids, -1)
+        ids = new
+
+
+def channels_per_colour(bind: torch.Tensor, weights: torch.Tensor, share: float = REGION_SHARE) -> torch.Tensor:
+    """The most channels of `weights` that one colour region of the bind image holds (`colour_regions`; a region that
+    covers `share` of the character, a channel that wins `share` of the character's pixels inside it): 1 where each part
+    is its own colour and the rig found them, 2 where the rig cut one part in two, 3 or more where one colour spans three
+    parts or more (a shirt over the chest and arms, one colour for all). bind `(B, 4, S, S)` premultiplied (or opaque RGB),
+    weights `(B, m, S, S)` -> `(B,)` long."""
+    B, m, S, W = weights.shape
+    region = colour_regions(bind).flatten(1)  # (B, S·W)
+    lab = procedure.labels(weights).flatten(1)  # (B, S·W)
+    inside = region >= 0
+    cell = (torch.arange(B, device=lab.device)[:, None] * (S * W) + region.clamp_min(0)) * m + lab  # (B, S·W)
+    counts = torch.bincount(cell[inside], minlength=B * S * W * m).view(B, S * W, m)  # pixels of each channel in each region
+    least = share * inside.sum(1).view(B, 1)  # (B, 1)
+    held = (counts >= least[..., None]).sum(2)  # (B, S·W) channels holding each region
+    return torch.where(counts.sum(2) >= least, held, 0).amax(1)
 
 
 def hue_spread(bind: torch.Tensor, weights: torch.Tensor, share: float = FLAT_SHARE) -> torch.Tensor:
@@ -151,13 +189,55 @@ def hue_spread(bind: torch.Tensor, weights: torch.Tensor, share: float = FLAT_SH
     return off.nanquantile(share, dim=1)
 
 
+def votes(bind: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Where the kept rig votes its weights by colour region (`region_vote`): no colour region of the bind image holds more
+    than `NAMES_PARTS` of the weights' channels (`channels_per_colour`; a shirt over the chest and the arms, one colour for
+    all, a photograph's background do). The paint need not be flat, as the colour events need: a part of two hues is two
+    regions, and the vote moves pixels only into a channel's home region. bind `(B, 4, S, S)`, weights `(B, m, S, S)` ->
+    `(B,)` bool."""
+    return channels_per_colour(bind, weights) <= NAMES_PARTS
+
+
+def region_vote(bind: torch.Tensor, weights: torch.Tensor, share: float = REGION_SHARE) -> torch.Tensor:
+    """The weights' stray pixels given to the channel at home in their colour region (our addition): each channel's home is
+    the colour region (`colour_regions`, one that covers `share` of the character) of which it holds the largest share; in
+    each region, a pixel of a channel not at home there goes to the region's largest channel at home there, where it has one
+    (the pixel's weights of the two channels trade places, as in `band_recut`). Two channels at home in one region (a part
+    the rig cut in two, two parts of one colour) keep their pixels, and a region no channel calls home keeps its labels.
+    Why: where two neighbouring parts differ little in colour, a rig's boundary between them can stop short of their colour
+    boundary, a channel reaching into its neighbour's region; the band's re-cut moves only the pixels along the boundary.
+    The kept rig votes where `votes` says. bind `(B, 4, S, S)` premultiplied (or opaque RGB),
+    weights `(B, m, S, S)` -> weights of the same shape."""
+    B, m, S, W = weights.shape
+    R = S * W
+    region = colour_regions(bind).flatten(1)  # (B, S·W)
+    lab = procedure.labels(weights).flatten(1)  # (B, S·W)
+    inside = region >= 0
+    batch = torch.arange(B, device=lab.device)[:, None]  # (B, 1)
+    cell = ((batch * R + region.clamp_min(0)) * m + lab)[inside]
+    counts = torch.bincount(cell, minlength=B * R * m).view(B, R, m).to(weights.dtype)  # pixels of each channel in each region
+    size = counts.sum(2)  # (B, R)
+    big = size >= share * inside.sum(1, keepdim=True)  # (B, R)
+    held = torch.where(big[..., None], counts / size.clamp_min(1)[..., None], 0)  # (B, R, m) each region's share of each channel
+    home = held.argmax(1)  # (B, m) each channel's home region
+    at_home = (torch.arange(R, device=lab.device)[None, :, None] == home[:, None]) & (held > 0)  # (B, R, m)
+    target = torch.where(at_home, counts, -1).argmax(2)  # (B, R) the region's largest channel at home there
+    r = region.clamp_min(0)
+    move = inside & at_home.any(2).gather(1, r) & ~at_home[batch, r, lab]  # (B, S·W)
+    to = target.gather(1, r)  # (B, S·W)
+    flat = weights.flatten(2)  # (B, m, S·W)
+    w_own, w_to = flat.gather(1, lab[:, None]), flat.gather(1, to[:, None])  # (B, 1, S·W)
+    swapped = flat.scatter(1, lab[:, None], w_to).scatter(1, to[:, None], w_own)
+    return torch.where(move[:, None], swapped, flat).view(B, m, S, W)
+
+
 def colour_names_parts(bind: torch.Tensor, weights: torch.Tensor) -> dict:
     """Whether each character's bind image shows that its colours name the parts of its weights, which the colour events
-    assume: it is painted flat (`hue_spread` at most `FLAT`) and every two neighbouring channels differ in colour
-    (`colour_share` at least `NAMES_PARTS`). bind `(B, 4, S, S)`, weights `(B, m, S, S)` -> `{"colour_share": (B,),
-    "hue_spread": (B,), "names_parts": (B,) bool}`."""
-    share, spread = colour_share(bind, weights), hue_spread(bind, weights)
-    return {"colour_share": share, "hue_spread": spread, "names_parts": (share >= NAMES_PARTS) & (spread <= FLAT)}
+    assume: it is painted flat (`hue_spread` at most `FLAT`) and no colour region holds more than `NAMES_PARTS` channels
+    (`channels_per_colour`). bind `(B, 4, S, S)`, weights `(B, m, S, S)` -> `{"channels_per_colour": (B,), "hue_spread":
+    (B,), "names_parts": (B,) bool}`."""
+    per, spread = channels_per_colour(bind, weights), hue_spread(bind, weights)
+    return {"channels_per_colour": per, "hue_spread": spread, "names_parts": (per <= NAMES_PARTS) & (spread <= FLAT)}
 
 
 def colour_cuts(bind: torch.Tensor, weights: torch.Tensor, fractions: tuple = tuple(i / 20 for i in range(2, 19)),

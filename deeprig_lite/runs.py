@@ -135,7 +135,7 @@ _FLAT = {"reseed_every": ("reseed", "every"), "reseed_share": ("reseed", "share"
          "final_recuts": ("events", "recuts"), "final_weak_share": ("events", "weak_share"),
          "final_merge_ratio": ("events", "merge_ratio")}
 # what runs saved before a recipe field existed did instead (their config.json lacks it)
-_BEFORE = dict(composite="sum", b_read_size=0, small_size=0, small_until=0.0, a_segments=0.0, ema=0.0, a_band=0, a_gate=0.0,
+_BEFORE = dict(composite="sum", b_read_size=0, small_size=0, small_until=0.0, a_segments=0.0, ema=0.0, a_band=0, a_gate=0.0, a_vote=False,
                reseed=dict(until=0.8, source="blame", teach=0, trial=0.0, trial_from=0.0),
                events=dict(splits=0, recuts=0, weak_share=0.0, merge_ratio=0.0, motion=0))
 

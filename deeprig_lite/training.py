@@ -597,13 +597,16 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
             if one:  # (batches the motion event did not read: it reads from `total` up to ~400 batches on)
                 bind = events_batch(total + 1_000)[:1, 0]  # (1, C, S, S)
                 read = refinement.colour_names_parts(bind, grouping.rig_weights(kept.eval(), bind))
-                gate = {"colour_share": round(float(read["colour_share"][0]), 4), "hue_spread": round(float(read["hue_spread"][0]), 5),
+                gate = {"channels_per_colour": int(read["channels_per_colour"][0]), "hue_spread": round(float(read["hue_spread"][0]), 5),
                         "colour_names_parts": bool(read["names_parts"][0])}
             colour_events = refinement.after_training(kept, cfg, events_batch, total + 1_000 * one, time_left, say) \
                 if gate.get("colour_names_parts", True) else {"final_splits": [], "final_recuts": [], "final_rounds": 0}
             colour_events.update(gate)
-            if one and (colour_events["final_splits"] or colour_events["final_recuts"]):  # Network B refitted for the new
-                # labels (the events change Network A only)
+            if one and kept.vote:  # whether the kept rig votes its weights by colour region (`refinement.votes`)
+                colour_events["votes"] = bool(refinement.votes(bind, grouping.rig_weights(kept.eval(), bind))[0])
+            if one and (colour_events["final_splits"] or colour_events["final_recuts"] or colour_events.get("votes")):
+                # Network B refitted for the new labels (the events change Network A only, and the vote the weights the rig
+                # gives)
                 _, colour_events["colour_b_steps"] = grouping.refit_network_b(
                     kept.eval(), events_batch, total + 2_000, refinement.FILE_B_STEPS,
                     time_left=None if time_left is None else (lambda: time_left() - FINAL_EVAL_SECONDS))
@@ -612,10 +615,10 @@ def train(cfg: recipes.TrainConfig, out_dir, resume: bool = False, quiet: bool =
         if distributed:  # all keep the first rank's rig
             colour_events = first_ranks(colour_events)
             colour_events.update({k: [tuple(p) for p in colour_events[k]] for k in ("final_splits", "final_recuts")})
-        changed = bool(colour_events["final_splits"] or colour_events["final_recuts"])
+        changed = bool(colour_events["final_splits"] or colour_events["final_recuts"] or colour_events.get("colour_b_steps"))
         if say is not None:
-            say("  the colour events: not run, the bind image's colours do not name the rig's parts (colour share "
-                f"{colour_events['colour_share']:.2f}, hue spread {colour_events['hue_spread']:.4f})"
+            say("  the colour events: not run, the bind image's colours do not name the rig's parts (channels in one colour "
+                f"{colour_events['channels_per_colour']}, hue spread {colour_events['hue_spread']:.4f})"
                 if not colour_events.get("colour_names_parts", True) else
                 f"  splits (copy, source) {colour_events['final_splits'] or 'none'}, re-cuts {colour_events['final_recuts'] or 'none'}; "
                 f"{time.perf_counter() - t_colour:.0f} s")

@@ -275,6 +275,9 @@ if rig_model.band == RADIUS:  # the rig's weights are this re-cut: of the pooled
             per_pixel = rig_model.net_a.pooled_and_own(sample["bind"])[1]
         expected = networks.pooling_gate(sample["bind"], recut, refinement.band_recut(sample["bind"], per_pixel, RADIUS,
                                                                                       refinement.BAND_PASSES), rig_model.gate)
+    if rig_model.vote:  # ... then voted by colour region where no colour holds three channels (section 6)
+        votes = refinement.votes(sample["bind"], expected)
+        expected = torch.where(votes[:, None, None, None], refinement.region_vote(sample["bind"], expected), expected)
     torch.testing.assert_close(learned, expected)
 moved = recut.argmax(1) != lab
 one_pass = refinement.band_recut(sample["bind"], own, RADIUS, 1)
@@ -305,7 +308,83 @@ for ax in axs:
 plt.show()
 
 # %% [markdown]
-# ## 6. Animation: a walk, and a dissected walk (Appendix A-4/A-5)
+# ## 6. The colour regions' vote (our addition; `results/rig_quality.md`, round 45)
+#
+# The band moves only the pixels along a boundary. Where two neighbouring parts differ little in colour, a rig's boundary
+# between them can stop a third or half of the way into the next part (a shin half given to the foot's channel), and no
+# band pixel is nearer in colour to the other side by the band's margin. The bind image's *colour regions* see it: the
+# connected pixels of one chromaticity (colour over r + g + b, so that a texture's brightness does not cut a part;
+# `refinement.colour_regions`). Each channel's *home* is the region of which it holds the largest share; a channel's
+# pixels in a region that is another channel's home go to that channel (`refinement.region_vote`, the weights of the two
+# channels trading places as in the band). Two channels at home in one region (a part the rig cut in two, two parts of one
+# colour) keep theirs. It applies only where no colour region holds more than two channels (`refinement.votes`): a shirt
+# over the chest and the arms holds three or more, one colour for all every channel. The rig votes so in eval mode
+# (`TrainConfig.a_vote`). By hand for each character, checked against the library:
+
+# %%
+vote_was = rig_model.vote
+rig_model.vote = False  # the rig's weights before the vote
+unvoted = metrics.learned_weights(rig_model, sample["bind"])  # (N, m, S, S)
+rig_model.vote = vote_was
+regions = refinement.colour_regions(sample["bind"])  # (N, S, S) region ids, -1 outside
+
+
+def vote_by_hand(region, lab, m):
+    """One character's labels voted: region (S, S) ids, lab (S, S) the rig's argmax labels."""
+    inside = region >= 0
+    ids, counts = region[inside].unique(return_counts=True)
+    big = ids[counts >= refinement.REGION_SHARE * inside.sum()]  # the regions that count
+    held = torch.stack([torch.bincount(lab[region == r], minlength=m).float() for r in big], 1)  # (m, R) pixels per region
+    share = held / held.sum(0)  # each region's share held by each channel
+    home = share.argmax(1)  # (m,) each channel's home region
+    new = lab.clone()
+    for k, r in enumerate(big):
+        homes = [c for c in range(m) if share[c, k] > 0 and home[c] == k]
+        if homes:  # the strays go to the largest channel at home here
+            new[(region == r) & ~torch.isin(lab, torch.tensor(homes))] = max(homes, key=lambda c: held[c, k])
+    return new
+
+
+per_colour = refinement.channels_per_colour(sample["bind"], unvoted)  # (N,) the most channels one colour region holds
+votes = refinement.votes(sample["bind"], unvoted)
+assert torch.equal(votes, per_colour <= refinement.NAMES_PARTS)
+voted = refinement.region_vote(sample["bind"], unvoted)  # (N, m, S, S)
+for k in range(len(voted)):
+    assert torch.equal(voted[k].argmax(0), vote_by_hand(regions[k], unvoted[k].argmax(0), unvoted.shape[1])), k
+torch.testing.assert_close(voted.sum(1), unvoted.sum(1))  # the partition of unity stays
+gated = torch.where(votes[:, None, None, None], voted, unvoted)
+if rig_model.vote:
+    torch.testing.assert_close(learned, gated)  # what the rig gives
+clothed = characters.generate(HELD_OUT, characters.CharacterConfig(size=S, paint="clothed"), seed=31_337)
+clothed_per_colour = refinement.channels_per_colour(clothed["bind"], characters.idealised_weights(clothed["parts"]))
+assert (clothed_per_colour > refinement.NAMES_PARTS).all()  # the same characters in clothes: a shirt holds three parts or more
+print(f"the rig votes on {int(votes.sum())} of {len(votes)} characters (channels in one colour: {per_colour.tolist()}); "
+      f"in clothes, with their true parts: {clothed_per_colour.tolist()}")
+for name, w in (("before the vote", unvoted), ("voted", gated)):
+    ev = metrics.evaluate_weights(w, sample, poses=POSES, state=state)
+    print(f"{name:16s} part mIoU {ev['part_miou']:.3f}, grouped {ev['grouped_channels']:.2f}, rig PSNR {ev['rig_psnr']:.2f} dB")
+changed = gated.argmax(1) != unvoted.argmax(1)  # (N, S, S)
+print(f"moved {float(changed.sum() / (alpha > 0.5).sum()):.1%} of the pixels")
+
+# %%
+j = int(changed.flatten(1).sum(1).argmax())  # the character the vote changed most
+fig, axs = plt.subplots(1, 4, figsize=(12, 3.2))
+outside = (sample["parts"][j] < 0).numpy()
+rank = torch.unique(regions[j], return_inverse=True)[1]  # regions numbered 0, 1, ...
+for ax, (title, im) in zip(axs, [("bind image", None), ("colour regions", rank), ("before the vote", unvoted[j].argmax(0)),
+                                 ("voted (moved: white)", gated[j].argmax(0))]):
+    if im is None:
+        ax.imshow(sample["bind"][j, :3].permute(1, 2, 0).clamp(0, 1).numpy())
+    else:
+        ax.imshow(np.ma.masked_where(outside, im.numpy() % 20), cmap="tab20", vmin=0, vmax=19, interpolation="nearest")
+    ax.set_title(title)
+axs[3].imshow(np.ma.masked_where(~changed[j].numpy(), np.ones(changed[j].shape)), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+for ax in axs:
+    ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# ## 7. Animation: a walk, and a dissected walk (Appendix A-4/A-5)
 
 # %%
 char = rigging.Rig.from_weights(sample["bind"][i], learned[i])
@@ -343,6 +422,10 @@ plt.show()
 #   held-out mIoU of eight 10-minute streaming rigs by 0.03-0.06 (0.85-0.88 -> 0.89-0.93 where every part
 #   had a channel) and a per-character rig's from 0.907 to 0.971 (round 22, commit ce94389); the rig PSNR moved by a few
 #   hundredths of a dB.
+# - A boundary between two parts of similar colours can stop well short of their colour boundary. Voting each colour
+#   region's stray pixels to the channel at home there, where no colour holds three channels, raised 30 finished
+#   per-character rigs in the parts paint by 0.088 part mIoU in the mean (all 30 gained; 8 patterned by 0.049) and four
+#   streaming rigs' held-out characters by 0.022-0.028 (round 45); section 6 prints what it does to this rig.
 #
 # ## Exercises
 # 1. Use the argmax variant of `joints_from_weights` and compare the pivot errors.

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # the events after training and the band's re-cut off unless a test turns them on: they change the rig after the run,
 # which the tests of training would count
 SMALL = dict(size=16, n=2, m=4, batch_size=4, steps_per_epoch=4, test_samples=4, snapshot=False, checkpoint_every=3,
-             events=dict(splits=0, recuts=0), a_band=0)
+             events=dict(splits=0, recuts=0), a_band=0, a_vote=False)
 
 
 def losses(run) -> list:

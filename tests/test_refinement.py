@@ -483,36 +483,59 @@ def _painted(colours, labels):
     return torch.cat([rgb, inside[None]])[None], procedure.one_hot(labels.clamp_min(0)[None], k) * inside
 
 
+def test_colour_regions_join_one_hue_across_its_brightness_and_part_hues_and_gaps():
+    labels = torch.full((8, 12), -1)
+    labels[1:7, 0:4], labels[1:7, 4:8], labels[1:7, 9:12] = 0, 1, 2  # two parts side by side, a third apart
+    colours = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.2, 0.9], [0.8, 0.2, 0.2]])  # the third the first's hue
+    bind = _painted(colours, labels)[0]
+    stripes = 0.6 + 0.4 * (torch.arange(12) % 2)  # a texture of brightness: one hue still
+    bind = torch.cat([bind[:, :3] * stripes, bind[:, 3:]], 1)
+    ids = refinement.colour_regions(bind)[0]
+    assert (ids[labels < 0] == -1).all()
+    assert [len(ids[labels == k].unique()) for k in range(3)] == [1, 1, 1]  # one region a part ...
+    assert len(ids[labels >= 0].unique()) == 3  # ... none joined: parts 0 and 1 differ in hue, 0 and 2 do not touch
+    assert int(ids[1, 0]) == 1 * 12 + 0  # a region's id is its first pixel's index
+
+
 def test_the_colour_gate_reads_whether_colours_name_the_channels():
-    labels = torch.full((16, 16), -1)
-    labels[4:12, 0:5], labels[4:12, 5:10], labels[4:12, 10:15] = 0, 1, 2  # three parts in a row, 5 px each
-    own = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.7, 0.2], [0.2, 0.2, 0.9]])
+    labels = torch.full((16, 20), -1)
+    for k in range(4):
+        labels[4:12, 5 * k:5 * k + 5] = k  # four parts in a row, 5 px each
+    own = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.7, 0.2], [0.2, 0.2, 0.9], [0.9, 0.8, 0.2]])
     bind, weights = _painted(own, labels)  # each part its own paint
     read = refinement.colour_names_parts(bind, weights)
-    assert float(read["colour_share"][0]) == 1.0 and float(read["hue_spread"][0]) < 1e-6 and bool(read["names_parts"][0])
-    shade = torch.linspace(0.6, 1.0, 16)  # a brightness ramp across the character keeps its hues: still flat paint
+    assert int(read["channels_per_colour"][0]) == 1 and float(read["hue_spread"][0]) < 1e-6 and bool(read["names_parts"][0])
+    shade = torch.linspace(0.6, 1.0, 20)  # a brightness ramp across the character keeps its hues: still flat paint
     shaded = torch.cat([bind[:, :3] * shade, bind[:, 3:]], 1)
     assert float(refinement.hue_spread(shaded, weights)[0]) < 1e-6 and bool(refinement.colour_names_parts(shaded, weights)["names_parts"][0])
-    sleeve = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.2, 0.9], [0.2, 0.2, 0.9]])  # one garment over parts 1 and 2
-    bind2, _ = _painted(sleeve, labels)
-    read = refinement.colour_names_parts(bind2, weights)
-    assert float(read["colour_share"][0]) == pytest.approx(0.5) and not bool(read["names_parts"][0])  # one of two boundaries
+    cut = labels.clone()
+    cut[4:12, 3:5] = 4  # the rig cut part 0 in two: two channels in one colour, which the events repair
+    read = refinement.colour_names_parts(bind, procedure.one_hot(cut.clamp_min(0)[None], 5) * (labels >= 0))
+    assert int(read["channels_per_colour"][0]) == 2 and bool(read["names_parts"][0])
+    shirt = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.2, 0.9], [0.2, 0.2, 0.9], [0.2, 0.2, 0.9]])  # one garment over parts 1-3
+    read = refinement.colour_names_parts(_painted(shirt, labels)[0], weights)
+    assert int(read["channels_per_colour"][0]) == 3 and not bool(read["names_parts"][0])
+    one = torch.full((4, 3), 0.5)  # one colour for all
+    assert int(refinement.channels_per_colour(_painted(one, labels)[0], weights)[0]) == 4
+    thin = labels.clone()
+    thin[4, 5:9] = 0  # a sliver of channel 0 in part 1: 4 of the character's 160 pixels
+    assert int(refinement.channels_per_colour(bind, procedure.one_hot(thin.clamp_min(0)[None], 4) * (labels >= 0))[0]) == 2
+    assert int(refinement.channels_per_colour(bind, procedure.one_hot(thin.clamp_min(0)[None], 4) * (labels >= 0), share=0.05)[0]) == 1
     cuffs = labels.clone()  # each part of two colours: its last 40 % another hue (a cuff, a face)
-    cuffs[4:12, 3:5], cuffs[4:12, 8:10], cuffs[4:12, 13:15] = 3, 4, 5
-    two = torch.cat([own, torch.tensor([[0.2, 0.8, 0.8], [0.9, 0.9, 0.2], [0.9, 0.4, 0.9]])])
+    for k in range(4):
+        cuffs[4:12, 5 * k + 3:5 * k + 5] = 4 + k
+    two = torch.cat([own, torch.tensor([[0.2, 0.8, 0.8], [0.9, 0.9, 0.2], [0.9, 0.4, 0.9], [0.3, 0.3, 0.3]])])
     bind3 = _painted(two, cuffs)[0]
     read = refinement.colour_names_parts(bind3, weights)  # the parts' own weights: one channel, two hues
     assert float(read["hue_spread"][0]) > refinement.FLAT and not bool(read["names_parts"][0])
     assert float(refinement.hue_spread(bind3, weights, share=0.5)[0]) < 1e-6  # (the first 60 % of each part is one hue)
-    one = torch.full((3, 3), 0.5)  # one colour for all
-    assert float(refinement.colour_share(_painted(one, labels)[0], weights)[0]) == 0.0
     g = torch.Generator().manual_seed(0)  # a photograph: every part its own colour, but the hues vary pixel to pixel
-    noisy = torch.cat([(bind[:, :3] * (1 + 0.3 * torch.randn(1, 3, 16, 16, generator=g))).clamp(0, 1) * bind[:, 3:], bind[:, 3:]], 1)
+    noisy = torch.cat([(bind[:, :3] * (1 + 0.3 * torch.randn(1, 3, 16, 20, generator=g))).clamp(0, 1) * bind[:, 3:], bind[:, 3:]], 1)
     read = refinement.colour_names_parts(noisy, weights)
-    assert float(read["colour_share"][0]) == 1.0 and float(read["hue_spread"][0]) > refinement.FLAT and not bool(read["names_parts"][0])
-    both = refinement.colour_names_parts(torch.cat([bind, bind2, noisy]), weights.expand(3, -1, -1, -1))  # batched alike
-    assert both["names_parts"].tolist() == [True, False, False]
-    assert torch.allclose(both["colour_share"], torch.tensor([1.0, 0.5, 1.0]))
+    assert float(read["hue_spread"][0]) > refinement.FLAT and not bool(read["names_parts"][0])
+    both = refinement.colour_names_parts(torch.cat([bind, _painted(shirt, labels)[0], noisy]), weights.expand(3, -1, -1, -1))
+    assert both["names_parts"].tolist() == [True, False, False]  # batched alike
+    assert both["channels_per_colour"][:2].tolist() == [1, 3]
 
 
 def test_the_colour_gate_passes_dataset_a_s_parts_paint_and_not_its_clothes_or_one_colour():
@@ -522,13 +545,80 @@ def test_the_colour_gate_passes_dataset_a_s_parts_paint_and_not_its_clothes_or_o
         assert read["names_parts"].tolist() == [passes] * 6, (paint, read)
 
 
-@pytest.mark.parametrize("names_parts", [True, False])
-def test_a_per_character_run_runs_its_colour_events_only_where_its_colours_name_the_rig_s_parts(tmp_path, monkeypatch, names_parts):
+def test_the_region_vote_gives_a_channel_s_stray_pixels_to_the_channel_at_home_in_their_colour():
+    labels = torch.full((12, 20), -1)
+    for k in range(4):
+        labels[2:10, 5 * k:5 * k + 5] = k  # four parts in a row, 5 px each, each its own colour
+    own = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.7, 0.2], [0.2, 0.2, 0.9], [0.9, 0.8, 0.2]])
+    bind, _ = _painted(own, labels)
+    rig = labels.clone()
+    rig[2:10, 10:12] = 1  # channel 1's boundary reaches two columns into part 2's colour
+    rig[2:10, 3:5] = 4  # and the rig cut part 0 in two (channels 0 and 4, both at home there)
+    g = torch.Generator().manual_seed(0)
+    soft = torch.rand(1, 5, 12, 20, generator=g) * 0.2 + 3 * procedure.one_hot(rig.clamp_min(0)[None], 5)
+    soft = soft / soft.sum(1, keepdim=True)  # soft weights whose argmax is `rig`
+    voted = refinement.region_vote(bind, soft)
+    lab = voted.argmax(1)[0]
+    inside = labels >= 0
+    assert torch.equal(lab[labels == 2], torch.full_like(lab[labels == 2], 2))  # the stray columns go to channel 2
+    assert torch.equal(lab[inside & (labels != 2)], rig[inside & (labels != 2)])  # the rest stays, the cut part too
+    assert torch.allclose(voted.sum(1), soft.sum(1))  # a partition of unity still
+    assert torch.equal(voted.sort(1).values, soft.sort(1).values)  # two channels' weights traded places: the soft values stay
+    assert torch.equal(voted[:, :, ~inside], soft[:, :, ~inside])  # the background is not touched
+    spill = labels.clone()
+    spill[labels == 3] = 2  # channel 2 holds all of parts 2 and 3: its home is one of them, the other region has no home
+    spread = procedure.one_hot(spill.clamp_min(0)[None], 5) * inside
+    assert torch.equal(refinement.region_vote(bind, spread), spread)  # ... and keeps its labels
+    both = refinement.region_vote(torch.cat([bind, bind]), torch.cat([soft, spread]))  # batched alike
+    assert torch.equal(both[:1], voted) and torch.equal(both[1:], spread)
+
+
+def test_a_voting_rig_votes_only_where_no_colour_holds_three_of_its_channels():
+    labels = torch.full((12, 20), -1)
+    for k in range(4):
+        labels[2:10, 5 * k:5 * k + 5] = k
+    own = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.7, 0.2], [0.2, 0.2, 0.9], [0.9, 0.8, 0.2]])
+    shirt = torch.tensor([[0.8, 0.2, 0.2], [0.2, 0.2, 0.9], [0.2, 0.2, 0.9], [0.2, 0.2, 0.9]])  # one garment over parts 1-3
+    cuffs = labels.clone()  # each part's last 40 % another hue: a part of two colours (not flat paint) still votes
+    for k in range(4):
+        cuffs[2:10, 5 * k + 3:5 * k + 5] = 4 + k
+    two = torch.cat([own, torch.tensor([[0.2, 0.8, 0.8], [0.9, 0.9, 0.2], [0.9, 0.4, 0.9], [0.3, 0.3, 0.3]])])
+    binds = torch.cat([_painted(own, labels)[0], _painted(shirt, labels)[0], _painted(two, cuffs)[0]])  # (3, 4, 12, 20)
+    rig_labels = labels.clone()
+    rig_labels[2:10, 10:12] = 1  # a boundary short of the colour boundary
+    fixed = procedure.one_hot(rig_labels.clamp_min(0)[None], 4).expand(3, -1, -1, -1) * (labels >= 0)
+
+    class Fixed(torch.nn.Module):  # Network A's output, fixed
+        config = dataclasses.make_dataclass("C", [("segments", float, 0.0)])()
+
+        def forward(self, bind):
+            return fixed[: len(bind)]
+
+    for vote in (True, False):
+        rig = RigModel(recipes.TrainConfig(m=4, size=16, a_band=0, a_vote=vote).resolved()).eval()
+        rig.net_a = Fixed()
+        with torch.no_grad():
+            w = rig.attachment_weights(binds)
+        moved = (w.argmax(1) != fixed.argmax(1)).flatten(1).sum(1)
+        assert moved[:2].tolist() == ([16, 0] if vote else [0, 0])  # the parts' paint votes its two stray columns; the shirt not
+        if vote:  # parts of two hues vote too, though the colour events do not run there (not flat)
+            assert refinement.votes(binds, fixed).tolist() == [True, False, True]
+            assert torch.equal(w[2:], refinement.region_vote(binds[2:], fixed[2:]))
+            assert not refinement.colour_names_parts(binds[2:], fixed[2:])["names_parts"][0]
+        assert torch.equal(rig.net_a(binds), fixed) and torch.equal(rig.train().attachment_weights(binds), fixed)  # training reads
+        rig.eval()  # Network A's own
+
+
+@pytest.mark.parametrize("case", ["events", "vote only", "not named"])
+def test_a_per_character_run_runs_its_colour_events_only_where_its_colours_name_the_rig_s_parts(tmp_path, monkeypatch, case):
+    names_parts, events_change = case != "not named", case == "events"
     order = []
     monkeypatch.setattr(grouping, "after_training", lambda *a, **k: order.append("motion") or {"motion_kept": False})
 
     def colour(rig, cfg, batch_stack, first, time_left=None, say=None):  # the wiring only (the events are tested on their own)
         order.append("colour")
+        if not events_change:
+            return {"final_splits": [], "final_recuts": [], "final_rounds": 1}
         with torch.no_grad():
             rig.net_a.weights_out.bias[0] += 3.0
         return {"final_splits": [(1, 0)], "final_recuts": [], "final_rounds": 1}
@@ -536,28 +626,29 @@ def test_a_per_character_run_runs_its_colour_events_only_where_its_colours_name_
     def gate(bind, weights):
         order.append("gate")
         assert bind.shape[0] == 1 and weights.shape[:2] == (1, cfg.m)  # one sample of the one character
-        return {"colour_share": torch.tensor([1.0 if names_parts else 0.6]), "hue_spread": torch.tensor([0.001]),
+        return {"channels_per_colour": torch.tensor([1 if names_parts else 4]), "hue_spread": torch.tensor([0.001]),
                 "names_parts": torch.tensor([names_parts])}
 
     monkeypatch.setattr(refinement, "after_training", colour)
     monkeypatch.setattr(refinement, "colour_names_parts", gate)
+    monkeypatch.setattr(refinement, "votes", lambda bind, weights: torch.tensor([names_parts] * len(bind)))  # the rig's vote
     monkeypatch.setattr(refinement, "FILE_B_STEPS", 3)
     data = tmp_path / "one.npz"
     characters.make_dataset_a(data, 10, characters.CharacterConfig(size=16, n=2), quiet=True, same_character=True)
     base = {k: v for k, v in SMALL.items() if k not in ("size", "n")}
-    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2, **{**base, "events": {}})
+    cfg = recipes.TrainConfig(data=str(data), epochs=2, test_fraction=0.2, **{**base, "events": {}, "a_vote": case != "events"})
     assert cfg.resolved().events.splits > 0 and cfg.resolved().events.motion == 1  # the recipe's on a file
     res = training.train(cfg, tmp_path / "run", quiet=True)
     assert order == ["motion", "gate"] + ["colour"] * names_parts  # the motion event first, then the gate, then the events
     last = json.loads((tmp_path / "run" / "history.jsonl").read_text().splitlines()[-1])
-    assert last["colour_names_parts"] is names_parts and last["colour_share"] == (1.0 if names_parts else 0.6)
-    assert last["final_splits"] == ([[1, 0]] if names_parts else [])
+    assert last["colour_names_parts"] is names_parts and last["channels_per_colour"] == (1 if names_parts else 4)
+    assert last["final_splits"] == ([[1, 0]] if events_change else []) and last.get("votes") == (None if case == "events" else names_parts)
     ck = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     trained = ck["model"]["net_a.weights_out.bias"][0]
     kept_bias = res["rig"].net_a.weights_out.bias[0].detach()
     b_moved = any(not torch.equal(v, ck["model"][k]) for k, v in res["rig"].state_dict().items() if k.startswith("net_b."))
-    if names_parts:  # the events' Network A, and Network B refitted for its labels
-        assert ck["kept"]["from"] == "events after training" and torch.allclose(kept_bias, trained + 3.0)
+    if names_parts:  # the events' Network A (or the vote's weights), and Network B refitted for its labels
+        assert ck["kept"]["from"] == "events after training" and torch.allclose(kept_bias, trained + 3.0 * events_change)
         assert last["colour_b_steps"] == 3 and b_moved
     else:
         assert ck["kept"]["from"] == "last step" and torch.equal(kept_bias, trained) and not b_moved
