@@ -51,10 +51,8 @@ class RigModel(nn.Module):
             w = refinement.band_recut(bind.repeat(len(w) // len(bind), 1, 1, 1), w, self.band)
         if gated:
             w = networks.pooling_gate(bind, *w.chunk(2), self.gate)
-        if self.vote:
-            votes = refinement.votes(bind, w)  # (B,)
-            if votes.any():
-                w = torch.where(votes[:, None, None, None], refinement.region_vote(bind, w), w)
+        if self.vote:  # only where `refinement.votes`, read from the same colour regions
+            w = refinement.region_vote(bind, w, gated=True)
         return w if mask is None else (w, mask)
 
     def procedure(self, stack: torch.Tensor, band: bool = True) -> procedure.ProcedureOutput:

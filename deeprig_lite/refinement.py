@@ -157,21 +157,33 @@ def colour_regions(bind: torch.Tensor, step: float = REGION_STEP) -> torch.Tenso
         ids = new
 
 
+def _region_counts(bind: torch.Tensor, weights: torch.Tensor, share: float) -> tuple:
+    """`(region (B, S·S)` colour region ids (-1 outside), `lab (B, S·S)` the weights' labels, `counts (B, S·S, m)` pixels of
+    each channel in each region, `big (B, S·S)` the regions that cover `share` of the character, `least (B, 1)` that many
+    pixels)."""
+    B, m, S, W = weights.shape
+    region = colour_regions(bind).flatten(1)  # (B, S·W)
+    lab = procedure.labels(weights).flatten(1)  # (B, S·W)
+    inside = region >= 0
+    cell = ((torch.arange(B, device=lab.device)[:, None] * (S * W) + region.clamp_min(0)) * m + lab)[inside]
+    counts = torch.bincount(cell, minlength=B * S * W * m).view(B, S * W, m)
+    least = share * inside.sum(1, keepdim=True)  # (B, 1)
+    return region, lab, counts, counts.sum(2) >= least, least
+
+
+def _most_held(counts: torch.Tensor, big: torch.Tensor, least: torch.Tensor) -> torch.Tensor:
+    """The most channels one big region holds, a channel holding it where it wins `least` of its pixels -> `(B,)`."""
+    return torch.where(big, (counts >= least[..., None]).sum(2), 0).amax(1)
+
+
 def channels_per_colour(bind: torch.Tensor, weights: torch.Tensor, share: float = REGION_SHARE) -> torch.Tensor:
     """The most channels of `weights` that one colour region of the bind image holds (`colour_regions`; a region that
     covers `share` of the character, a channel that wins `share` of the character's pixels inside it): 1 where each part
     is its own colour and the rig found them, 2 where the rig cut one part in two, 3 or more where one colour spans three
     parts or more (a shirt over the chest and arms, one colour for all). bind `(B, 4, S, S)` premultiplied (or opaque RGB),
     weights `(B, m, S, S)` -> `(B,)` long."""
-    B, m, S, W = weights.shape
-    region = colour_regions(bind).flatten(1)  # (B, S·W)
-    lab = procedure.labels(weights).flatten(1)  # (B, S·W)
-    inside = region >= 0
-    cell = (torch.arange(B, device=lab.device)[:, None] * (S * W) + region.clamp_min(0)) * m + lab  # (B, S·W)
-    counts = torch.bincount(cell[inside], minlength=B * S * W * m).view(B, S * W, m)  # pixels of each channel in each region
-    least = share * inside.sum(1).view(B, 1)  # (B, 1)
-    held = (counts >= least[..., None]).sum(2)  # (B, S·W) channels holding each region
-    return torch.where(counts.sum(2) >= least, held, 0).amax(1)
+    _, _, counts, big, least = _region_counts(bind, weights, share)
+    return _most_held(counts, big, least)
 
 
 def hue_spread(bind: torch.Tensor, weights: torch.Tensor, share: float = FLAT_SHARE) -> torch.Tensor:
@@ -198,7 +210,7 @@ def votes(bind: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return channels_per_colour(bind, weights) <= NAMES_PARTS
 
 
-def region_vote(bind: torch.Tensor, weights: torch.Tensor, share: float = REGION_SHARE) -> torch.Tensor:
+def region_vote(bind: torch.Tensor, weights: torch.Tensor, share: float = REGION_SHARE, gated: bool = False) -> torch.Tensor:
     """The weights' stray pixels given to the channel at home in their colour region (our addition): each channel's home is
     the colour region (`colour_regions`, one that covers `share` of the character) of which it holds the largest share; in
     each region, a pixel of a channel not at home there goes to the region's largest channel at home there, where it has one
@@ -206,24 +218,23 @@ def region_vote(bind: torch.Tensor, weights: torch.Tensor, share: float = REGION
     the rig cut in two, two parts of one colour) keep their pixels, and a region no channel calls home keeps its labels.
     Why: where two neighbouring parts differ little in colour, a rig's boundary between them can stop short of their colour
     boundary, a channel reaching into its neighbour's region; the band's re-cut moves only the pixels along the boundary.
-    The kept rig votes where `votes` says. bind `(B, 4, S, S)` premultiplied (or opaque RGB),
+    The kept rig votes where `votes` says (`gated`: only those characters, from the same counts). bind `(B, 4, S, S)`
+    premultiplied (or opaque RGB),
     weights `(B, m, S, S)` -> weights of the same shape."""
     B, m, S, W = weights.shape
     R = S * W
-    region = colour_regions(bind).flatten(1)  # (B, S·W)
-    lab = procedure.labels(weights).flatten(1)  # (B, S·W)
+    region, lab, counts, big, least = _region_counts(bind, weights, share)  # (B, R) ids and labels, (B, R, m), (B, R), (B, 1)
+    counts = counts.to(weights.dtype)
     inside = region >= 0
     batch = torch.arange(B, device=lab.device)[:, None]  # (B, 1)
-    cell = ((batch * R + region.clamp_min(0)) * m + lab)[inside]
-    counts = torch.bincount(cell, minlength=B * R * m).view(B, R, m).to(weights.dtype)  # pixels of each channel in each region
-    size = counts.sum(2)  # (B, R)
-    big = size >= share * inside.sum(1, keepdim=True)  # (B, R)
-    held = torch.where(big[..., None], counts / size.clamp_min(1)[..., None], 0)  # (B, R, m) each region's share of each channel
+    held = torch.where(big[..., None], counts / counts.sum(2, keepdim=True).clamp_min(1), 0)  # (B, R, m) each region's share
     home = held.argmax(1)  # (B, m) each channel's home region
     at_home = (torch.arange(R, device=lab.device)[None, :, None] == home[:, None]) & (held > 0)  # (B, R, m)
     target = torch.where(at_home, counts, -1).argmax(2)  # (B, R) the region's largest channel at home there
     r = region.clamp_min(0)
     move = inside & at_home.any(2).gather(1, r) & ~at_home[batch, r, lab]  # (B, S·W)
+    if gated:
+        move &= (_most_held(counts, big, least) <= NAMES_PARTS)[:, None]
     to = target.gather(1, r)  # (B, S·W)
     flat = weights.flatten(2)  # (B, m, S·W)
     w_own, w_to = flat.gather(1, lab[:, None]), flat.gather(1, to[:, None])  # (B, 1, S·W)
